@@ -1,0 +1,42 @@
+"""Reason codes: why a pixel has no measurement.
+
+One table for every stage, stored as uint8 in the ``reason`` arrays. 0 means the
+pixel is valid. Codes below 10 come from decoding one camera, 10-19 from
+matching, 20-29 from later stages.
+"""
+
+VALID = 0
+# decode, per camera
+SHADOW = 1          # white ~ black: the projector does not light this pixel
+LOW_CONTRAST = 2    # some bit's pattern/inverse difference is too small to trust
+SATURATED = 3       # white (or a pattern frame) at the sensor's maximum
+OUT_OF_RANGE = 4    # decoded code outside the projector's stripes
+INCONSISTENT = 5    # code disagrees with its neighbours (isolated outlier)
+OUTSIDE_VIEW = 6    # rectified pixel maps outside the camera image
+# match, per left rectified pixel
+NO_CODE = 10        # left pixel decoded, but nothing with its code on the right row
+OCCLUDED = 11       # left-right check failed: seen by the left camera only
+ROW_MISMATCH = 12   # projector row codes disagree between the cameras
+DISPARITY_RANGE = 13  # match outside the allowed disparity range
+# later stages
+POSE_FAILED = 20    # the whole pose failed (e.g. projector off); see the stage log
+
+NAMES = {
+    VALID: "valid",
+    SHADOW: "shadow",
+    LOW_CONTRAST: "low contrast",
+    SATURATED: "saturated",
+    OUT_OF_RANGE: "code out of range",
+    INCONSISTENT: "inconsistent neighbours",
+    OUTSIDE_VIEW: "outside camera view",
+    NO_CODE: "no match on the right row",
+    OCCLUDED: "occluded (left-right check)",
+    ROW_MISMATCH: "row code mismatch",
+    DISPARITY_RANGE: "disparity out of range",
+    POSE_FAILED: "pose failed",
+}
+
+
+def legend():
+    """Return the code table as a JSON-friendly dict ``{"0": "valid", ...}`` for attrs."""
+    return {str(k): v for k, v in NAMES.items()}

@@ -1,0 +1,210 @@
+"""Zarr v3 stores with provenance, written atomically.
+
+Every stage writes one store (a folder). It is built under a temporary name beside the
+final one and renamed into place only when complete, so a killed or failed stage never
+leaves a store that looks finished. The root group records the stage, its version, the
+parameters, the digests of its inputs and a digest of its own content; every array
+records its dimension names (``_ARRAY_DIMENSIONS`` for xarray, and zarr's own
+``dimension_names``) and units.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec
+
+from . import __version__
+from .errors import SlscanError
+
+STORE_FORMAT = "slscan-store/1"
+COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")
+
+
+def _jsonable(obj):
+    """Attrs stay JSON: numpy scalars and arrays become plain numbers and lists."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def content_digest(path) -> str:
+    """sha256 over every file of a folder (relative name and bytes), or of one file.
+
+    The root ``zarr.json`` of a store is left out so that the digest can be stored in it.
+    """
+    path = Path(path)
+    h = hashlib.sha256()
+    if path.is_file():
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        return h.hexdigest()
+    for f in sorted(p for p in path.rglob("*") if p.is_file()):
+        rel = f.relative_to(path).as_posix()
+        if rel == "zarr.json":
+            continue
+        h.update(rel.encode() + b"\0")
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def store_digest(path) -> str:
+    """The content digest a finished store recorded about itself."""
+    return open_store(path).attrs["content_digest"]
+
+
+class StoreWriter:
+    """Builds one stage's store; see :func:`output_store`."""
+
+    def __init__(self, root: zarr.Group, stage: str):
+        self.root = root
+        self.stage = stage
+
+    def create(self, name: str, shape, dtype, dims, units: str, chunks=None,
+               fill_value=None, attrs: dict | None = None, description: str = ""):
+        """Create an array to be filled part by part (e.g. one pose per dask task)."""
+        shape = tuple(int(s) for s in shape)
+        if len(dims) != len(shape):
+            raise ValueError(f"{name}: dims {dims} do not match shape {shape}")
+        if chunks is None:
+            chunks = default_chunks(shape, np.dtype(dtype))
+        a = self.root.create_array(
+            name, shape=shape, dtype=dtype, chunks=tuple(int(c) for c in chunks),
+            compressors=[COMPRESSOR], dimension_names=list(dims),
+            fill_value=fill_value if fill_value is not None else _default_fill(dtype),
+        )
+        a.attrs.update(_jsonable({
+            "_ARRAY_DIMENSIONS": list(dims), "units": units, "stage": self.stage,
+            "version": __version__, "description": description, **(attrs or {}),
+        }))
+        return a
+
+    def write(self, name: str, data, dims, units: str, chunks=None, attrs: dict | None = None,
+              description: str = ""):
+        """Create an array and write ``data`` (a numpy array) into it at once."""
+        data = np.asarray(data)
+        a = self.create(name, data.shape, data.dtype, dims, units, chunks, attrs=attrs,
+                        description=description)
+        a[...] = data
+        return a
+
+
+def _default_fill(dtype):
+    dt = np.dtype(dtype)
+    if dt.kind == "f":
+        return np.nan
+    if dt.kind == "b":
+        return False
+    return 0
+
+
+def default_chunks(shape, dtype) -> tuple:
+    """One chunk per leading index (pose, frame) and bands of ~4 MB over the image rows."""
+    shape = tuple(shape)
+    if len(shape) < 2:
+        return shape or (1,)
+    if len(shape) == 2 and shape[0] < 64:
+        return shape
+    # image-like: (..., y, x[, c])
+    img_axes = 2 if shape[-1] > 8 else 3
+    lead = len(shape) - img_axes
+    row_bytes = int(np.prod(shape[lead + 1:])) * np.dtype(dtype).itemsize
+    rows = max(1, min(shape[lead], (4 << 20) // max(row_bytes, 1)))
+    return (1,) * lead + (rows,) + tuple(shape[lead + 1:])
+
+
+@contextmanager
+def output_store(path, stage: str, params: dict | None = None, inputs: dict | None = None,
+                 attrs: dict | None = None):
+    """Write a stage's store atomically.
+
+    Parameters
+    ----------
+    path : path-like
+        Final store folder (``*.zarr``). Replaced only once the block finishes cleanly.
+    stage : str
+        Stage name, recorded with the package version.
+    params : dict
+        The stage's parameters (JSON-able), recorded so a store says how it was made.
+    inputs : dict of str -> path
+        Named inputs; each is recorded with its content digest.
+    attrs : dict
+        Further root attributes (JSON-able).
+
+    Yields
+    ------
+    StoreWriter
+    """
+    path = Path(path)
+    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    root = zarr.open_group(str(tmp), mode="w", zarr_format=3)
+    writer = StoreWriter(root, stage)
+    try:
+        yield writer
+        recorded_inputs = {}
+        for k, p in (inputs or {}).items():
+            recorded_inputs[k] = {"path": Path(p).name, "digest": input_digest(p)}
+        root.attrs.update(_jsonable({
+            "format": STORE_FORMAT, "stage": stage, "version": __version__,
+            "parameters": params or {}, "inputs": recorded_inputs, **(attrs or {}),
+        }))
+        root.attrs["content_digest"] = content_digest(tmp)
+        if path.exists():
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def input_digest(p) -> str:
+    """Digest of an input: a finished store's recorded digest, else the file(s) content."""
+    p = Path(p)
+    if (p / "zarr.json").is_file():
+        try:
+            return store_digest(p)
+        except KeyError:
+            pass
+    return content_digest(p)
+
+
+def open_store(path, stage: str | None = None) -> zarr.Group:
+    """Open a finished store read-only; a clear error when it is missing or unfinished."""
+    path = Path(path)
+    if not (path / "zarr.json").is_file():
+        raise SlscanError(f"{path}: no finished store here (run the stage that makes it first)")
+    g = zarr.open_group(str(path), mode="r")
+    if g.attrs.get("format") != STORE_FORMAT or "content_digest" not in g.attrs:
+        raise SlscanError(f"{path}: not a finished slscan store")
+    if stage is not None and g.attrs.get("stage") != stage:
+        raise SlscanError(f"{path}: expected the output of stage {stage!r}, found {g.attrs.get('stage')!r}")
+    return g
+
+
+def dumps_params(params: dict) -> str:
+    """Canonical JSON of a parameter dict (stable key order, for rerun triggers)."""
+    return json.dumps(_jsonable(params), sort_keys=True, separators=(",", ":"))
