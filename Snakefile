@@ -1,0 +1,18 @@
+# slscan: Gray-code structured-light stereo, one DAG per scan archive.
+# Every stage is a script in stages/ over one library function (see stages/README.md).
+from snakemake.utils import min_version
+
+min_version("9.0")
+
+
+configfile: "config.yaml"
+
+
+include: "stages/common.smk"
+include: "stages/rules.smk"
+
+
+rule all:
+    input:
+        all_targets(),
+    default_target: True

@@ -1,0 +1,27 @@
+# slscan configuration: what the scans need. Every key, with its type, range, default and
+# meaning, is in src/slscan/schemas/config.schema.yaml (validated first thing).
+archives: []        # empty: every archive directly under data/
+mode: precise       # precise | paper
+dask:
+  scheduler: threads
+calibrate:
+  alpha: 0
+  outlier_factor: 3.0
+  min_views: 5
+decode:
+  min_contrast: 0
+  band_rows: 256
+match:
+  z_min_mm: null
+  z_max_mm: null
+  lr_tolerance_px: 0.5
+fill:
+  enabled: true
+  max_hole_px: 16
+  lanczos_a: 2
+triangulate:
+  include_filled: true
+merge:
+  include_filled: false
+  voxel_mm: null
+  use_turntable_hint: true

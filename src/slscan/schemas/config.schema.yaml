@@ -1,0 +1,127 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+title: slscan workflow configuration (config.yaml)
+type: object
+additionalProperties: false
+properties:
+  archives:
+    type: array
+    items: {type: string}
+    default: []
+    description: scan archives (folders, .zip or .tar); empty means every archive directly under data/
+  results:
+    type: string
+    default: results
+    description: where results/NAME/... is written (set by `slscan run --results`)
+  mode:
+    enum: [precise, paper]
+    default: precise
+    description: "precise: sub-pixel matching on continuous projector coordinates; paper: the published block search + SSD"
+  dask:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      scheduler:
+        type: string
+        default: threads
+        description: "dask scheduler inside a stage: threads, synchronous, or a dask.distributed address tcp://host:8786"
+  calibrate:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      alpha:
+        type: number
+        minimum: -1
+        maximum: 1
+        default: 0
+        description: rectification free scaling (cv2.stereoRectify alpha; -1 = OpenCV default)
+      outlier_factor:
+        type: number
+        exclusiveMinimum: 1
+        default: 3.0
+        description: a view whose reprojection error exceeds this many times the median is left out
+      min_views:
+        type: integer
+        minimum: 3
+        default: 5
+        description: fewest usable board views per camera
+  decode:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      min_contrast:
+        type: number
+        minimum: 0
+        default: 0
+        description: "white - black below this (DN) is a shadow; 0 = derived from the image noise"
+      band_rows:
+        type: integer
+        minimum: 16
+        default: 256
+        description: rows decoded at a time (bounds memory)
+  match:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      z_min_mm:
+        type: [number, "null"]
+        default: null
+        description: nearest working distance; null = from the calibration (0.5 x the rig's convergence distance)
+      z_max_mm:
+        type: [number, "null"]
+        default: null
+        description: farthest working distance; null = from the calibration (2 x the convergence distance)
+      lr_tolerance_px:
+        type: number
+        exclusiveMinimum: 0
+        default: 0.5
+        description: left-right check tolerance (rectified px)
+  fill:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      enabled:
+        type: boolean
+        default: true
+        description: fill occlusion holes with Lanczos interpolation (filled points are marked)
+      max_hole_px:
+        type: integer
+        minimum: 1
+        default: 16
+        description: widest hole (px, along a row or a column) that is filled
+      lanczos_a:
+        type: integer
+        minimum: 1
+        maximum: 4
+        default: 2
+        description: Lanczos kernel size a (the paper uses 2)
+  triangulate:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      include_filled:
+        type: boolean
+        default: true
+        description: write filled points to the per-pose PLY (marked with filled = 1)
+  merge:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      include_filled:
+        type: boolean
+        default: false
+        description: use filled points in the merged model
+      voxel_mm:
+        type: [number, "null"]
+        default: null
+        description: registration voxel size; null = derived from the clouds' point spacing
+      use_turntable_hint:
+        type: boolean
+        default: true
+        description: seed registration with rig.yaml's turntable hint when present

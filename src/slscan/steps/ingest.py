@@ -1,0 +1,72 @@
+"""ingest: a scan archive's frames (and board views) into ``ingest.zarr``."""
+
+from __future__ import annotations
+
+import logging
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from ..archive import CAMERAS, archive_problems, open_archive
+from ..errors import SlscanError
+from ..images import read_gray
+from ..parallel import map_tasks
+from ..store import output_store
+
+log = logging.getLogger("slscan")
+STAGE = "ingest"
+
+
+def _load_pose(index, tmp_store, paths):
+    """Read one pose's frames of both cameras into the (temporary) store; one task."""
+    root = zarr.open_group(tmp_store, mode="r+")
+    for cam in CAMERAS:
+        arr = root[f"{cam}/frames"]
+        for i, p in enumerate(paths[index][cam]):
+            img = read_gray(p)
+            if img.shape != arr.shape[2:]:
+                raise SlscanError(f"{p}: size {img.shape[1]} x {img.shape[0]} differs from the archive's "
+                                  f"{arr.shape[3]} x {arr.shape[2]}; {cam} camera")
+            if img.dtype != arr.dtype:
+                raise SlscanError(f"{p}: {img.dtype.itemsize * 8}-bit frame in a {arr.dtype.itemsize * 8}-bit "
+                                  f"archive; {cam} camera")
+            arr[index, i] = img
+    return index
+
+
+def run(inputs: dict, outputs: dict, params: dict) -> None:
+    """Validate the archive's structure, then copy every frame into the store.
+
+    inputs: ``archive`` (folder or .zip/.tar). outputs: ``store`` (ingest.zarr).
+    """
+    out = Path(outputs["store"])
+    arch = open_archive(inputs["archive"], extract_to=out.parent / "archive")
+    problems = archive_problems(arch.root, read_images=False)
+    if problems:
+        raise SlscanError(f"archive {arch.name}: {len(problems)} problem(s): " + " | ".join(problems))
+    paths = [{cam: arch.frame_paths(pose, cam) for cam in CAMERAS} for pose in arch.poses]
+    first = {cam: read_gray(paths[0][cam][0]) for cam in CAMERAS}
+    if first["left"].shape != first["right"].shape:
+        raise SlscanError(f"archive {arch.name}: left frames are {first['left'].shape[::-1]} and right "
+                          f"{first['right'].shape[::-1]} (w x h); both cameras must have one size")
+    n_frames = len(arch.pset.sequence)
+    calib_text = arch.calibration_file.read_text() if arch.calibration_file else None
+    attrs = {"archive": arch.name, "rig": arch.rig, "sequence": list(arch.pset.sequence),
+             "poses": arch.poses, "calibration_file": calib_text,
+             "bit_depth": int(first["left"].dtype.itemsize * 8),
+             "calib_views": {c: list(arch.calib_views[c]) for c in CAMERAS}}
+    with output_store(out, STAGE, params={}, inputs={"archive": arch.root}, attrs=attrs) as w:
+        for cam in CAMERAS:
+            h, wd = first[cam].shape
+            w.create(f"{cam}/frames", (len(arch.poses), n_frames, h, wd), first[cam].dtype,
+                     ("pose", "frame", "y", "x"), "DN", chunks=(1, 1, h, wd),
+                     description=f"{cam} camera frames; frame i shows pattern sequence[i]")
+            for name, p in arch.calib_views[cam].items():
+                w.write(f"calib/{cam}/{name}", read_gray(p), ("y", "x"), "DN",
+                        description=f"{cam} checkerboard view {name}")
+        map_tasks(partial(_load_pose, tmp_store=str(w.root.store.root), paths=paths),
+                  range(len(arch.poses)))
+    log.info("archive %s: %d poses x %d frames x 2 cameras, %d + %d board views", arch.name,
+             len(arch.poses), n_frames, len(arch.calib_views["left"]), len(arch.calib_views["right"]))

@@ -1,0 +1,40 @@
+# Helpers for the rules: config validation, the archive list, target lists.
+import os
+import re
+from pathlib import Path
+
+from snakemake.utils import validate
+
+from slscan.archive import archive_name, is_packed
+from slscan.config import config_schema_path, discover_archives
+
+validate(config, config_schema_path())
+
+RESULTS = config.get("results", "results")
+ARCHIVES = {archive_name(p): p for p in (config["archives"] or discover_archives("data"))}
+# the dask scheduler is how, not what: it must not change outputs, so it is no rule parameter
+os.environ["SLSCAN_DASK_SCHEDULER"] = config["dask"]["scheduler"]
+
+
+wildcard_constraints:
+    name="|".join(map(re.escape, ARCHIVES)) if ARCHIVES else "NONE",
+
+
+def archive_path(wildcards):
+    return ARCHIVES[wildcards.name]
+
+
+def work(store):
+    return f"{RESULTS}/{{name}}/work/{store}.zarr"
+
+
+def log_of(stage):
+    return f"{RESULTS}/{{name}}/logs/{stage}.log"
+
+
+def bench_of(stage):
+    return f"{RESULTS}/{{name}}/benchmarks/{stage}.tsv"
+
+
+def all_targets():
+    return [f"{RESULTS}/{name}/report/index.html" for name in ARCHIVES]
