@@ -9,7 +9,9 @@ calibrate:
   outlier_factor: 3.0
   min_views: 5
 decode:
-  min_contrast: 0
+  n_sigma: 3.0
+  min_modulation: 0.2
+  shadow_snr: 4.0
   band_rows: 256
 match:
   z_min_mm: null

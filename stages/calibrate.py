@@ -7,5 +7,5 @@ Contract: stages/README.md.
 from slscan.steps import calibrate
 from slscan.steps.runner import stage_main
 
-stage_main("calibrate", calibrate.run, inputs=['ingest'], outputs=['store', 'yml'],
+stage_main("calibrate", calibrate.run, inputs=['ingest', 'decode'], outputs=['store', 'yml'],
            smk=globals().get("snakemake"), doc=__doc__)

@@ -19,6 +19,7 @@ rule ingest:
 rule calibrate:
     input:
         ingest=work("ingest"),
+        decode=work("decode"),
     output:
         store=directory(work("calibrate")),
         yml=f"{RESULTS}/{{name}}/calibration.yml",

@@ -122,11 +122,25 @@ def cmd_report(a) -> int:
     return run_snakemake(cmd, a.archives, Path(a.results), verbose=a.verbose)
 
 
+def cmd_import_opencv(a) -> int:
+    """Convert a capture in OpenCV structured_light's layout into a scan archive."""
+    from .importers.opencv import import_opencv
+    try:
+        w, h = (int(v) for v in a.projector.lower().split("x"))
+    except ValueError:
+        raise SlscanError(f"--projector {a.projector!r}: expected WIDTHxHEIGHT, e.g. 1280x800") from None
+    res = import_opencv(a.images, a.calibration, (w, h), a.out)
+    for pairing, c in res["checks"].items():
+        print(f"  {pairing}: epipolar check {c['verdict']} (RMS row difference {c['rms_row_px']:.3f} px)")
+    print(f"chose {res['left']} as the left camera and {res['right']} as the right; archive written to {a.out}")
+    return 0
+
+
 def _add_run_options(sp):
     sp.add_argument("archives", nargs="+", metavar="ARCHIVE", help="scan archive folder, .zip or .tar")
     sp.add_argument("--results", default="results", help="results folder (results/NAME/... per archive)")
     sp.add_argument("--cores", type=int, default=2, help="cores for snakemake's jobs")
-    sp.add_argument("--config", default=None, help="config.yaml to use (default: the repository's)")
+    sp.add_argument("--config", default=None, help="config.yaml to use; None: the repository's")
     sp.add_argument("--verbose", action="store_true", help="show snakemake's own output")
 
 
@@ -143,8 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--height", type=int, default=480, help="projector height (px)")
     sp.add_argument("--bits-x", type=int, default=7, help="column code bits")
     sp.add_argument("--bits-y", type=int, default=7, help="row code bits (0: no row code)")
-    sp.add_argument("--stripe-px-x", type=float, default=None, help="projector px per column stripe (default width / 2**bits)")
-    sp.add_argument("--stripe-px-y", type=float, default=None, help="projector px per row stripe (default height / 2**bits)")
+    sp.add_argument("--stripe-px-x", type=float, default=None, help="projector px per column stripe; None: width / 2**bits")
+    sp.add_argument("--stripe-px-y", type=float, default=None, help="projector px per row stripe; None: height / 2**bits")
     sp.add_argument("--no-inverses", action="store_true", help="leave out the inverse patterns")
     sp.set_defaults(func=cmd_patterns)
 
@@ -152,11 +166,11 @@ def build_parser() -> argparse.ArgumentParser:
                         formatter_class=_formatter)
     sp.add_argument("--scene", default=str(REPO / "data" / "scenes" / "vessel.yaml"), help="scene spec (YAML)")
     sp.add_argument("--out", required=True, help="archive folder to write (ground truth goes to OUT.truth)")
-    sp.add_argument("--width", type=int, default=None, help="camera width (px); default from the scene")
-    sp.add_argument("--height", type=int, default=None, help="camera height (px); default from the scene")
-    sp.add_argument("--poses", type=int, default=None, help="turntable poses; default from the scene")
-    sp.add_argument("--board-views", type=int, default=None, help="checkerboard views; default from the scene")
-    sp.add_argument("--seed", type=int, default=None, help="random seed; default from the scene")
+    sp.add_argument("--width", type=int, default=None, help="camera width (px); None: the scene's")
+    sp.add_argument("--height", type=int, default=None, help="camera height (px); None: the scene's")
+    sp.add_argument("--poses", type=int, default=None, help="turntable poses; None: the scene's")
+    sp.add_argument("--board-views", type=int, default=None, help="checkerboard views; None: the scene's")
+    sp.add_argument("--seed", type=int, default=None, help="random seed; None: the scene's")
     sp.set_defaults(func=cmd_simulate)
 
     sp = sub.add_parser("validate", help=cmd_validate.__doc__, description=cmd_validate.__doc__,
@@ -167,11 +181,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("run", help=cmd_run.__doc__, description=cmd_run.__doc__, formatter_class=_formatter)
     _add_run_options(sp)
-    sp.add_argument("--mode", choices=["precise", "paper"], default=None, help="matching mode (default: config.yaml's)")
-    sp.add_argument("--scheduler", default=None, help="dask scheduler: threads, synchronous or tcp://host:port")
+    sp.add_argument("--mode", choices=["precise", "paper"], default=None, help="matching mode; None: config.yaml's")
+    sp.add_argument("--scheduler", default=None, help="dask scheduler: threads, synchronous or tcp://host:port; None: config.yaml's")
     sp.add_argument("--dry-run", action="store_true", help="show what would run")
     sp.add_argument("--forceall", action="store_true", help="rerun every stage")
     sp.set_defaults(func=cmd_run)
+
+    sp = sub.add_parser("import-opencv", help=cmd_import_opencv.__doc__, description=cmd_import_opencv.__doc__,
+                        formatter_class=_formatter)
+    sp.add_argument("images", metavar="IMAGES.yaml", help="OpenCV image list (sequences cam1, cam2)")
+    sp.add_argument("calibration", metavar="CALIB.yml", help="OpenCV stereo calibration (T in mm)")
+    sp.add_argument("--projector", required=True, help="projector size WIDTHxHEIGHT, e.g. 1280x800")
+    sp.add_argument("--out", required=True, help="archive folder to write")
+    sp.set_defaults(func=cmd_import_opencv)
 
     sp = sub.add_parser("report", help=cmd_report.__doc__, description=cmd_report.__doc__,
                         formatter_class=_formatter)

@@ -28,14 +28,14 @@ STORE_FORMAT = "slscan-store/1"
 COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")
 
 
-def _jsonable(obj):
+def jsonable(obj):
     """Attrs stay JSON: numpy scalars and arrays become plain numbers and lists."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
+        return jsonable(obj.tolist())
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, Path):
@@ -81,6 +81,10 @@ class StoreWriter:
         self.root = root
         self.stage = stage
 
+    def set_attrs(self, **attrs) -> None:
+        """Add root attributes (made JSON-safe: lists, plain numbers, None for NaN)."""
+        self.root.attrs.update(jsonable(attrs))
+
     def create(self, name: str, shape, dtype, dims, units: str, chunks=None,
                fill_value=None, attrs: dict | None = None, description: str = ""):
         """Create an array to be filled part by part (e.g. one pose per dask task)."""
@@ -94,7 +98,7 @@ class StoreWriter:
             compressors=[COMPRESSOR], dimension_names=list(dims),
             fill_value=fill_value if fill_value is not None else _default_fill(dtype),
         )
-        a.attrs.update(_jsonable({
+        a.attrs.update(jsonable({
             "_ARRAY_DIMENSIONS": list(dims), "units": units, "stage": self.stage,
             "version": __version__, "description": description, **(attrs or {}),
         }))
@@ -168,7 +172,7 @@ def output_store(path, stage: str, params: dict | None = None, inputs: dict | No
         recorded_inputs = {}
         for k, p in (inputs or {}).items():
             recorded_inputs[k] = {"path": Path(p).name, "digest": input_digest(p)}
-        root.attrs.update(_jsonable({
+        root.attrs.update(jsonable({
             "format": STORE_FORMAT, "stage": stage, "version": __version__,
             "parameters": params or {}, "inputs": recorded_inputs, **(attrs or {}),
         }))
@@ -207,4 +211,4 @@ def open_store(path, stage: str | None = None) -> zarr.Group:
 
 def dumps_params(params: dict) -> str:
     """Canonical JSON of a parameter dict (stable key order, for rerun triggers)."""
-    return json.dumps(_jsonable(params), sort_keys=True, separators=(",", ":"))
+    return json.dumps(jsonable(params), sort_keys=True, separators=(",", ":"))

@@ -51,11 +51,22 @@ properties:
     default: {}
     additionalProperties: false
     properties:
-      min_contrast:
+      n_sigma:
+        type: number
+        exclusiveMinimum: 0
+        default: 3.0
+        description: a bit is unsure where |pattern - inverse| is below this many noise sigmas (noise estimated from the frames)
+      min_modulation:
         type: number
         minimum: 0
-        default: 0
-        description: "white - black below this (DN) is a shadow; 0 = derived from the image noise"
+        maximum: 1
+        default: 0.2
+        description: ... or below this fraction of the pixel's own white - black amplitude
+      shadow_snr:
+        type: number
+        exclusiveMinimum: 0
+        default: 4.0
+        description: shadow where white - black is below this many noise sigmas
       band_rows:
         type: integer
         minimum: 16

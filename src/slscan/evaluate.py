@@ -1,0 +1,117 @@
+"""Accuracy against ground truth (simulated archives): the figures benches and the report quote."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+import zarr
+
+COVERAGE_MM = 0.5
+
+
+def truth_path(archive) -> Path | None:
+    """The ground-truth folder beside a simulated archive (``<archive>.truth``), if any."""
+    p = Path(str(archive).rstrip("/") + ".truth")
+    return p if (p / "truth.zarr").is_dir() else None
+
+
+def open_truth(archive):
+    """(truth.zarr group, folder) of an archive, or (None, None)."""
+    p = truth_path(archive)
+    if p is None:
+        return None, None
+    return zarr.open_group(str(p / "truth.zarr"), mode="r"), p
+
+
+def read_mesh(path) -> tuple:
+    """(vertices (V, 3) float64 mm, triangles (T, 3) int32) of a PLY mesh."""
+    m = o3d.io.read_triangle_mesh(str(path))
+    return np.asarray(m.vertices), np.asarray(m.triangles)
+
+
+def distances_to_mesh(points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Unsigned distance (mm) of every point to a triangle mesh.
+
+    Parameters
+    ----------
+    points : (N, 3) float, mm
+    vertices : (V, 3) float, mm
+    triangles : (T, 3) int
+
+    Returns
+    -------
+    distance : (N,) float32, mm
+    """
+    if len(points) == 0:
+        return np.zeros(0, np.float32)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(triangles, np.uint32)))
+    q = o3d.core.Tensor(np.asarray(points, np.float32))
+    return scene.compute_distance(q).numpy()
+
+
+def nearest_distances(queries: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Distance (mm) from every query point to its nearest neighbour in ``points``."""
+    if len(points) == 0:
+        return np.full(len(queries), np.inf, np.float32)
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.asarray(points, np.float32)))
+    nns.knn_index()
+    _, d2 = nns.knn_search(o3d.core.Tensor(np.asarray(queries, np.float32)), 1)
+    return np.sqrt(d2.numpy()[:, 0])
+
+
+def truth_surface_points(truth, pose_index: int, step: int = 1) -> np.ndarray:
+    """GT surface points (left camera frame, mm) that both cameras and the projector see.
+
+    Taken at the raw left pixel centres (every ``step``-th pixel each way): depth times the
+    pixel's undistorted ray, where ``left/lit`` and ``left/seen_by_right`` hold.
+    """
+    depth = truth["depth"][pose_index][::step, ::step]
+    mask = truth["left/lit"][pose_index][::step, ::step] & truth["left/seen_by_right"][pose_index][::step, ::step]
+    mask &= np.isfinite(depth)
+    ys, xs = np.nonzero(mask)
+    pix = np.stack([xs * step, ys * step], axis=1).astype(np.float64).reshape(-1, 1, 2)
+    K = np.asarray(truth.attrs["K1"], float)
+    D = np.asarray(truth.attrs["D1"], float)
+    ray = cv2.undistortPoints(pix, K, D).reshape(-1, 2)
+    z = depth[ys, xs].astype(np.float64)
+    return np.column_stack([ray[:, 0] * z, ray[:, 1] * z, z])
+
+
+def summary(d: np.ndarray) -> dict:
+    """RMS, mean, median, 99th percentile and count of distances (mm)."""
+    d = np.asarray(d, np.float64)
+    d = d[np.isfinite(d)]
+    if d.size == 0:
+        return {"n": 0, "rms_mm": None, "mean_mm": None, "median_mm": None, "p99_mm": None}
+    return {"n": int(d.size), "rms_mm": float(np.sqrt(np.mean(d ** 2))), "mean_mm": float(d.mean()),
+            "median_mm": float(np.median(d)), "p99_mm": float(np.percentile(d, 99))}
+
+
+def pose_accuracy(points: np.ndarray, filled: np.ndarray, truth, truth_dir: Path, pose: str,
+                  pose_index: int) -> dict:
+    """Accuracy of one pose's cloud against its GT mesh.
+
+    Parameters
+    ----------
+    points : (N, 3) float32, mm, left camera frame
+    filled : (N,) bool, True for filled (interpolated) points
+
+    Returns
+    -------
+    dict with ``measured`` and ``filled`` distance summaries, ``filled_share`` (of all points),
+    and ``coverage`` (share of the GT surface seen by both cameras and the projector that has
+    a measured point within 0.5 mm).
+    """
+    verts, tris = read_mesh(truth_dir / "meshes" / f"{pose}.ply")
+    d = distances_to_mesh(points, verts, tris)
+    gt = truth_surface_points(truth, pose_index)
+    near = nearest_distances(gt, points[~filled])
+    return {"measured": summary(d[~filled]), "filled": summary(d[filled]),
+            "filled_share": float(filled.mean()) if len(filled) else 0.0,
+            "coverage": float(np.mean(near <= COVERAGE_MM)) if len(gt) else None,
+            "gt_points": int(len(gt))}

@@ -1,0 +1,1 @@
+"""Converters from other tools' capture layouts into scan archives."""

@@ -1,0 +1,183 @@
+"""Assemble one archive's report from its stage stores."""
+
+from __future__ import annotations
+
+import csv
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__, reasons
+from ..evaluate import distances_to_mesh, open_truth, pose_accuracy, read_mesh
+from ..ply import read_ply
+from ..store import open_store
+from . import figures, render
+from .page import esc, figure, fmt, matrix, page, table
+
+log = logging.getLogger("slscan")
+
+
+def _calibration_section(cal, rect, out: Path) -> str:
+    a = cal.attrs
+    parts = [f"<p>Source: <b>{esc(a.get('source'))}</b>; image {esc(a['image_size'][0])} x "
+             f"{esc(a['image_size'][1])} px; baseline {fmt(a.get('baseline_mm'), 2)} mm; stereo RMS "
+             f"reprojection error {fmt(a.get('rms'))} px (left {fmt(a.get('rms_left'))}, right "
+             f"{fmt(a.get('rms_right'))}).</p>"]
+    parts.append("<p>" + "".join(f"<b>{k}</b>{matrix(cal[k][...])}" for k in ("K1", "D1", "K2", "D2", "R", "T")) + "</p>")
+    per_view = a.get("per_view") or []
+    used = [v for v in per_view if v.get("rms_px") is not None]
+    if used:
+        parts.append(figure(figures.bar_chart(
+            out / "calib_views.png", [f"{v['camera'][0]}:{v['name']}" for v in used],
+            [v["rms_px"] for v in used], "reprojection error per view", "RMS (px)",
+            ["#1f77b4" if v["used"] else "#d62728" for v in used]),
+            "per-view reprojection error (red: left out)"))
+    left_out = [v for v in per_view if not v.get("used")]
+    if left_out:
+        parts.append("<p>Views left out:</p>" + table(["view", "camera", "RMS (px)", "why"],
+                     [[v["name"], v["camera"], v.get("rms_px"), v.get("reason") or ""] for v in left_out]))
+    epi = rect.attrs.get("epipolar") or {}
+    if epi:
+        rows = []
+        for pose, c in epi.items():
+            cls = "ok" if c.get("ok") else "bad"
+            rows.append([pose, c.get("rms_row_px"), c.get("median_disparity_px"), c.get("n_codes"),
+                         f'<span class="{cls}">{esc(c.get("verdict"))}</span>'])
+        parts.append("<h3>Epipolar check</h3><p class=note>Where the same projector code lands in the two "
+                     "rectified images: its rows must agree.</p>" +
+                     table(["pose", "RMS row difference (px)", "median disparity (px)", "code blocks", "verdict"], rows))
+        vals = [c.get("rms_row_px") or 0.0 for c in epi.values()]
+        parts.append(figure(figures.bar_chart(out / "epipolar.png", list(epi), vals,
+                                              "epipolar check", "RMS row difference (px)"),
+                            "RMS row difference of matched code blocks per pose"))
+    return "".join(parts)
+
+
+def _counts(reason: np.ndarray, filled: np.ndarray, measured: np.ndarray) -> list:
+    rows = [["measured", int(measured.sum())], ["filled", int(filled.sum())]]
+    for code, n in zip(*np.unique(reason[~measured & ~filled], return_counts=True)):
+        if code != reasons.VALID:
+            rows.append([f"rejected: {reasons.NAMES.get(int(code), code)}", int(n)])
+    return rows
+
+
+def _pose_section(i, pose, st, out: Path, truth, truth_dir, failed) -> tuple:
+    dec, rect, fine, fill, tri = st["decode"], st["rectify"], st["fine"], st["fill"], st["triangulate"]
+    p = f"pose_{pose}"
+    parts = []
+    if pose in failed:
+        parts.append(f'<p class="bad">This pose failed: {esc(failed[pose])}</p>')
+    parts.append(figure(figures.image(out / f"{p}_white.png", dec["left/white"][i], f"{pose}: white frame (left)"),
+                        "white frame, left camera"))
+    parts.append(figure(figures.reason_map(out / f"{p}_decode.png", dec["left/reason"][i],
+                                           f"{pose}: decode (left, raw grid)"), "why a left pixel did not decode"))
+    parts.append(figure(figures.reason_map(out / f"{p}_match.png", fine["reason"][i],
+                                           f"{pose}: match (rectified grid)"), "why a rectified left pixel has no match"))
+    disp = fill["disparity"][i]
+    filled = fill["filled"][i]
+    parts.append(figure(figures.scalar_map(out / f"{p}_disparity.png", disp, f"{pose}: disparity", "px"),
+                        "disparity x_left - x_right (rectified px)"))
+    parts.append(figure(figures.scalar_map(out / f"{p}_depth.png", tri["depth"][i], f"{pose}: depth", "mm",
+                                           cmap="turbo"), "depth Z in the left camera frame (mm)"))
+    parts.append(figure(figures.image(out / f"{p}_filled.png", (filled * 255).astype(np.uint8),
+                                      f"{pose}: filled pixels (white)"), "pixels interpolated by the fill stage"))
+    measured = np.isfinite(fine["disparity"][i])
+    counts = _counts(fine["reason"][i], filled, measured)
+    cloud = st["clouds"] / f"{pose}.ply"
+    acc = None
+    if cloud.is_file():
+        c = read_ply(cloud)
+        pts = np.column_stack([c["x"], c["y"], c["z"]])
+        nrm = np.column_stack([c["nx"], c["ny"], c["nz"]])
+        name = render.render_cloud_png(out / f"{p}_cloud.png", pts, nrm)[0]
+        parts.append(figure(name, f"{pose}: point cloud ({len(pts)} points)"))
+        if truth is not None:
+            acc = pose_accuracy(pts, c["filled"].astype(bool), truth, truth_dir, pose, i)
+            pts_grid = tri["points"][i]
+            ok = np.isfinite(pts_grid).all(axis=-1)
+            err = np.full(ok.shape, np.nan, np.float32)
+            verts, tris = read_mesh(truth_dir / "meshes" / f"{pose}.ply")
+            err[ok] = distances_to_mesh(pts_grid[ok], verts, tris)
+            err[filled] = np.nan
+            parts.append(figure(figures.scalar_map(out / f"{p}_error.png", err, f"{pose}: distance to truth",
+                                                   "mm", cmap="magma"), "measured points: distance to the true surface"))
+    parts.append(table(["pixels (rectified left grid)", "count"], counts))
+    return "".join(parts), acc
+
+
+def _merge_section(mrg, st, out: Path, truth, truth_dir) -> str:
+    parts = []
+    merged = read_ply(st["merged"])
+    pts = np.column_stack([merged["x"], merged["y"], merged["z"]])
+    nrm = np.column_stack([merged["nx"], merged["ny"], merged["nz"]]) if "nx" in merged else None
+    for k, name in enumerate(render.render_cloud_png(out / "merged.png", pts, nrm, n_views=3)):
+        parts.append(figure(name, f"merged cloud, view {k + 1} ({len(pts)} points)"))
+    rows = [[r["pose"], "yes" if r["registered"] else '<span class="bad">no</span>', r.get("fitness"),
+             r.get("rmse_mm"), esc(r.get("reason") or "")] for r in mrg.attrs["per_pose"]]
+    parts.append(table(["pose", "registered", "fitness", "inlier RMSE (mm)", "note"], rows))
+    if truth is not None:
+        ref = next((i for i, r in enumerate(mrg.attrs["per_pose"]) if r["registered"]), 0)
+        verts, tris = read_mesh(truth_dir / "meshes" / f"{mrg.attrs['poses'][ref]}.ply")
+        d = distances_to_mesh(pts, verts, tris)
+        parts.append(f"<p>Merged cloud vs truth: RMS {fmt(float(np.sqrt(np.mean(d ** 2))))} mm, "
+                     f"99th percentile {fmt(float(np.percentile(d, 99)))} mm over {len(d)} points.</p>")
+    return "".join(parts)
+
+
+def _timings(bench_dir: Path) -> str:
+    rows = []
+    for f in sorted(bench_dir.glob("*.tsv")):
+        with open(f) as fh:
+            r = next(csv.DictReader(fh, delimiter="\t"), None)
+        if r:
+            rows.append([f.stem, float(r["s"]), float(r.get("max_rss") or "nan")])
+    if not rows:
+        return "<p class=note>No stage timings recorded.</p>"
+    return table(["stage", "wall time (s)", "peak memory (MB)"], rows)
+
+
+def build_report(stores: dict, archive, out_dir: Path, results_dir: Path) -> Path:
+    """Write ``out_dir/index.html`` and its figures.
+
+    Parameters
+    ----------
+    stores : dict of name -> path
+        The stage stores (ingest, calibrate, decode, rectify, fine, fill, triangulate, merge).
+    archive : path
+        The archive (its ``.truth`` sibling adds the ground-truth sections).
+    out_dir : Path
+        Folder to fill (created).
+    results_dir : Path
+        ``results/NAME`` (clouds, merged PLY, benchmark files).
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    st = {k: open_store(v) for k, v in stores.items()}
+    st["clouds"] = results_dir / "clouds"
+    st["merged"] = results_dir / "merged.ply"
+    ing = st["ingest"]
+    name = ing.attrs["archive"]
+    poses = ing.attrs["poses"]
+    failed = st["decode"].attrs.get("failed_poses") or {}
+    truth, truth_dir = open_truth(archive)
+    sections = [("summary", "Summary", f"<p>slscan {esc(__version__)}; archive <b>{esc(name)}</b>; "
+                 f"{len(poses)} poses; matching mode <b>{esc(st['fine'].attrs.get('mode'))}</b>; "
+                 f"{len(failed)} failed pose(s).</p>")]
+    sections.append(("calibration", "Calibration", _calibration_section(st["calibrate"], st["rectify"], out_dir)))
+    accuracy = {}
+    for i, pose in enumerate(poses):
+        body, acc = _pose_section(i, pose, st, out_dir, truth, truth_dir, failed)
+        accuracy[pose] = acc
+        sections.append((f"pose-{pose}", f"Pose {pose}", body))
+    sections.append(("merged", "Merged model", _merge_section(st["merge"], st, out_dir, truth, truth_dir)))
+    if truth is not None:
+        rows = [[p, a["measured"]["rms_mm"], a["measured"]["p99_mm"], a["coverage"], a["filled"]["rms_mm"],
+                 a["filled_share"]] for p, a in accuracy.items() if a]
+        sections.append(("truth", "Accuracy against ground truth",
+                         "<p class=note>Distance of every point to the true surface (simulated archive).</p>" +
+                         table(["pose", "measured RMS (mm)", "measured p99 (mm)", "coverage ≤ 0.5 mm",
+                                "filled RMS (mm)", "filled share"], rows)))
+    sections.append(("timings", "Stage timings", _timings(results_dir / "benchmarks")))
+    html_path = out_dir / "index.html"
+    html_path.write_text(page(f"slscan report: {name}", sections))
+    return html_path

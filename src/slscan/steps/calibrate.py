@@ -1,0 +1,92 @@
+"""calibrate: board views (or the archive's calibration file) → calibration + rectification."""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ..calibfile import read_calibration_file, write_calibration_file
+from ..calibrate import calibrate_stereo
+from ..errors import SlscanError
+from ..rectify import rectification, rectify_maps
+from ..store import open_store, output_store
+
+log = logging.getLogger("slscan")
+STAGE = "calibrate"
+_MATRICES = {"K1": ("row", "col"), "K2": ("row", "col"), "D1": ("coef",), "D2": ("coef",),
+             "R": ("row", "col"), "T": ("row",), "R1": ("row", "col"), "R2": ("row", "col"),
+             "P1": ("row", "col"), "P2": ("row", "col"), "Q": ("row", "col")}
+_UNITS = {"K1": "px", "K2": "px", "P1": "px", "P2": "px", "T": "mm", "D1": "1", "D2": "1",
+          "R": "1", "R1": "1", "R2": "1", "Q": "mixed (px, 1/mm)"}
+
+
+def _views(ing, camera: str) -> dict:
+    names = ing.attrs["calib_views"][camera]
+    return {n: ing[f"calib/{camera}/{n}"][...] for n in names}
+
+
+def _frame_size(ing) -> tuple:
+    h, w = ing["left/frames"].shape[2:]
+    return int(w), int(h)
+
+
+def calibration_of(ing, params: dict) -> dict:
+    """The stereo calibration of an ingested archive: from its file, else from its board views."""
+    size = _frame_size(ing)
+    text = ing.attrs.get("calibration_file")
+    archive = ing.attrs["archive"]
+    if text:
+        with tempfile.TemporaryDirectory() as td:
+            p = Path(td) / "calibration.yml"
+            p.write_text(text)
+            try:
+                calib = read_calibration_file(p, image_size=size)
+            except SlscanError as e:
+                raise SlscanError(str(e).replace(str(p), f"{archive}/calib/calibration.yml")) from None
+        calib.update(source="calibration file", rms=calib.get("rms"), per_view=[], left_out=[])
+        return calib
+    board = ing.attrs["rig"].get("board")
+    if not board:
+        raise SlscanError(f"{archive}/rig.yaml: no 'board' block, and no calib/calibration.yml: "
+                          "cannot calibrate")
+    calib = calibrate_stereo(_views(ing, "left"), _views(ing, "right"), board["inner_corners"],
+                             board["square_mm"])
+    if tuple(calib["image_size"]) != size:
+        raise SlscanError(f"{archive}: board views are {calib['image_size']} (w x h) but the pose "
+                          f"frames are {size}: calibrate with views of the scanning size")
+    calib["source"] = "board views"
+    return calib
+
+
+def run(inputs: dict, outputs: dict, params: dict) -> None:
+    """inputs: ``ingest``; outputs: ``store`` (calibrate.zarr), ``yml`` (calibration.yml)."""
+    ing = open_store(inputs["ingest"], "ingest")
+    calib = calibration_of(ing, params)
+    calib.update(rectification(calib, alpha=params.get("alpha", 0.0)))
+    maps = rectify_maps(calib)
+    attrs = {k: calib.get(k) for k in ("image_size", "rms", "rms_left", "rms_right", "per_view",
+                                       "left_out", "roi1", "roi2", "source")}
+    attrs["poses"] = ing.attrs["poses"]
+    attrs["baseline_mm"] = float(np.linalg.norm(calib["T"]))
+    with output_store(outputs["store"], STAGE, params, {"ingest": inputs["ingest"]}, attrs) as w:
+        for k, dims in _MATRICES.items():
+            w.write(k, np.asarray(calib[k], np.float64).reshape(-1) if len(dims) == 1
+                    else np.asarray(calib[k], np.float64), dims, _UNITS[k])
+        for cam, (mx, my) in (("left", maps[:2]), ("right", maps[2:])):
+            w.write(f"{cam}/map_x", mx, ("y", "x"), "raw px", description="rect -> raw column lookup")
+            w.write(f"{cam}/map_y", my, ("y", "x"), "raw px", description="rect -> raw row lookup")
+        write_calibration_file(outputs["yml"], calib)
+    rms = calib.get("rms")
+    log.info("calibration from %s: baseline %.2f mm%s", calib["source"], attrs["baseline_mm"],
+             f", RMS {rms:.3f} px" if rms is not None else "")
+
+
+def load_calibration(path) -> dict:
+    """A finished calibrate store as a dict of numpy arrays (plus its attrs)."""
+    g = open_store(path, STAGE)
+    calib = {k: g[k][...] for k in _MATRICES}
+    calib.update({k: v for k, v in g.attrs.items() if k not in ("parameters", "inputs")})
+    return calib

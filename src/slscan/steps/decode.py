@@ -1,0 +1,95 @@
+"""decode: every pose's Gray-code frames → stripe indices, projector coordinates, reasons."""
+
+from __future__ import annotations
+
+import logging
+from functools import partial
+
+import numpy as np
+import zarr
+
+from .. import reasons
+from ..archive import CAMERAS
+from ..decode import decode
+from ..parallel import map_tasks
+from ..patterns import from_rig
+from ..store import open_store, output_store
+
+log = logging.getLogger("slscan")
+STAGE = "decode"
+MAPS = {  # name: (dtype, units, description)
+    "col_index": ("int16", "stripe", "column stripe index, -1 invalid"),
+    "row_index": ("int16", "stripe", "row stripe index, -1 invalid or no row code"),
+    "col_coord": ("float32", "projector px", "continuous projector column u, NaN invalid"),
+    "row_coord": ("float32", "projector px", "continuous projector row v, NaN invalid"),
+    "contrast": ("float32", "DN", "white - black contrast"),
+    "reason": ("uint8", "code", "0 valid, else why not (slscan.reasons)"),
+}
+# a camera with less than this share of decoded pixels did not see the patterns at all
+FAILED_POSE_SHARE = 0.002
+
+
+def pose_verdict(reason: np.ndarray) -> tuple:
+    """(failed, why) of one camera's reason map: a pose fails when almost nothing decodes."""
+    valid = float(np.mean(reason == reasons.VALID))
+    if valid >= FAILED_POSE_SHARE:
+        return False, None
+    codes, counts = np.unique(reason[reason != reasons.VALID], return_counts=True)
+    top = reasons.NAMES.get(int(codes[np.argmax(counts)]), "?") if codes.size else "?"
+    hint = {"shadow": "all dark: projector off or not aimed at the part?",
+            "saturated": "saturated: exposure too long?"}.get(top, top)
+    return True, f"{100 * valid:.2f}% of pixels decoded ({hint})"
+
+
+def _decode_pose(index, ingest, tmp_store, params, poses):
+    ing = zarr.open_group(ingest, mode="r")
+    out = zarr.open_group(tmp_store, mode="r+")
+    pset = from_rig(ing.attrs["rig"])
+    summary = {"pose": poses[index]}
+    for cam in CAMERAS:
+        res = decode(ing[f"{cam}/frames"][index], pset, **params)
+        for name in MAPS:
+            out[f"{cam}/{name}"][index] = res[name]
+        out[f"{cam}/white"][index] = res["white"]
+        failed, why = pose_verdict(res["reason"])
+        counts = np.bincount(res["reason"].ravel(), minlength=32)
+        summary[cam] = {"failed": failed, "why": why, "quality": res.get("quality"),
+                        "reason_counts": {reasons.NAMES.get(i, str(i)): int(c)
+                                          for i, c in enumerate(counts) if c}}
+    return summary
+
+
+def run(inputs: dict, outputs: dict, params: dict) -> None:
+    """inputs: ``ingest``; outputs: ``store`` (decode.zarr, raw grids)."""
+    ing = open_store(inputs["ingest"], "ingest")
+    poses = ing.attrs["poses"]
+    kernel_params = {k: v for k, v in params.items() if v is not None}
+    with output_store(outputs["store"], STAGE, params, {"ingest": inputs["ingest"]},
+                      {"poses": poses}) as w:
+        for cam in CAMERAS:
+            frames = ing[f"{cam}/frames"]
+            shape = (len(poses),) + frames.shape[2:]
+            for name, (dtype, units, desc) in MAPS.items():
+                a = w.create(f"{cam}/{name}", shape, dtype, ("pose", "y", "x"), units,
+                             fill_value=-1 if dtype == "int16" else None, description=desc)
+                if name == "reason":
+                    a.attrs["legend"] = reasons.legend()
+            w.create(f"{cam}/white", shape, frames.dtype, ("pose", "y", "x"), "DN",
+                     description="white frame (gray level of the points)")
+        summaries = map_tasks(partial(_decode_pose, ingest=inputs["ingest"],
+                                      tmp_store=str(w.root.store.root), params=kernel_params,
+                                      poses=poses), range(len(poses)))
+        w.set_attrs(pose_summary=summaries)
+        failed = {}
+        for s in summaries:
+            for cam in CAMERAS:
+                if s[cam]["failed"]:
+                    failed.setdefault(s["pose"], []).append(f"{cam} camera: {s[cam]['why']}")
+        w.set_attrs(failed_poses={p: "; ".join(v) for p, v in failed.items()})
+    for pose, why in failed.items():
+        log.warning("archive %s, pose %s failed: %s; the other poses go on",
+                    ing.attrs["archive"], pose, "; ".join(why))
+    if len(failed) == len(poses):
+        from ..errors import SlscanError
+        raise SlscanError(f"archive {ing.attrs['archive']}: every pose failed to decode "
+                          f"(e.g. pose {poses[0]}: {'; '.join(failed[poses[0]])})")
