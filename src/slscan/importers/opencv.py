@@ -5,7 +5,8 @@ sequences ``cam1`` and ``cam2``) in ``GrayCodePattern`` order — column bits MS
 followed by its inverse, then the row bits likewise, then white and black — and a stereo
 calibration with OpenCV's key names. Which image list belongs to which camera of the
 calibration is not written down anywhere (OpenCV's own sample pairs them crosswise), so the
-importer decodes a pose under both pairings and keeps the one whose epipolar check passes.
+importer decodes a pose under both pairings and keeps the one the epipolar check prefers
+(:func:`choose_pairing`), and says which and why.
 """
 
 from __future__ import annotations
@@ -76,15 +77,29 @@ def read_image_list(path) -> dict:
     return out
 
 
+#: the better pairing must fit at least this many times better than the other
+PAIRING_MARGIN = 2.0
+
+
 def choose_pairing(lists: dict, pset, calib: dict) -> tuple:
     """Which list is the calibration's first (left) camera: ('cam1', 'cam2') or swapped.
 
     Each list is decoded once; both pairings are rectified with the calibration and judged
-    by the epipolar check (rows of the same projector code must agree).
+    by the epipolar check (rows of the same projector code must agree, disparities must be
+    positive). A pairing whose check passes while the other's fails wins. A calibration
+    that fits these images poorly may fail both: then the pairing with positive disparities
+    and rows at least :data:`PAIRING_MARGIN` times closer wins, and the result says that the
+    calibration needs refining (see :mod:`slscan.selfcal`).
 
     Returns
     -------
-    (left, right, checks) : the list names and each pairing's epipolar check.
+    (left, right, checks, why) : the list names, each pairing's epipolar check (keyed by
+        (left, right)), and a sentence saying why this pairing was chosen.
+
+    Raises
+    ------
+    SlscanError
+        When neither pairing is clearly better.
     """
     decoded = {}
     for cam, files in lists.items():
@@ -96,12 +111,38 @@ def choose_pairing(lists: dict, pset, calib: dict) -> tuple:
     for left, right in (("cam1", "cam2"), ("cam2", "cam1")):
         checks[left, right] = epipolar_check(remap_decoded(decoded[left], lx, ly),
                                              remap_decoded(decoded[right], rx, ry), rect)
-    ok = [k for k, c in checks.items() if c["ok"]]
-    if not ok:
-        detail = "; ".join(f"{l} as left: {c['verdict']}" for (l, _), c in checks.items())
-        raise SlscanError(f"neither pairing of the image lists fits the calibration ({detail})")
-    best = min(ok, key=lambda k: checks[k]["rms_row_px"])
-    return best[0], best[1], checks
+    a, b = sorted(checks, key=lambda k: (not checks[k]["ok"], _row_score(checks[k])))
+    ca, cb = checks[a], checks[b]
+
+    def said(k):
+        c = checks[k]
+        return (f"{k[0]} as left: rows {c['rms_row_px']:.2f} px RMS, disparity "
+                f"{'positive' if c['disparity_sign'] > 0 else 'negative'} "
+                f"({100 * c['positive_fraction']:.0f}% of blocks)")
+
+    detail = f"{said(a)}; {said(b)}"
+    if ca["ok"] and not cb["ok"]:
+        return a[0], a[1], checks, f"only this pairing passes the epipolar check ({detail})"
+    if ca["ok"] and cb["ok"]:
+        raise SlscanError(f"both pairings of the image lists pass the epipolar check ({detail}): "
+                          "cannot tell the cameras apart")
+    # a swapped pair shows negative disparities on a near-parallel rig; on a converging one
+    # both pairings may be positive, and the rows decide
+    right_sign = ca["disparity_sign"] > 0
+    clearly = _row_score(cb) >= PAIRING_MARGIN * _row_score(ca)
+    if right_sign and clearly:
+        return a[0], a[1], checks, (
+            f"neither pairing passes the epipolar check, but this one has positive disparities "
+            f"and rows {_row_score(cb) / _row_score(ca):.1f}x closer ({detail}); the calibration "
+            "does not fit these images well and needs refining (calibrate.refine_extrinsics)")
+    raise SlscanError(f"neither pairing of the image lists fits the calibration clearly better "
+                      f"({detail}; need positive disparities and rows {PAIRING_MARGIN:g}x closer)")
+
+
+def _row_score(check: dict) -> float:
+    """RMS row difference, infinite where the check could not be made."""
+    v = check["rms_row_px"]
+    return float(v) if np.isfinite(v) else float("inf")
 
 
 def import_opencv(images_yaml, calib_yml, projector: tuple, out) -> dict:
@@ -134,7 +175,7 @@ def import_opencv(images_yaml, calib_yml, projector: tuple, out) -> dict:
                               f"{projector[1]} projector's GrayCodePattern has {n} (with white and black)")
     size = read_gray(lists["cam1"][0]).shape[::-1]
     calib = read_calibration_file(calib_yml, image_size=size)
-    left, right, checks = choose_pairing(lists, pset, calib)
+    left, right, checks, why = choose_pairing(lists, pset, calib)
     tmp = out.with_name(out.name + ".tmp-import")
     shutil.rmtree(tmp, ignore_errors=True)
     try:
@@ -150,7 +191,6 @@ def import_opencv(images_yaml, calib_yml, projector: tuple, out) -> dict:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     c = checks[left, right]
-    log.info("the list %s is the calibration's left camera (epipolar check: %s, RMS row "
-             "difference %.3f px); %s is the right", left, c["verdict"], c["rms_row_px"], right)
-    return {"left": left, "right": right,
+    log.info("the list %s is the calibration's left camera, %s the right: %s", left, right, why)
+    return {"left": left, "right": right, "why": why, "calibration_fits": bool(c["ok"]),
             "checks": {f"{l} as left": v for (l, _), v in checks.items()}}

@@ -24,6 +24,7 @@ MAPS = {  # name: (dtype, units, description)
     "row_coord": ("float32", "projector px", "continuous projector row v, NaN invalid"),
     "contrast": ("float32", "DN", "white - black contrast"),
     "reason": ("uint8", "code", "0 valid, else why not (slscan.reasons)"),
+    "row_reason": ("uint8", "code", "why the row code alone failed (row_index -1 with reason 0)"),
 }
 # a camera with less than this share of decoded pixels did not see the patterns at all
 FAILED_POSE_SHARE = 0.002
@@ -72,7 +73,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
             for name, (dtype, units, desc) in MAPS.items():
                 a = w.create(f"{cam}/{name}", shape, dtype, ("pose", "y", "x"), units,
                              fill_value=-1 if dtype == "int16" else None, description=desc)
-                if name == "reason":
+                if name.endswith("reason"):
                     a.attrs["legend"] = reasons.legend()
             w.create(f"{cam}/white", shape, frames.dtype, ("pose", "y", "x"), "DN",
                      description="white frame (gray level of the points)")

@@ -19,19 +19,23 @@ log = logging.getLogger("slscan")
 STAGE = "ingest"
 
 
-def _load_pose(index, tmp_store, paths):
+def _load_pose(index, tmp_store, paths, poses):
     """Read one pose's frames of both cameras into the (temporary) store; one task."""
     root = zarr.open_group(tmp_store, mode="r+")
     for cam in CAMERAS:
         arr = root[f"{cam}/frames"]
+        where = f"pose {poses[index]}, {cam} camera"
         for i, p in enumerate(paths[index][cam]):
-            img = read_gray(p)
+            try:
+                img = read_gray(p)
+            except SlscanError as e:
+                raise SlscanError(f"{e}; {where}") from None
             if img.shape != arr.shape[2:]:
                 raise SlscanError(f"{p}: size {img.shape[1]} x {img.shape[0]} differs from the archive's "
-                                  f"{arr.shape[3]} x {arr.shape[2]}; {cam} camera")
+                                  f"{arr.shape[3]} x {arr.shape[2]}; {where}")
             if img.dtype != arr.dtype:
                 raise SlscanError(f"{p}: {img.dtype.itemsize * 8}-bit frame in a {arr.dtype.itemsize * 8}-bit "
-                                  f"archive; {cam} camera")
+                                  f"archive; {where}")
             arr[index, i] = img
     return index
 
@@ -64,9 +68,13 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                      ("pose", "frame", "y", "x"), "DN", chunks=(1, 1, h, wd),
                      description=f"{cam} camera frames; frame i shows pattern sequence[i]")
             for name, p in arch.calib_views[cam].items():
-                w.write(f"calib/{cam}/{name}", read_gray(p), ("y", "x"), "DN",
+                try:
+                    view = read_gray(p)
+                except SlscanError as e:
+                    raise SlscanError(f"{e}; calibration view {name}, {cam} camera") from None
+                w.write(f"calib/{cam}/{name}", view, ("y", "x"), "DN",
                         description=f"{cam} checkerboard view {name}")
-        map_tasks(partial(_load_pose, tmp_store=str(w.root.store.root), paths=paths),
+        map_tasks(partial(_load_pose, tmp_store=str(w.root.store.root), paths=paths, poses=arch.poses),
                   range(len(arch.poses)))
     log.info("archive %s: %d poses x %d frames x 2 cameras, %d + %d board views", arch.name,
              len(arch.poses), n_frames, len(arch.calib_views["left"]), len(arch.calib_views["right"]))

@@ -13,7 +13,8 @@ from ..store import open_store, output_store
 from .match_coarse import read_maps
 
 STAGE = "match_fine"
-_FINE_PARAMS = ("lr_tolerance_px",)
+# config.yaml's match keys -> match_fine's keyword arguments
+_FINE_PARAMS = {"lr_tolerance_px": "lr_tol_px"}
 
 
 def _match_pose(index, rectify, coarse, tmp_store, mode, kw):
@@ -36,7 +37,9 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     rect = open_store(inputs["rectify"], "rectify")
     co = open_store(inputs["coarse"], "match_coarse")
     mode = params.get("mode", "precise")
-    kw = {k: params[k] for k in _FINE_PARAMS if params.get(k) is not None}
+    kw = {arg: params[k] for k, arg in _FINE_PARAMS.items() if params.get(k) is not None} \
+        if mode == "precise" else {}
+    kw["min_disp"], kw["max_disp"] = co.attrs["disparity_range_px"]
     poses = rect.attrs["poses"]
     shape = rect["left/col_coord"].shape
     attrs = {"poses": poses, "mode": mode, "failed_poses": rect.attrs.get("failed_poses", {}),

@@ -11,8 +11,7 @@ import yaml
 
 from ..errors import SlscanError
 from ..merge import merge_clouds, mesh_from_cloud, register_poses, write_mesh_ply
-from ..ply import write_ply
-from ..store import open_store, output_store
+from ..store import jsonable, open_store, output_store
 
 log = logging.getLogger("slscan")
 STAGE = "merge"
@@ -31,9 +30,21 @@ def pose_clouds(tri, include_filled: bool) -> tuple:
     return clouds, normals
 
 
+def _write_cloud(path, points, normals) -> None:
+    """The merged cloud as binary PLY (x y z nx ny nz), atomically."""
+    import open3d as o3d
+    path = Path(path)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
+    tmp = path.with_name(f"{path.stem}.tmp-{os.getpid()}.ply")   # open3d picks the format by suffix
+    if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
+        raise SlscanError(f"{path}: could not write the merged cloud")
+    os.replace(tmp, path)
+
+
 def _write_yaml(path: Path, data) -> None:
     tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    tmp.write_text(yaml.safe_dump(data, sort_keys=False))
+    tmp.write_text(yaml.safe_dump(jsonable(data), sort_keys=False))
     os.replace(tmp, path)
 
 
@@ -60,7 +71,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         if i in usable:
             transforms[i] = reg["transforms"][k]
             registered[i] = bool(reg["registered"][k])
-            rec.update(registered=registered[i], fitness=float(reg["fitness"][k]),
+            rec.update(registered=bool(registered[i]), fitness=float(reg["fitness"][k]),
                        rmse_mm=float(reg["inlier_rmse_mm"][k]), reason=reg["reasons"][k])
             k += 1
         else:
@@ -77,7 +88,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     with output_store(outputs["store"], STAGE, params, dict(inputs), attrs) as w:
         w.write("poses", transforms, ("pose", "row", "col"), "mm",
                 description="pose -> reference pose's left camera frame (4x4; NaN: not registered)")
-        write_ply(outputs["cloud"], pts.astype(np.float32), nrm.astype(np.float32))
+        _write_cloud(outputs["cloud"], pts, nrm)
         write_mesh_ply(outputs["mesh"], verts, tris)
         _write_yaml(Path(outputs["poses"]), {
             "frame": attrs["frame"], "voxel_mm": float(reg["voxel_mm"]),

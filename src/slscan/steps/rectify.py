@@ -59,7 +59,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                 a = w.create(f"{cam}/{name}", (len(poses), h, wd), src.dtype, ("pose", "y", "x"),
                              src.attrs["units"], fill_value=-1 if name.endswith("index") else None,
                              description=src.attrs.get("description", "") + " (rectified grid)")
-                if name == "reason":
+                if name.endswith("reason"):
                     a.attrs["legend"] = reasons.legend()
             if with_frames:
                 ing = open_store(inputs["ingest"], "ingest")

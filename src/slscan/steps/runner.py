@@ -85,4 +85,11 @@ def stage_main(name: str, run, inputs, outputs, smk=None, doc: str = "", argv=No
         # a full disk or a permission problem is the machine's state, not a bug
         log.error("%s: %s", getattr(e, "filename", "") or "write failed", e.strerror or e)
         sys.exit(1)
+    except Exception as e:   # a bug: the traceback goes to the log, one line to the user
+        log.debug("internal error", exc_info=True)
+        for h in handlers[1:]:
+            h.handle(logging.makeLogRecord({"name": "slscan", "levelno": logging.ERROR, "levelname": "ERROR",
+                                            "msg": "internal error", "exc_info": sys.exc_info()}))
+        log.error("internal error in stage %s: %s: %s (traceback in the log)", name, type(e).__name__, e)
+        sys.exit(2)
     return 0

@@ -1,0 +1,77 @@
+"""Accuracy bench: every point of every pose against the true surface, precise vs paper mode.
+
+On simulated archives with noise (the paper's rig geometry, 1280 x 960 by default; vessel
+and bracket), the pipeline runs end to end in each mode and every per-pose PLY point is
+measured against the ground-truth mesh of its pose (left camera frame):
+
+* measured points (not filled): RMS (target <= 0.10 mm precise) and 99th percentile;
+* coverage: share of the true surface that both cameras and the projector see with a
+  measured point within 0.5 mm (target >= 95 %);
+* filled points, reported separately: RMS and share of all points.
+
+Usage: python bench/accuracy.py [--width W --height H --poses N]
+Writes bench/out/accuracy.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import zarr
+
+from common import WORK, run_pipeline, simulated, table, write_json
+from slscan.evaluate import pose_accuracy
+from slscan.ply import read_ply
+
+
+def cloud_figures(results, archive) -> dict:
+    truth = zarr.open_group(str(archive) + ".truth/truth.zarr", mode="r")
+    truth_dir = archive.parent / (archive.name + ".truth")
+    per_pose, all_meas, all_fill, cov, n_gt, n_pts, n_filled = {}, [], [], 0.0, 0, 0, 0
+    for i, pose in enumerate(zarr.open_group(str(results / "work" / "ingest.zarr"), mode="r").attrs["poses"]):
+        c = read_ply(results / "clouds" / f"{pose}.ply")
+        pts = np.column_stack([c["x"], c["y"], c["z"]])
+        filled = c["filled"].astype(bool)
+        acc = pose_accuracy(pts, filled, truth, truth_dir, pose, i)
+        per_pose[pose] = acc
+        cov += acc["coverage"] * acc["gt_points"]
+        n_gt += acc["gt_points"]
+        n_pts += len(pts)
+        n_filled += int(filled.sum())
+        all_meas.append(acc["measured"]["rms_mm"] ** 2 * acc["measured"]["n"])
+        if acc["filled"]["n"]:
+            all_fill.append(acc["filled"]["rms_mm"] ** 2 * acc["filled"]["n"])
+    n_meas = sum(a["measured"]["n"] for a in per_pose.values())
+    n_fill = sum(a["filled"]["n"] for a in per_pose.values())
+    return {"measured_rms_mm": float(np.sqrt(sum(all_meas) / max(n_meas, 1))),
+            "measured_p99_mm": float(max(a["measured"]["p99_mm"] for a in per_pose.values())),
+            "coverage": cov / max(n_gt, 1),
+            "filled_rms_mm": float(np.sqrt(sum(all_fill) / n_fill)) if n_fill else None,
+            "filled_share": n_filled / max(n_pts, 1), "points": n_pts, "per_pose": per_pose}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--width", type=int, default=1280)
+    ap.add_argument("--height", type=int, default=960)
+    ap.add_argument("--poses", type=int, default=2)
+    ap.add_argument("--scenes", nargs="+", default=["vessel", "bracket"])
+    a = ap.parse_args()
+    rows, out = [], {"size": [a.width, a.height], "results": {}}
+    for scene in a.scenes:
+        archive = simulated(scene, width=a.width, height=a.height, poses=a.poses, board_views=20)
+        for mode in ("precise", "paper"):
+            res = run_pipeline(archive, WORK / f"results-{mode}", mode)
+            f = cloud_figures(res, archive)
+            out["results"][f"{scene}/{mode}"] = f
+            rows.append([scene, mode, f["measured_rms_mm"], f["measured_p99_mm"], f["coverage"],
+                         f["filled_rms_mm"] if f["filled_rms_mm"] is not None else "-", f["filled_share"], f["points"]])
+    print(f"{a.width} x {a.height}, {a.poses} poses per scene: distance of every point to the true surface")
+    print(table(rows, ["scene", "mode", "measured RMS (mm)", "p99 (mm)", "coverage <= 0.5 mm",
+                       "filled RMS (mm)", "filled share", "points"]))
+    write_json("accuracy", out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,136 @@
+"""Calibration bench: a simulated rig's board views -> calibration, compared with the truth.
+
+Renders (or reuses) a simulated archive with board views at 1280 x 960, calibrates it, and
+checks against the simulator's truth:
+
+* RMS reprojection error (stereo) <= 0.15 px;
+* fx, fy, cx, cy of both cameras within 0.2 % of the truth;
+* |T| within 0.2 %, rotation within 0.05 deg;
+* after rectification with the estimated calibration, true correspondences (surface points
+  of pose 0 projected through the TRUE cameras) differ in row by <= 0.1 px RMS.
+
+Usage: python bench/calibration.py [--views N] [--work DIR] [--keep]
+Writes bench/out/calibration.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import zarr
+
+from slscan.calibrate import calibrate_stereo
+from slscan.rectify import rectification
+
+OUT = Path(__file__).parent / "out"
+LIMITS = {"rms_px": 0.15, "intrinsics_rel": 0.002, "baseline_rel": 0.002, "rotation_deg": 0.05,
+          "row_rms_px": 0.1}
+
+
+def _views(folder: Path) -> dict:
+    return {p.stem: cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in sorted(folder.glob("*.png"))}
+
+
+def _true_correspondences(truth: zarr.Group, geom: dict, n_max: int = 20000, seed: int = 0):
+    """Raw pixel pairs (left, right) of true surface points of pose 0 seen by both cameras."""
+    depth = np.asarray(truth["depth"][0], np.float64)
+    both = np.isfinite(depth) & np.asarray(truth["left/seen_by_right"][0], bool)
+    y, x = np.nonzero(both)
+    pick = np.random.default_rng(seed).choice(len(x), min(n_max, len(x)), replace=False)
+    px = np.column_stack([x[pick], y[pick]]).astype(np.float64)
+    z = depth[y[pick], x[pick]]
+    norm = cv2.undistortPoints(px[:, None], geom["K1"], geom["D1"],
+                               criteria=(cv2.TERM_CRITERIA_COUNT, 50, 0)).reshape(-1, 2)
+    pts = np.column_stack([norm * z[:, None], z])
+    right = cv2.projectPoints(pts, cv2.Rodrigues(geom["R"])[0], geom["T"], geom["K2"],
+                              geom["D2"])[0].reshape(-1, 2)
+    return px, right
+
+
+def _row_rms(calib: dict, rect: dict, left_px, right_px) -> float:
+    crit = (cv2.TERM_CRITERIA_COUNT, 50, 0)
+    yl = cv2.undistortPoints(left_px[:, None], calib["K1"], calib["D1"], R=rect["R1"], P=rect["P1"],
+                             criteria=crit).reshape(-1, 2)[:, 1]
+    yr = cv2.undistortPoints(right_px[:, None], calib["K2"], calib["D2"], R=rect["R2"], P=rect["P2"],
+                             criteria=crit).reshape(-1, 2)[:, 1]
+    return float(np.sqrt(np.mean((yl - yr) ** 2)))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--views", type=int, default=20, help="board views (default 20)")
+    ap.add_argument("--work", type=Path, default=OUT / "calibration_work", help="archive folder")
+    ap.add_argument("--keep", action="store_true", help="reuse an existing archive")
+    args = ap.parse_args()
+
+    from slscan.sim import simulate
+
+    archive = args.work / "archive"
+    t0 = time.perf_counter()
+    if not (args.keep and archive.exists()):
+        simulate(archive, {"width": 1280, "height": 960, "poses": 1, "board_views": args.views,
+                           "noise": 1.0, "seed": 11})
+    t_sim = time.perf_counter() - t0
+    truth = zarr.open_group(str(archive.with_name(archive.name + ".truth") / "truth.zarr"), mode="r")
+    geom = {k: np.asarray(truth.attrs[k], np.float64) for k in ("K1", "D1", "K2", "D2", "R", "T")}
+    board = truth.attrs["board"]
+
+    t0 = time.perf_counter()
+    calib = calibrate_stereo(_views(archive / "calib" / "left"), _views(archive / "calib" / "right"),
+                             board["inner_corners"], board["square_mm"])
+    t_cal = time.perf_counter() - t0
+    rect = rectification(calib)
+    left_px, right_px = _true_correspondences(truth, geom)
+
+    rel = {}
+    for cam in ("1", "2"):
+        K, Kt = calib["K" + cam], geom["K" + cam]
+        for name, (i, j) in (("fx", (0, 0)), ("fy", (1, 1)), ("cx", (0, 2)), ("cy", (1, 2))):
+            rel[f"{name}{cam}"] = float(K[i, j] / Kt[i, j] - 1)
+    rot = float(np.degrees(np.linalg.norm(cv2.Rodrigues(calib["R"] @ geom["R"].T)[0])))
+    base = float(np.linalg.norm(calib["T"]) / np.linalg.norm(geom["T"]) - 1)
+    rows = _row_rms(calib, rect, left_px, right_px)
+    rows_truth = _row_rms(geom | {"image_size": calib["image_size"]},
+                          rectification({**geom, "image_size": calib["image_size"]}), left_px, right_px)
+
+    checks = [
+        ("stereo RMS reprojection", calib["rms"], "px", LIMITS["rms_px"]),
+        ("max |K rel. error|", max(abs(v) for v in rel.values()), "", LIMITS["intrinsics_rel"]),
+        ("|T| rel. error", abs(base), "", LIMITS["baseline_rel"]),
+        ("rotation error", rot, "deg", LIMITS["rotation_deg"]),
+        ("rectified row RMS (true corr.)", rows, "px", LIMITS["row_rms_px"]),
+    ]
+    print(f"calibration bench: {args.views} board views, 1280 x 960, noise 1.0 "
+          f"(simulate {t_sim:.1f} s, calibrate {t_cal:.1f} s)")
+    print(f"{'quantity':34s} {'value':>12s} {'limit':>10s}  pass")
+    for name, value, unit, limit in checks:
+        print(f"{name:34s} {value:12.5f} {limit:10.4f}  {'yes' if value <= limit else 'NO'} {unit}")
+    print("relative intrinsics errors: " + ", ".join(f"{k} {v:+.5f}" for k, v in rel.items()))
+    print(f"rms left {calib['rms_left']:.4f} px, right {calib['rms_right']:.4f} px; "
+          f"rows with the TRUE calibration {rows_truth:.4f} px; left out: {calib['left_out']}; "
+          f"joint refinement: {calib['refined']}")
+
+    OUT.mkdir(parents=True, exist_ok=True)
+    result = {
+        "views": args.views, "image_size": list(calib["image_size"]),
+        "seconds": {"simulate": t_sim, "calibrate": t_cal},
+        "rms_px": calib["rms"], "rms_left_px": calib["rms_left"], "rms_right_px": calib["rms_right"],
+        "intrinsics_rel_error": rel, "baseline_rel_error": base, "rotation_error_deg": rot,
+        "row_rms_px": rows, "row_rms_true_calibration_px": rows_truth,
+        "left_out": calib["left_out"], "refined": calib["refined"], "limits": LIMITS,
+        "pass": all(v <= lim for _, v, _, lim in checks),
+    }
+    (OUT / "calibration.json").write_text(json.dumps(result, indent=2))
+    if not args.keep:
+        shutil.rmtree(args.work, ignore_errors=True)
+    return 0 if result["pass"] else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

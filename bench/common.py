@@ -1,0 +1,56 @@
+"""What the benches share: simulated archives (cached by spec) and pipeline runs."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+OUT = REPO / "bench" / "out"
+WORK = Path(os.environ.get("SLSCAN_BENCH_WORK", REPO / "bench" / "out" / "work"))
+
+
+def simulated(scene: str, **overrides) -> Path:
+    """A simulated archive of ``data/scenes/<scene>.yaml`` with ``overrides``; made once, then reused."""
+    from slscan.sim import load_scene, simulate
+    spec = load_scene(REPO / "data" / "scenes" / f"{scene}.yaml")
+    spec.update(overrides)
+    key = hashlib.sha256(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()[:10]
+    out = WORK / f"{scene}-{spec['width']}x{spec['height']}-{key}"
+    if not (out / "rig.yaml").is_file():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        t = time.perf_counter()
+        simulate(out, spec)
+        print(f"simulated {out.name} in {time.perf_counter() - t:.1f} s", flush=True)
+    return out
+
+
+def run_pipeline(archive: Path, results: Path, mode: str = "precise", cores: int = 2) -> Path:
+    """``slscan run`` on one archive; returns results/NAME."""
+    cmd = [sys.executable, "-m", "slscan.cli", "run", str(archive), "--results", str(results),
+           "--mode", mode, "--cores", str(cores)]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"pipeline failed on {archive}:\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")
+    return results / archive.name
+
+
+def write_json(name: str, data: dict) -> Path:
+    OUT.mkdir(parents=True, exist_ok=True)
+    p = OUT / f"{name}.json"
+    p.write_text(json.dumps(data, indent=1, default=float))
+    print(f"wrote {p}")
+    return p
+
+
+def table(rows: list, header: list) -> str:
+    cells = [[f"{c:.4g}" if isinstance(c, float) else str(c) for c in r] for r in [header] + rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    lines = ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in cells]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)

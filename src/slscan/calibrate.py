@@ -1,0 +1,416 @@
+"""Stereo calibration from checkerboard views.
+
+The pipeline is the one OpenCV's stereo samples follow, with the checks a metrology rig
+needs around it:
+
+1. find the board in every view (:func:`detect_board`: the sector-based detector, the
+   classic one as fallback, corners refined by ``cornerSubPix``) and measure how sharp it is;
+2. leave out views whose board edges are much wider than the camera's other views
+   (:func:`blurred_views`), and say so;
+3. intrinsics of each camera from all its views, paired or not (``cv2.calibrateCamera``),
+   leaving out views whose error is far above the others (:func:`outlier_views`);
+4. R, T from the stereo pairs with the intrinsics fixed, then a joint refinement of
+   everything from the pairs (``cv2.stereoCalibrate``).
+
+Every view ends up in ``per_view`` with the reason it was left out, if it was.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+
+from .errors import SlscanError
+
+log = logging.getLogger(__name__)
+
+#: fewest views per camera for the intrinsics: fx, fy, cx, cy and 5 distortion
+#: coefficients need at least 3 board poses that are not all parallel.
+MIN_VIEWS = 3
+#: a view is blurred when its board edges are this many times wider than the camera's
+#: sharp views (the lower quartile of its edge widths): a focus or motion blur that
+#: doubles the edge width moves corners by a good fraction of a pixel.
+BLUR_FACTOR = 2.0
+#: a view's reprojection error is an outlier when it is more than this many times the
+#: median error AND more than OUTLIER_SIGMAS robust standard deviations above it.
+OUTLIER_FACTOR = 3.0
+OUTLIER_SIGMAS = 5.0
+
+_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-10)
+# a quick pass first; the exhaustive, accurate pass only for views the quick one misses
+_SB_PASSES = (cv2.CALIB_CB_NORMALIZE_IMAGE,
+              cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE)
+_CLASSIC_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+
+
+# -- board model and detection -------------------------------------------------------
+
+def board_points(inner_corners, square_mm: float) -> np.ndarray:
+    """3D board corners in the board frame, in the detectors' order.
+
+    Parameters
+    ----------
+    inner_corners : (cols, rows)
+        Inner corners along the board's width and height.
+    square_mm : float
+        Side of one square in mm.
+
+    Returns
+    -------
+    points : (cols * rows, 3) float32, mm
+        Row-major (x fastest), z = 0.
+    """
+    cols, rows = _board_size(inner_corners)
+    if not square_mm > 0:
+        raise SlscanError(f"board square_mm = {square_mm} must be positive")
+    grid = np.mgrid[0:cols, 0:rows].T.reshape(-1, 2).astype(np.float32)
+    return np.hstack([grid * np.float32(square_mm), np.zeros((len(grid), 1), np.float32)])
+
+
+def _board_size(inner_corners) -> tuple:
+    try:
+        cols, rows = (int(n) for n in inner_corners)
+    except (TypeError, ValueError):
+        raise SlscanError(f"board inner_corners {inner_corners!r} must be two integers (cols, rows)")
+    if cols < 2 or rows < 2:
+        raise SlscanError(f"board inner_corners {inner_corners!r}: need at least 2 x 2 inner corners")
+    return cols, rows
+
+
+def _to_gray8(image: np.ndarray) -> np.ndarray:
+    """8-bit grayscale for the detectors (16-bit views are scaled by their own range)."""
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    if img.dtype != np.uint8:
+        img = cv2.normalize(img.astype(np.float32), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    return img
+
+
+def detect_board(image: np.ndarray, inner_corners) -> tuple:
+    """Find the checkerboard's inner corners to sub-pixel accuracy.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, 3) uint8 or uint16
+        One board view.
+    inner_corners : (cols, rows)
+
+    Returns
+    -------
+    corners : (cols * rows, 2) float32 or None
+        Corner positions in px (pixel centres at integers), in :func:`board_points` order;
+        None when the board is not found.
+    edge_width : float
+        Mean width of the board's black/white edges in px (``cv2.estimateChessboardSharpness``;
+        about 1-2 px for a sharp view, larger when blurred); NaN when not found.
+    """
+    size = _board_size(inner_corners)
+    gray = _to_gray8(image)
+    found, corners = False, None
+    for flags in _SB_PASSES:
+        found, corners = cv2.findChessboardCornersSB(gray, size, flags=flags)
+        if found:
+            break
+    if not found:
+        found, corners = cv2.findChessboardCorners(gray, size, flags=_CLASSIC_FLAGS)
+        if not found:
+            return None, float("nan")
+    # The sector-based detector finds boards robustly, but its corners were 0.2-0.4 px RMS
+    # off on rendered boards; the saddle-point refinement brings them to 0.05-0.1 px. Its
+    # window spans two thirds of the smallest square, so it never reaches another corner.
+    corners = np.asarray(corners, np.float32).reshape(-1, 1, 2)
+    square = _min_corner_spacing(corners.reshape(-1, 2), size)
+    win = int(np.clip(square / 3, 2, 15))
+    corners = cv2.cornerSubPix(gray, corners, (win, win), (-1, -1),
+                               (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-5))
+    corners = corners.reshape(-1, 2).astype(np.float32)
+    sharp = cv2.estimateChessboardSharpness(gray, size, corners.reshape(-1, 1, 2))
+    return corners, float(sharp[0][0])
+
+
+def _min_corner_spacing(corners: np.ndarray, size) -> float:
+    cols, rows = size
+    grid = corners.reshape(rows, cols, 2)
+    dx = np.linalg.norm(np.diff(grid, axis=1), axis=2)
+    dy = np.linalg.norm(np.diff(grid, axis=0), axis=2)
+    return float(min(dx.min(), dy.min()))
+
+
+# -- decisions from the data --------------------------------------------------------------
+
+def blurred_views(edge_widths: dict) -> dict:
+    """Views whose board edges are much wider than the camera's sharp views.
+
+    Parameters
+    ----------
+    edge_widths : dict of name -> float
+        Edge width in px per view of one camera (from :func:`detect_board`).
+
+    Returns
+    -------
+    blurred : dict of name -> str
+        The reason, for every blurred view.
+    """
+    if len(edge_widths) < 2:
+        return {}
+    widths = np.array(list(edge_widths.values()), dtype=np.float64)
+    # the lower quartile stands for the sharp views even when a few are blurred
+    ref = float(np.percentile(widths, 25))
+    limit = BLUR_FACTOR * ref
+    return {name: f"blurred (board edges {w:.1f} px wide, sharp views {ref:.1f} px)"
+            for name, w in edge_widths.items() if w > limit}
+
+
+def outlier_views(errors: dict) -> dict:
+    """Views whose reprojection error is far above the others'.
+
+    Parameters
+    ----------
+    errors : dict of name -> float
+        RMS reprojection error in px per view.
+
+    Returns
+    -------
+    outliers : dict of name -> str
+        The reason, for every outlier view.
+    """
+    if len(errors) < 3:
+        return {}
+    e = np.array(list(errors.values()), dtype=np.float64)
+    med = float(np.median(e))
+    sigma = 1.4826 * float(np.median(np.abs(e - med)))
+    limit = max(OUTLIER_FACTOR * med, med + OUTLIER_SIGMAS * sigma)
+    return {name: f"outlier error ({err:.3f} px, median {med:.3f} px)"
+            for name, err in errors.items() if err > limit}
+
+
+# -- calibration ----------------------------------------------------------------------------
+
+def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_mm: float,
+                     fix_k3: bool = False) -> dict:
+    """Calibrate a stereo rig from checkerboard views.
+
+    Parameters
+    ----------
+    left_views, right_views : dict of name -> (H, W) uint8/uint16 ndarray
+        Board views per camera; a name in both is a stereo pair (same board pose).
+    inner_corners : (cols, rows)
+        Inner corners of the board.
+    square_mm : float
+        Square size in mm (sets the unit of T).
+    fix_k3 : bool
+        Keep the 6th-order radial term at 0 (for lenses with little distortion or few views).
+
+    Returns
+    -------
+    calib : dict
+        ``K1 D1 K2 D2`` (3x3, (5,) float64), ``R`` (3x3), ``T`` (3,) mm (x_right = R x_left + T),
+        ``E F``, ``image_size`` (w, h), ``rms`` (stereo, px), ``rms_left``, ``rms_right``,
+        ``per_view`` (list of {name, camera, rms_px, used, reason}), ``left_out`` (list of
+        "camera/name").
+
+    Raises
+    ------
+    SlscanError
+        Views of different sizes, no board in any view, or too few usable views.
+    """
+    board_points(inner_corners, square_mm)          # check the board spec before the slow part
+    image_size = _common_size(left_views, right_views)
+    records = {}   # (camera, name) -> per-view record
+    corners = {"left": {}, "right": {}}
+    for camera, views in (("left", left_views), ("right", right_views)):
+        widths = {}
+        for name, image in views.items():
+            pts, width = detect_board(image, inner_corners)
+            rec = {"name": str(name), "camera": camera, "rms_px": None, "used": False, "reason": None}
+            records[camera, name] = rec
+            if pts is None:
+                rec["reason"] = "board not found"
+                log.warning("calib/%s/%s: no %d x %d checkerboard found; view left out",
+                            camera, name, *_board_size(inner_corners))
+                continue
+            corners[camera][name] = pts
+            widths[name] = width
+        for name, reason in blurred_views(widths).items():
+            records[camera, name]["reason"] = reason
+            log.warning("calib/%s/%s: %s; view left out", camera, name, reason)
+            del corners[camera][name]
+    if not corners["left"] and not corners["right"]:
+        n = len(left_views) + len(right_views)
+        cols, rows = _board_size(inner_corners)
+        raise SlscanError(f"no checkerboard with {cols} x {rows} inner corners found in any of the "
+                          f"{n} board views: check board.inner_corners (cols x rows of INNER corners) "
+                          "and that the views show the whole board")
+    out = calibrate_from_corners(corners["left"], corners["right"], inner_corners, square_mm,
+                                 image_size, fix_k3=fix_k3)
+    # merge the detection records with the calibration's
+    by_key = {(r["camera"], r["name"]): r for r in out["per_view"]}
+    per_view = []
+    for key, rec in records.items():
+        per_view.append(by_key.pop((key[0], str(key[1])), rec))
+    per_view += list(by_key.values())          # the stereo entries
+    out["per_view"] = per_view
+    out["left_out"] = [f"{r['camera']}/{r['name']}" for r in per_view if not r["used"]]
+    return out
+
+
+def calibrate_from_corners(left_corners: dict, right_corners: dict, inner_corners,
+                           square_mm: float, image_size, fix_k3: bool = False) -> dict:
+    """Calibrate a stereo rig from detected board corners (the math of :func:`calibrate_stereo`).
+
+    Parameters
+    ----------
+    left_corners, right_corners : dict of name -> (cols * rows, 2) float32
+        Corners in px per view, in :func:`board_points` order.
+    inner_corners, square_mm, fix_k3
+        As :func:`calibrate_stereo`.
+    image_size : (w, h)
+
+    Returns
+    -------
+    calib : dict
+        As :func:`calibrate_stereo` (``per_view`` covers the given views and the pairs).
+    """
+    obj = board_points(inner_corners, square_mm)
+    w, h = (int(v) for v in image_size)
+    right_corners = dict(right_corners)     # _orient_pairs may reverse some; keep the caller's
+    flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
+    per_view = []
+    intr = {}
+    for camera, views in (("left", left_corners), ("right", right_corners)):
+        for name, pts in views.items():
+            if np.asarray(pts).shape != (len(obj), 2):
+                raise SlscanError(f"calib/{camera}/{name}: {np.asarray(pts).shape[0]} corners, "
+                                  f"the board has {len(obj)}")
+        intr[camera] = _calibrate_camera(camera, views, obj, (w, h), flags)
+        per_view += intr[camera]["per_view"]
+
+    pairs = sorted(set(intr["left"]["used"]) & set(intr["right"]["used"]))
+    if not pairs:
+        raise SlscanError("no usable stereo pair: no board view name is usable in both "
+                          "calib/left and calib/right, so R and T cannot be found")
+    _orient_pairs(left_corners, right_corners, pairs, inner_corners)
+    K1, D1 = intr["left"]["K"], intr["left"]["D"]
+    K2, D2 = intr["right"]["K"], intr["right"]["D"]
+
+    # R, T with the intrinsics of all views fixed; then drop pairs far off and redo
+    errs, res = _stereo(obj, left_corners, right_corners, pairs, K1, D1, K2, D2, (w, h),
+                        cv2.CALIB_FIX_INTRINSIC | flags)
+    bad = outlier_views(dict(zip(pairs, errs)))
+    stereo_err = dict(zip(pairs, errs))
+    good = [p for p in pairs if p not in bad]
+    if bad:
+        log.warning("stereo pairs left out: %s", ", ".join(f"{n} ({r})" for n, r in bad.items()))
+        errs, res = _stereo(obj, left_corners, right_corners, good, K1, D1, K2, D2, (w, h),
+                            cv2.CALIB_FIX_INTRINSIC | flags)
+        stereo_err.update(zip(good, errs))
+    # Joint refinement only when the pairs carry most of each camera's views: refining
+    # from a few pairs would throw away what the single-camera views taught the intrinsics.
+    n_mono = max(len(intr["left"]["used"]), len(intr["right"]["used"]))
+    refined = len(good) >= MIN_VIEWS and 2 * len(good) >= n_mono
+    if refined:
+        errs_r, res_r = _stereo(obj, left_corners, right_corners, good, res[1], res[2], res[3],
+                                res[4], (w, h), cv2.CALIB_USE_INTRINSIC_GUESS | flags)
+        if res_r[0] <= res[0] * 1.05:
+            errs, res = errs_r, res_r
+            stereo_err.update(zip(good, errs))
+        else:
+            refined = False
+    rms, K1, D1, K2, D2, R, T, E, F = res[:9]
+    for name in pairs:
+        per_view.append({"name": str(name), "camera": "stereo", "rms_px": float(stereo_err[name]),
+                         "used": name not in bad, "reason": bad.get(name)})
+    return {
+        "K1": K1, "D1": D1.ravel(), "K2": K2, "D2": D2.ravel(),
+        "R": R, "T": T.ravel(), "E": E, "F": F,
+        "image_size": (w, h),
+        "rms": float(rms),
+        "rms_left": intr["left"]["rms"], "rms_right": intr["right"]["rms"],
+        "refined": bool(refined),
+        "per_view": per_view,
+        "left_out": [f"{r['camera']}/{r['name']}" for r in per_view if not r["used"]],
+    }
+
+
+def _calibrate_camera(camera: str, views: dict, obj: np.ndarray, size, flags: int) -> dict:
+    """Intrinsics of one camera; outlier views dropped once and the camera recalibrated."""
+    names = list(views)
+    if len(names) < MIN_VIEWS:
+        raise SlscanError(f"calib/{camera}: only {len(names)} usable board view(s) "
+                          f"({', '.join(map(str, names)) or 'none'}); need at least {MIN_VIEWS} "
+                          "(board poses at different angles) for the intrinsics")
+    rms, K, D, err = _mono(obj, views, names, size, flags)
+    bad = outlier_views(dict(zip(names, err)))
+    errors = dict(zip(names, err))
+    good = [n for n in names if n not in bad]
+    if bad:
+        log.warning("calib/%s: left out %s", camera, ", ".join(f"{n} ({r})" for n, r in bad.items()))
+        if len(good) < MIN_VIEWS:
+            raise SlscanError(f"calib/{camera}: only {len(good)} view(s) left after dropping "
+                              f"outliers {sorted(bad)}; need at least {MIN_VIEWS}")
+        rms, K, D, err = _mono(obj, views, good, size, flags)
+        errors.update(zip(good, err))
+    per_view = [{"name": str(n), "camera": camera, "rms_px": float(errors[n]), "used": n not in bad,
+                 "reason": bad.get(n)} for n in names]
+    return {"K": K, "D": D.ravel(), "rms": float(rms), "used": good, "per_view": per_view}
+
+
+def _mono(obj, views, names, size, flags):
+    try:
+        rms, K, D, _, _, _, _, err = cv2.calibrateCameraExtended(
+            [obj] * len(names), [np.asarray(views[n], np.float32).reshape(-1, 1, 2) for n in names],
+            tuple(size), None, None, flags=flags, criteria=_CRITERIA)
+    except cv2.error as e:
+        raise SlscanError(f"camera calibration failed on views {names}: {e.err}")
+    return rms, K, D, err.ravel()
+
+
+def _stereo(obj, left, right, names, K1, D1, K2, D2, size, flags):
+    try:
+        res = cv2.stereoCalibrateExtended(
+            [obj] * len(names),
+            [np.asarray(left[n], np.float32).reshape(-1, 1, 2) for n in names],
+            [np.asarray(right[n], np.float32).reshape(-1, 1, 2) for n in names],
+            K1.copy(), D1.reshape(1, -1).copy(), K2.copy(), D2.reshape(1, -1).copy(), tuple(size),
+            None, None, flags=flags, criteria=_CRITERIA)
+    except cv2.error as e:
+        raise SlscanError(f"stereo calibration failed on pairs {names}: {e.err}")
+    # OpenCV 4 returns (..., F, perViewErrors), OpenCV 5 adds rvecs, tvecs before the errors
+    (rms, K1, D1, K2, D2, R, T, E, F), err = res[:9], res[-1]
+    # a pair's error: RMS over both cameras' corners
+    per_pair = np.sqrt(np.mean(np.asarray(err).reshape(len(names), 2) ** 2, axis=1))
+    return per_pair, (rms, K1, D1.ravel(), K2, D2.ravel(), R, T, E, F)
+
+
+def _orient_pairs(left: dict, right: dict, pairs, inner_corners) -> None:
+    """Reverse a right view's corner order where the detector numbered it the other way round.
+
+    A board whose pattern is symmetric under a half turn (both corner counts odd or both even)
+    can be numbered from either end; in a side-by-side rig both cameras see the board
+    the same way up, so the first-to-last corner direction must agree.
+    """
+    for name in pairs:
+        a = left[name][-1] - left[name][0]
+        b = right[name][-1] - right[name][0]
+        if float(np.dot(a, b)) < 0:
+            right[name] = right[name][::-1].copy()
+
+
+def _common_size(left_views: dict, right_views: dict) -> tuple:
+    """The one (w, h) of all board views, or SlscanError naming the view that differs."""
+    first = None
+    for camera, views in (("left", left_views), ("right", right_views)):
+        for name, image in views.items():
+            shape = np.asarray(image).shape[:2]
+            if first is None:
+                first = (f"calib/{camera}/{name}", shape)
+            elif shape != first[1]:
+                raise SlscanError(f"calib/{camera}/{name} is {shape[1]} x {shape[0]} px but "
+                                  f"{first[0]} is {first[1][1]} x {first[1][0]}: all board views "
+                                  "must have one size")
+    if first is None:
+        raise SlscanError("no board views given (calib/left and calib/right are empty)")
+    return int(first[1][1]), int(first[1][0])

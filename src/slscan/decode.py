@@ -1,0 +1,564 @@
+"""Decode one camera's Gray-code frames into projector stripe indices and coordinates.
+
+The method (../METHOD.md, stage 3): every pattern is also projected inverted, and a pixel's
+bit is "pattern brighter than its inverse". Where a set has no inverses the bit is "pattern
+brighter than (white + black) / 2", which blur and albedo bias, so the result says so
+(``quality[axis]['mode']``).
+
+Beyond the paper, the continuous projector coordinate (``col_coord`` u, ``row_coord`` v;
+:mod:`slscan._decode_edges`): along each image row, between two adjacent pixels whose
+stripes differ by one, the Gray bit that changes there is the lowest set bit of the upper
+stripe index; its signal ``(P - I) / (W - B)`` (albedo and ambient free) crosses zero at the
+boundary, located by linear interpolation of ``atanh`` of the signal between the two pixels
+(a blurred step is close to an erf ~ tanh, so this removes most of the interpolation bias;
+``linearize_edges=False`` gives the plain linear crossing). The crossing's coordinate is the
+boundary edge ``stripe_edges(pset, axis)[s + 1]``. A pixel's u is then linear in x between
+the two crossings of its own stripe along its row. Rows likewise along image columns.
+Crossings where ``W - B`` changes by more than ``max_amplitude_change`` over the 4 pixels
+around them (shadow or depth edges) are not used, and pixels whose ``W - B`` differs by
+more than ``max_amplitude_step`` from a neighbour along the axis (mixed pixels at depth
+and shading edges) get no coordinate (their index stays). A stripe with only one located boundary
+(next to a shadow, a silhouette, a jump) gets no coordinate by default: on the simulated
+vessel, extrapolating with the neighbour stripe's slope (``extrapolate=True``, clipped to
+the stripe) had errors of 0.5-1 projector px at silhouettes, against ~0.03 px RMS inside.
+
+Validity, per pixel (codes of :mod:`slscan.reasons`):
+
+* SHADOW: ``W - B < shadow_snr * noise * sqrt(2)`` (the projector adds nothing the noise
+  could not; plus ``sqrt(2 ln n) * noise`` for each of W and B that has to be estimated as
+  the max / min of the n code frames); or, within 2 px of such a pixel, ``W - B`` below
+  ``penumbra`` times the maximum of its 5 x 5 neighbourhood (the edge of a shadow, lit by
+  light blurred in from its neighbours, whose code it would read).
+* SATURATED: the white frame (or, without one, the brightest pattern frame) at the sensor's
+  maximum.
+* LOW_CONTRAST: a bit is *unsure* where ``|P - reference| < max(n_sigma * noise_d,
+  min_modulation * amplitude)``, the amplitude being the pixel's own ``W - B`` (half of it
+  against the (W + B) / 2 reference). A pixel next to a stripe boundary always has one
+  unsure bit (pattern and inverse cross there), and by the Gray code that bit is the one that
+  separates its stripe from the adjacent one; so the pixel is trusted when flipping all its
+  unsure bits lands within one stripe of its code, and LOW_CONTRAST otherwise.
+* OUT_OF_RANGE: the code decodes to a stripe the projector does not have.
+* INCONSISTENT: the stripe differs by more than ``neighbour_tol`` from the 3 x 3 median of
+  the valid codes, or the pixel has fewer than two valid 8-neighbours.
+
+``reason`` holds the shared reasons and the column code's; the row code's own failures only
+invalidate ``row_index`` / ``row_coord`` (matching needs the columns; rows are a check), and
+are in the extra output ``row_reason``.
+
+The noise (DN, one frame) is estimated from the data: pattern + inverse = W + B whatever
+the blur, so ``(P_a + I_a) - (P_b + I_b)`` over a subsample of rows is pure noise (robust
+sigma; without inverses, the residual of pattern frames against the nearer of W and B).
+
+Chunking: the per-pixel pass and the column coordinate run in bands of ``band_rows`` rows
+with a halo of 3 rows (:data:`HALO`: the 5 x 5 penumbra test and the 3 x 3 neighbour test);
+u needs no halo (rows are independent). v needs whole columns: it runs afterwards on the
+assembled row-index map in bands of 256 columns. Results do not depend on the band size.
+Bands run on ``threads`` threads (numpy and OpenCV release the GIL).
+"""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ThreadPoolExecutor
+
+import cv2
+import numpy as np
+
+from . import reasons
+from ._decode_edges import line_coords, transition_bits
+from .patterns import PatternSet, gray_decode, stripe_edges
+
+DEFAULTS = {
+    "band_rows": 256,         # rows per band of the per-pixel pass (memory, threads)
+    "threads": 2,             # bands decoded in parallel
+    "n_sigma": 3.0,           # unsure bit: |P - I| below this many noise sigmas ...
+    "min_modulation": 0.2,    # ... or below this fraction of the pixel's own amplitude
+    "shadow_snr": 4.0,        # shadow: white - black below this many noise sigmas
+    "penumbra": 0.3,          # shadow: W - B below this fraction of its 5 x 5 max, near shadow
+    "saturation": None,       # DN; None: 255 (uint8), else the smallest 2**n - 1 >= data max
+    "noise": None,            # DN per frame; None: estimated from the frames
+    "neighbour_tol": None,    # stripes; None: from the data (1 unless stripes < 2 px)
+    "extrapolate": False,     # coordinate also for stripes with one located boundary
+    "linearize_edges": True,  # locate crossings on atanh of the signal (blurred-step model)
+    "max_amplitude_change": 0.5,  # skip crossings where W - B changes more (relative)
+    "max_amplitude_step": 0.3,    # no coordinate where W - B steps more to a neighbour
+}
+
+MODE_INVERSE = "inverse"
+MODE_THRESHOLD = "threshold (no inverses: lower quality)"
+MODE_MIXED = "mixed (some bits without inverse: lower quality)"
+MODE_NONE = "none (no row code)"
+
+
+def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
+    """Decode the Gray-code frames of one camera and one pose.
+
+    Parameters
+    ----------
+    frames : (F, H, W) uint8 or uint16
+        Camera frames in the order of ``pset.sequence`` (DN).
+    pset : PatternSet
+        The projected pattern set (:func:`slscan.patterns.make_pattern_set`).
+    **params
+        Overrides of :data:`DEFAULTS` (each commented there; see the module docstring).
+
+    Returns
+    -------
+    dict with, all (H, W):
+
+    col_index, row_index : int16
+        Stripe index, -1 where invalid (row_index -1 everywhere without a row code).
+    col_coord, row_coord : float32
+        Continuous projector column u / row v in projector px (pixel i covers [i, i+1)),
+        NaN where invalid or where the two boundaries of the pixel's stripe along its row
+        (column) were not both located (see ``extrapolate``).
+    contrast : float32
+        ``white - black`` in DN.
+    reason : uint8
+        0 valid, else SHADOW, SATURATED, LOW_CONTRAST, OUT_OF_RANGE, INCONSISTENT (the column
+        code's; see the module docstring).
+    row_reason : uint8
+        The same for the row code (SHADOW/SATURATED shared).
+    white : frames' dtype
+        The white frame, or the per-pixel maximum of the pattern frames without one.
+
+    and ``quality``: dict with ``x`` and ``y`` (each: ``mode`` -- "inverse",
+    "threshold (no inverses: lower quality)", "mixed (...)" or "none (no row code)" -- and
+    statistics), ``noise_dn``, ``shadow_threshold_dn``, ``saturation_dn``, ``white``,
+    ``black`` (where they came from) and ``notes`` (what was missing and what was done).
+
+    Raises
+    ------
+    ValueError
+        Wrong dims or dtype, frame count not the sequence length, incomplete column code,
+        an unknown parameter.
+    """
+    p = _params(params)
+    frames = _check_frames(frames, pset)
+    plan = _Plan(pset)
+    h, w = frames.shape[1:]
+    sat = _saturation_level(frames, p["saturation"])
+    noise = float(p["noise"]) if p["noise"] is not None else _estimate_noise(frames, plan, sat)
+    ctx = _Context(frames, plan, p, noise, sat)
+    ctx.tol = _neighbour_tols(ctx)
+
+    out = {"white": np.empty((h, w), frames.dtype), "contrast": np.empty((h, w), np.float32),
+           "coord_x": np.empty((h, w), np.float32)}
+    if "y" in plan.axes and p["max_amplitude_step"] is not None:
+        out["step_y"] = np.empty((h, w), np.uint8)   # pixels that get no v (see below)
+    for ax in plan.axes:
+        out["s" + ax] = np.empty((h, w), np.int16)
+        out["r" + ax] = np.empty((h, w), np.uint8)
+    bands = [(r0, min(r0 + p["band_rows"], h)) for r0 in range(0, h, p["band_rows"])]
+    counts = {"x": _run(lambda b: _decode_band(ctx, b, out), bands, p["threads"])}
+    if "y" in plan.axes:
+        out["coord_y"], counts["y"] = _coords_y(ctx, out)
+
+    result = {"white": out["white"], "contrast": out["contrast"]}
+    quality = {"noise_dn": noise, "shadow_threshold_dn": ctx.shadow_thr, "saturation_dn": sat,
+               "white": plan.white_source, "black": plan.black_source, "notes": list(plan.notes)}
+    for ax, name, key in (("x", "col", "reason"), ("y", "row", "row_reason")):
+        if ax not in plan.axes:       # only the row code can be missing
+            result["row_index"] = np.full((h, w), -1, np.int16)
+            result["row_coord"] = np.full((h, w), np.nan, np.float32)
+            shared = (out["rx"] == reasons.SHADOW) | (out["rx"] == reasons.SATURATED)
+            result["row_reason"] = np.where(shared, out["rx"], 0).astype(np.uint8)
+            quality[ax] = {"mode": MODE_NONE}
+            continue
+        result[name + "_index"] = out["s" + ax]
+        result[name + "_coord"] = out["coord_" + ax]
+        result[key] = out["r" + ax]
+        total = {k: sum(c[k] for c in counts[ax]) for k in counts[ax][0]}
+        quality[ax] = _axis_quality(plan, ax, out["r" + ax], total, ctx.tol[ax])
+    result["quality"] = quality
+    return result
+
+
+class _Context:
+    """What every band needs: frames, plan, parameters and the derived thresholds."""
+
+    def __init__(self, frames, plan, p, noise, sat):
+        self.frames, self.plan, self.p, self.noise, self.sat = frames, plan, p, noise, sat
+        self.shadow_thr = p["shadow_snr"] * noise * math.sqrt(2.0)
+        # a white (black) estimated as the max (min) of n noisy frames sits ~sqrt(2 ln n)
+        # sigmas above (below) the truth even in the dark
+        n_est = (plan.i_white is None) + (plan.i_black is None)
+        self.shadow_thr += n_est * math.sqrt(2.0 * math.log(max(len(plan.code_frames), 2))) * noise
+        self.tol = {}
+
+
+# -- set-up ----------------------------------------------------------------------------
+
+def _params(params: dict) -> dict:
+    unknown = sorted(set(params) - set(DEFAULTS))
+    if unknown:
+        raise ValueError(f"unknown decode parameter(s) {unknown}; known: {sorted(DEFAULTS)}")
+    p = {**DEFAULTS, **params}
+    if int(p["band_rows"]) < 1 or int(p["threads"]) < 1:
+        raise ValueError("band_rows and threads must be at least 1")
+    p["band_rows"], p["threads"] = int(p["band_rows"]), int(p["threads"])
+    return p
+
+
+def _check_frames(frames, pset: PatternSet) -> np.ndarray:
+    if not isinstance(pset, PatternSet):
+        raise ValueError(f"pset must be a slscan.patterns.PatternSet, got {type(pset).__name__}")
+    frames = np.asarray(frames)
+    if frames.ndim != 3:
+        raise ValueError(f"frames must be (F, H, W), got an array of {frames.ndim} dims {frames.shape}")
+    if frames.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"frames must be uint8 or uint16, got {frames.dtype}")
+    if frames.shape[0] != len(pset.sequence):
+        raise ValueError(f"got {frames.shape[0]} frames but the pattern sequence has "
+                         f"{len(pset.sequence)} entries: one frame per sequence entry, in order")
+    if frames.shape[1] < 2 or frames.shape[2] < 2:
+        raise ValueError(f"frames of {frames.shape[1]} x {frames.shape[2]} px are too small")
+    return np.ascontiguousarray(frames)          # OpenCV kernels need contiguous rows
+
+
+class _Plan:
+    """Which frame holds what, per axis and bit, and what is missing."""
+
+    def __init__(self, pset: PatternSet):
+        self.pset = pset
+        self.notes = []
+        self.i_white, self.i_black = pset.index("white"), pset.index("black")
+        self.axes = []
+        self.pos, self.inv, self.n, self.lut, self.edges, self.trans = {}, {}, {}, {}, {}, {}
+        self.mode = {}
+        for ax in ("x", "y"):
+            bits = pset.bits_x if ax == "x" else pset.bits_y
+            present = [k for k in range(bits) if pset.index(f"{ax}{k}") is not None]
+            if bits == 0 or not present:
+                if ax == "x":
+                    raise ValueError("the pattern set has no column code (x0 ...): nothing to decode")
+                self.notes.append("no row code: row_index is -1 and row_coord NaN everywhere")
+                continue
+            if len(present) < bits:
+                missing = [f"{ax}{k}" for k in range(bits) if k not in present]
+                if ax == "x":
+                    raise ValueError(f"column code incomplete: sequence lacks {missing}")
+                self.notes.append(f"row code incomplete (lacks {missing}): row code not decoded")
+                continue
+            n = pset.n_stripes(ax)
+            if n > 32767:
+                raise ValueError(f"{n} stripes along {ax} do not fit the int16 stripe index")
+            self.axes.append(ax)
+            self.pos[ax] = np.array([pset.index(f"{ax}{k}") for k in range(bits)])
+            self.inv[ax] = np.array([-1 if pset.index(f"{ax}{k}i") is None else pset.index(f"{ax}{k}i")
+                                     for k in range(bits)])
+            self.n[ax] = n
+            code = gray_decode(np.arange(2 ** bits, dtype=np.int64))
+            lut_dtype = np.uint8 if n <= 255 and bits <= 8 else np.uint16
+            sentinel = np.iinfo(lut_dtype).max
+            # padded to the size cv2.LUT takes (256 for uint8, 65536 for uint16 codes)
+            lut = np.full(256 if lut_dtype == np.uint8 else 65536, sentinel, lut_dtype)
+            lut[:code.size] = np.where(code < n, code, sentinel)
+            self.lut[ax] = lut
+            self.edges[ax] = stripe_edges(pset, ax)
+            self.trans[ax] = transition_bits(n)
+            n_inv = int(np.count_nonzero(self.inv[ax] >= 0))
+            self.mode[ax] = MODE_INVERSE if n_inv == bits else MODE_THRESHOLD if n_inv == 0 else MODE_MIXED
+            if self.mode[ax] != MODE_INVERSE:
+                self.notes.append(f"{ax}: {self.mode[ax]}: bits without inverse are read against "
+                                  f"(white + black) / 2")
+        self.white_source = "white frame" if self.i_white is not None else "max of pattern frames"
+        self.black_source = "black frame" if self.i_black is not None else "min of pattern frames"
+        if self.i_white is None:
+            self.notes.append("no white frame: white is the per-pixel max of the pattern frames")
+        if self.i_black is None:
+            self.notes.append("no black frame: black is the per-pixel min of the pattern frames")
+        self.code_frames = [i for ax in self.axes for i in (*self.pos[ax], *self.inv[ax]) if i >= 0]
+
+
+def _saturation_level(frames: np.ndarray, given) -> float:
+    if given is not None:
+        return float(given)
+    if frames.dtype == np.uint8:
+        return 255.0
+    top = int(frames.max())
+    for n in (8, 10, 12, 14, 16):
+        if top <= 2 ** n - 1:
+            return float(2 ** n - 1)
+    return 65535.0
+
+
+def _sample_rows(h: int) -> np.ndarray:
+    return np.arange(0, h, max(1, h // 128))
+
+
+def _mad_sigma(r: np.ndarray) -> float:
+    """Robust sigma: the MAD (coarse, integer data quantise it), then the RMS within 3.5 of it."""
+    r = r[np.isfinite(r)]
+    if r.size == 0:
+        return 0.0
+    r = r - np.median(r)
+    coarse = 1.4826 * float(np.median(np.abs(r)))
+    cut = max(3.5 * coarse, 1.0)
+    core = r[np.abs(r) <= cut]
+    # 0.997: the std of a normal cut at +-3.5 sigma
+    return float(np.sqrt(np.mean(core * core))) / 0.997 if core.size else coarse
+
+
+def _estimate_noise(frames: np.ndarray, plan: _Plan, sat: float) -> float:
+    """Noise sigma of one frame (DN), from replicate sums on a subsample of rows.
+
+    Pattern + inverse = white + black whatever the blur, so differences of such sums (or of
+    one sum and white + black) are noise. Without inverses, patterns off their edges equal
+    white or black: the residual against the nearer one. Floor: quantisation (1/sqrt(12)).
+    """
+    rows = _sample_rows(frames.shape[1])
+    sub = frames[:, rows].astype(np.float32)
+    ok = np.all(sub < sat, axis=0)
+    sums = [sub[plan.pos[ax][k]] + sub[plan.inv[ax][k]]
+            for ax in plan.axes for k in range(len(plan.pos[ax])) if plan.inv[ax][k] >= 0]
+    if len(sums) >= 2:
+        # the two coarsest pairs: their sums are least affected by sensor nonlinearity
+        sigma = _mad_sigma((sums[-1] - sums[-2])[ok]) / 2.0
+    elif len(sums) == 1 and plan.i_white is not None and plan.i_black is not None:
+        sigma = _mad_sigma((sums[0] - sub[plan.i_white] - sub[plan.i_black])[ok]) / 2.0
+    else:
+        white = sub[plan.i_white] if plan.i_white is not None else sub[plan.code_frames].max(axis=0)
+        black = sub[plan.i_black] if plan.i_black is not None else sub[plan.code_frames].min(axis=0)
+        lit = ok & (white - black > 0.25 * np.percentile(white - black, 90))
+        p = sub[plan.code_frames[-1]]
+        near = np.where(np.abs(p - white) < np.abs(p - black), white, black)
+        sigma = _mad_sigma((p - near)[lit]) / math.sqrt(2.0)
+    return max(sigma, 1.0 / math.sqrt(12.0))
+
+
+# -- the per-pixel pass, one band of rows ------------------------------------------------
+
+def _run(fn, items, threads):
+    if threads <= 1 or len(items) <= 1:
+        return [fn(it) for it in items]
+    with ThreadPoolExecutor(threads) as pool:
+        return list(pool.map(fn, items))
+
+
+HALO = 3   # rows: 2 for the 5 x 5 penumbra test, 1 more for the 3 x 3 neighbour test
+
+
+def _decode_band(ctx: _Context, band, out) -> dict:
+    """Rows ``band`` of every output but the row coordinate; returns the u-coordinate counts.
+
+    Decodes the band with a halo of :data:`HALO` rows, so that the neighbourhood tests see
+    the same pixels as on the whole image: the result does not depend on ``band_rows``.
+    """
+    r0, r1 = band
+    a0, a1 = max(r0 - HALO, 0), min(r1 + HALO, ctx.frames.shape[1])
+    s, r, white, amp = _decode_rows(ctx, a0, a1)
+    keep = slice(r0 - a0, r1 - a0)
+    out["white"][r0:r1] = white[keep]
+    out["contrast"][r0:r1] = amp[keep]
+    for ax in ctx.plan.axes:
+        out["s" + ax][r0:r1] = s[ax][keep]
+        out["r" + ax][r0:r1] = r[ax][keep]
+    s_x = out["sx"][r0:r1]
+    if ctx.p["max_amplitude_step"] is not None:
+        s_x = s_x.copy()
+        s_x[_amplitude_steps(amp, ctx.p["max_amplitude_step"], 1)[keep] > 0] = -1
+        if "y" in ctx.plan.axes:
+            out["step_y"][r0:r1] = _amplitude_steps(amp, ctx.p["max_amplitude_step"], 0)[keep]
+    coord, counts = line_coords(
+        s_x, ctx.plan.edges["x"], ctx.plan.trans["x"],
+        lambda li, pi, bit: _signal(ctx, out, "x", li + r0, pi, bit),
+        amplitude=lambda li, pi: out["contrast"][li + r0, pi], **_edge_params(ctx.p))
+    out["coord_x"][r0:r1] = coord
+    return counts
+
+
+def _amplitude_steps(amp, step, axis) -> np.ndarray:
+    """255 where W - B changes by more than ``step`` (relative) to a neighbour along ``axis``.
+
+    Such a pixel straddles a depth, shading or albedo edge: its light mixes two surfaces, so
+    the coordinate interpolated through its stripe is not its own (on the simulated shiny
+    bracket these pixels had ~0.9 projector px RMS error, the others 0.04).
+    """
+    a, b = (amp[:, 1:], amp[:, :-1]) if axis == 1 else (amp[1:], amp[:-1])
+    d = cv2.absdiff(a, b)
+    most = np.zeros_like(amp)
+    if axis == 1:
+        most[:, 1:] = d
+        np.maximum(most[:, :-1], d, out=most[:, :-1])
+    else:
+        most[1:] = d
+        np.maximum(most[:-1], d, out=most[:-1])
+    return cv2.compare(most, cv2.multiply(amp, step), cv2.CMP_GT)
+
+
+def _edge_params(p) -> dict:
+    return {"extrapolate": p["extrapolate"], "linearize": p["linearize_edges"],
+            "max_amplitude_change": p["max_amplitude_change"]}
+
+
+def _decode_rows(ctx: _Context, a0, a1):
+    """Stripe indices (int16, -1 invalid) and reasons of rows [a0, a1), per axis.
+
+    The 5 x 5 and 3 x 3 neighbourhood tests are exact from 3 rows inside the band on.
+    """
+    plan, p, noise = ctx.plan, ctx.p, ctx.noise
+    f = ctx.frames[:, a0:a1]
+    code = [f[i] for i in plan.code_frames]
+    white = f[plan.i_white] if plan.i_white is not None else _reduce(cv2.max, code)
+    black = f[plan.i_black] if plan.i_black is not None else _reduce(cv2.min, code)
+    amp = cv2.subtract(white, black)
+    shared = cv2.bitwise_and(cv2.compare(white, ctx.sat, cv2.CMP_GE), reasons.SATURATED)
+    dark = cv2.compare(amp, ctx.shadow_thr, cv2.CMP_LT)
+    if p["penumbra"]:
+        # penumbra: much darker than the brightest pixel within 2 px AND within 2 px of a
+        # shadow (a dark but lit surface, e.g. at grazing incidence, is not a penumbra)
+        k5 = np.ones((5, 5), np.uint8)
+        local_max = cv2.dilate(amp, k5, borderType=cv2.BORDER_REPLICATE)
+        penumbra = cv2.compare(amp, cv2.multiply(local_max, p["penumbra"]), cv2.CMP_LT)
+        cv2.bitwise_and(penumbra, cv2.dilate(dark, k5, borderType=cv2.BORDER_REPLICATE), dst=penumbra)
+        cv2.bitwise_or(dark, penumbra, dst=dark)
+    np.copyto(shared, reasons.SHADOW, where=dark > 0)
+    mid = None
+    # unsure-bit thresholds: against the inverse the amplitude is white - black and the
+    # difference has the noise of two frames; against the mid-level, half and sqrt(1.5)
+    thr_inv = cv2.max(cv2.multiply(amp, p["min_modulation"]), p["n_sigma"] * noise * math.sqrt(2.0))
+    thr_mid = cv2.max(cv2.multiply(amp, 0.5 * p["min_modulation"]), p["n_sigma"] * noise * math.sqrt(1.5))
+    s_out, r_out = {}, {}
+    for ax in plan.axes:
+        wide = plan.lut[ax].dtype != np.uint8
+        g = [np.zeros(amp.shape, np.uint8), np.zeros(amp.shape, np.uint8)]   # low, high byte
+        weak = [np.zeros(amp.shape, np.uint8), np.zeros(amp.shape, np.uint8)]
+        for k, (ip, ii) in enumerate(zip(plan.pos[ax], plan.inv[ax])):
+            if ii >= 0:
+                ref, thr = f[ii], thr_inv
+            else:
+                if mid is None:
+                    mid = cv2.addWeighted(white, 0.5, black, 0.5, 0.0)
+                ref, thr = mid, thr_mid
+            bit = 1 << (k % 8)
+            cv2.bitwise_or(g[k // 8], cv2.bitwise_and(cv2.compare(f[ip], ref, cv2.CMP_GT), bit),
+                           dst=g[k // 8])
+            unsure = cv2.compare(cv2.absdiff(f[ip], ref), thr, cv2.CMP_LT)
+            cv2.bitwise_or(weak[k // 8], cv2.bitwise_and(unsure, bit), dst=weak[k // 8])
+        lut = plan.lut[ax]
+        if wide:
+            gc = g[0].astype(np.uint16) | (g[1].astype(np.uint16) << 8)
+            wk = weak[0].astype(np.uint16) | (weak[1].astype(np.uint16) << 8)
+            s = cv2.LUT(gc, lut)
+            s2 = cv2.LUT(gc ^ wk, lut)
+        else:
+            s = cv2.LUT(g[0], lut)
+            s2 = cv2.LUT(cv2.bitwise_xor(g[0], weak[0]), lut)
+        r = shared.copy()
+        # flipping the unsure bits lands within one stripe: only the boundary bit was unsure
+        np.copyto(r, reasons.LOW_CONTRAST, where=(r == 0) & (cv2.absdiff(s, s2) > 1))
+        np.copyto(r, reasons.OUT_OF_RANGE, where=(r == 0) & (s == np.iinfo(lut.dtype).max))
+        _mark_inconsistent(s, r, ctx.tol.get(ax, 1))
+        s16 = s.astype(np.int16)
+        np.copyto(s16, -1, where=r > 0)
+        s_out[ax], r_out[ax] = s16, r
+    return s_out, r_out, white, amp
+
+
+def _reduce(op, arrays):
+    acc = arrays[0].copy()
+    for a in arrays[1:]:
+        op(acc, a, dst=acc)
+    return acc
+
+
+def _signal(ctx: _Context, out, ax, y, x, bit):
+    """Normalised pattern-minus-reference signal of Gray bit ``bit`` at pixels (y, x).
+
+    (P - I) / (W - B) with the inverse, (P - (W + B) / 2) / ((W - B) / 2) without: about
+    +-1 on the plateaus, 0 at the boundary, free of the albedo and the ambient light.
+    """
+    plan, frames = ctx.plan, ctx.frames
+    pos, inv = plan.pos[ax][bit], plan.inv[ax][bit]
+    fp = frames[pos, y, x].astype(np.float32)
+    a = out["contrast"][y, x]
+    has = inv >= 0
+    if has.all():
+        return (fp - frames[inv, y, x]) / a
+    ref = np.where(has, frames[np.where(has, inv, pos), y, x].astype(np.float32),
+                   out["white"][y, x].astype(np.float32) - 0.5 * a)
+    return (fp - ref) / np.where(has, a, 0.5 * a)
+
+
+# -- neighbour consistency ---------------------------------------------------------------
+
+def _neighbour_tols(ctx: _Context) -> dict:
+    """Allowed stripe difference to the 3 x 3 median, per axis: 1, more where stripes < 2 px.
+
+    From a 64-row band in the middle of the image, decoded without the neighbour test.
+    """
+    given = ctx.p["neighbour_tol"]
+    if given is not None:
+        return {ax: int(given) for ax in ctx.plan.axes}
+    h = ctx.frames.shape[1]
+    a0 = max(h // 2 - 32, 0)
+    ctx.tol = {ax: 1 << 15 for ax in ctx.plan.axes}     # i.e. no neighbour test
+    s, _, _, _ = _decode_rows(ctx, a0, min(a0 + 64, h))
+    tols = {}
+    for ax in ctx.plan.axes:
+        sa = s[ax].astype(np.int32)
+        if ax == "y":
+            sa = sa.T
+        pair = (sa[:, 1:] >= 0) & (sa[:, :-1] >= 0)
+        step = np.abs(np.diff(sa, axis=1))[pair]
+        mean_step = float(np.minimum(step, 8).mean()) if step.size else 0.0
+        tols[ax] = max(1, int(math.ceil(2.0 * mean_step)))
+    return tols
+
+
+def _mark_inconsistent(s, r, tol: int) -> None:
+    """Flag isolated outliers INCONSISTENT in ``r`` (in place); ``s``: uint8/uint16 codes.
+
+    Outlier: differs by more than ``tol`` from the 3 x 3 median of the valid codes, or has
+    fewer than two valid 8-neighbours. (The median of an uint8/uint16 map is a fast cv2
+    kernel; invalid pixels enter it as 0, and a median of 0 tests nothing.)
+    """
+    valid = (r == 0).view(np.uint8)
+    code = cv2.add(s, 1, mask=valid)            # s < sentinel here: s + 1 does not saturate
+    med = cv2.medianBlur(code, 3)
+    n_valid = cv2.boxFilter(valid, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    bad = cv2.bitwise_and(cv2.compare(cv2.absdiff(code, med), tol, cv2.CMP_GT),
+                          cv2.compare(med, 0, cv2.CMP_GT))
+    cv2.bitwise_or(bad, cv2.compare(n_valid, 3, cv2.CMP_LT), dst=bad)
+    np.copyto(r, reasons.INCONSISTENT, where=(bad > 0) & (r == 0))
+
+
+# -- continuous row coordinate: along image columns ------------------------------------------
+
+def _coords_y(ctx: _Context, out):
+    """Row coordinate v along columns, in bands of 256 columns (transposed: lines are columns)."""
+    h, w = out["sy"].shape
+    coord = np.empty((h, w), np.float32)
+    chunks = [(c0, min(c0 + 256, w)) for c0 in range(0, w, 256)]
+
+    def one(chunk):
+        c0, c1 = chunk
+        s_t = np.ascontiguousarray(out["sy"][:, c0:c1].T)
+        if "step_y" in out:
+            s_t[out["step_y"][:, c0:c1].T > 0] = -1
+        c_t, counts = line_coords(
+            s_t, ctx.plan.edges["y"], ctx.plan.trans["y"],
+            lambda li, pi, bit: _signal(ctx, out, "y", pi, li + c0, bit),
+            amplitude=lambda li, pi: out["contrast"][pi, li + c0], **_edge_params(ctx.p))
+        coord[:, c0:c1] = c_t.T
+        return counts
+
+    return coord, _run(one, chunks, ctx.p["threads"])
+
+
+def _axis_quality(plan: _Plan, ax, r, counts, tol) -> dict:
+    hist = cv2.calcHist([r], [0], None, [256], [0, 256]).ravel().astype(np.int64)
+    lit = r.size - hist[reasons.SHADOW] - hist[reasons.SATURATED]
+    n_valid = int(hist[reasons.VALID])
+    return {
+        "mode": plan.mode[ax],
+        "stripes": plan.n[ax],
+        "valid_fraction_of_lit": n_valid / max(int(lit), 1),
+        "coord_fraction_of_valid": (counts["interpolated"] + counts["extrapolated"]) / max(n_valid, 1),
+        "extrapolated_fraction_of_valid": counts["extrapolated"] / max(n_valid, 1),
+        "boundaries_located": counts["crossings"],
+        "boundaries_rejected": counts["crossings_rejected"],
+        "neighbour_tol": int(tol),
+        "reason_counts": {reasons.NAMES[int(c)]: int(hist[c]) for c in np.flatnonzero(hist)},
+    }

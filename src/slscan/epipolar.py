@@ -1,0 +1,158 @@
+"""Does the calibration fit the images? A check on the rectified decoded maps.
+
+After a correct rectification a surface patch covers the same rows in both images. Every
+(column stripe, row stripe) code is such a patch, lit by one block of projector pixels:
+its centroid row must agree between left and right, and its centroid column must be
+further right in the left image (x_left - x_right > 0 for a point in front of the rig).
+
+How sure the centroid comparison is depends on the size of the blocks. Neighbouring codes
+are grouped until a block is at least :data:`MIN_BLOCK_PX` rectified px tall and wide, so
+that quantised block borders (+-0.5 px each) move a centroid by ~0.1 px at most. The rows
+are then said to differ when their RMS difference exceeds ``max(ROW_TOL_PX,
+ROW_TOL_FRACTION * row stripe height)``: half a pixel, or a tenth of one row stripe as the
+camera sees it, whichever is larger. A tenth of a stripe is where the match starts to lose
+pixels at every stripe border to row-code mismatches; half a pixel is 5x the centroid
+precision, so a good rig passes and a calibration from another set-up (rows off by
+pixels) does not.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: group codes until a block spans at least this many rectified pixels each way
+MIN_BLOCK_PX = 8
+#: rows differ when their RMS difference exceeds max(ROW_TOL_PX, ROW_TOL_FRACTION * block height)
+ROW_TOL_PX = 0.5
+ROW_TOL_FRACTION = 0.1
+#: fewest blocks seen by both cameras for a verdict
+MIN_CODES = 20
+
+
+def epipolar_check(left: dict, right: dict, rect: dict | None = None) -> dict:
+    """Compare where the same projector code lands in the two rectified images.
+
+    Parameters
+    ----------
+    left, right : dict
+        Rectified decoded maps of each camera: ``col_index`` and ``row_index`` (H, W) int,
+        -1 invalid; ``reason`` (H, W) uint8 (optional, non-zero pixels are left out).
+    rect : dict, optional
+        The rectification (``P1``, ``P2``). Its principal-point offset cx1 - cx2 is taken
+        off the disparity, and the sign of ``P2[0, 3]`` gives the sign a point in front of
+        the rig must have; without it a zero-disparity rectification with the right camera
+        on the right is assumed.
+
+    Returns
+    -------
+    check : dict
+        ``ok`` bool; ``verdict`` str ('ok' or what is wrong); ``n_codes`` (blocks seen by
+        both); ``rms_row_px`` and ``median_row_px`` (row_left - row_right over blocks, px);
+        ``n_outliers`` (blocks more than a block height off the median row difference,
+        left out of the RMS); ``median_disparity_px`` (x_left - x_right - (cx1 - cx2)); ``disparity_sign`` (+1, -1
+        or 0, the sign of that median); ``positive_fraction`` (share of blocks with the
+        expected sign); ``block_px`` (median height, width of a block); ``stripe_px`` (median height, width
+        of one code's patch); ``group``
+        (row stripes, column stripes per block); ``threshold_px``.
+    """
+    mask_l, mask_r = _valid(left), _valid(right)
+    result = {"ok": False, "n_codes": 0, "rms_row_px": float("nan"), "median_row_px": float("nan"),
+              "median_disparity_px": float("nan"), "disparity_sign": 0,
+              "positive_fraction": float("nan"), "block_px": (float("nan"), float("nan")),
+              "stripe_px": (float("nan"), float("nan")), "group": (1, 1),
+              "threshold_px": float("nan")}
+    if not mask_l.any() or not mask_r.any():
+        has_rows = any((d["row_index"] >= 0).any() for d in (left, right))
+        why = ("no row code decoded (row_index is all -1): the check needs projected row codes"
+               if not has_rows else "no pixel with both a column and a row code in one of the images")
+        result["verdict"] = f"cannot check: {why}"
+        return result
+
+    # block size of single codes, then codes grouped to blocks of MIN_BLOCK_PX or more
+    h1, w1 = _median_extent(left, mask_l, (1, 1))
+    group = (max(1, int(np.ceil(MIN_BLOCK_PX / h1))), max(1, int(np.ceil(MIN_BLOCK_PX / w1))))
+    bl = _blocks(left, mask_l, group)
+    br = _blocks(right, mask_r, group)
+    common, il, ir = np.intersect1d(bl["label"], br["label"], return_indices=True)
+    # a block cut by an occlusion or the image border in one view only has a different
+    # height there; its centroid says nothing about the calibration
+    same = np.abs(bl["height"][il] - br["height"][ir]) <= 1
+    il, ir = il[same], ir[same]
+    result["group"] = group
+    result["n_codes"] = int(len(il))
+    if len(il) < MIN_CODES:
+        result["verdict"] = (f"cannot check: only {len(il)} code blocks are seen whole by both "
+                             f"cameras (need {MIN_CODES})")
+        return result
+
+    dy = bl["cy"][il] - br["cy"][ir]
+    block_h = float(np.median(bl["height"][il]))
+    # A block whose centroid rows differ by more than a block from the others' is a
+    # mislabel or a surface seen differently (occlusion edge), not the calibration: a
+    # calibration error shifts neighbouring blocks alike.
+    med = float(np.median(dy))
+    keep = np.abs(dy - med) <= max(block_h, 3.0)
+    result["n_outliers"] = int((~keep).sum())
+    il, ir, dy = il[keep], ir[keep], dy[keep]
+    offset, sign = 0.0, 1.0
+    if rect is not None:
+        P1, P2 = np.asarray(rect["P1"]), np.asarray(rect["P2"])
+        offset = float(P1[0, 2] - P2[0, 2])
+        sign = 1.0 if P2[0, 3] <= 0 else -1.0
+    dx = (bl["cx"][il] - br["cx"][ir] - offset) * sign
+    block_w = float(np.median(bl["width"][il]))
+    threshold = max(ROW_TOL_PX, ROW_TOL_FRACTION * h1)
+    rms = float(np.sqrt(np.mean(dy ** 2)))
+    med_dx = float(np.median(dx))
+    result.update(
+        rms_row_px=rms, median_row_px=float(np.median(dy)),
+        median_disparity_px=med_dx * sign, disparity_sign=int(np.sign(med_dx)),
+        positive_fraction=float(np.mean(dx > 0)), block_px=(block_h, block_w), stripe_px=(h1, w1),
+        threshold_px=threshold)
+    problems = []
+    if rms > threshold:
+        problems.append(f"rows differ by {rms:.2f} px RMS (median {result['median_row_px']:+.2f} px, "
+                        f"tolerance {threshold:.2f} px): the calibration does not fit these images")
+    if med_dx < 0:
+        problems.append(f"disparities are negative ({100 * (1 - result['positive_fraction']):.0f}% "
+                        "of blocks): left and right cameras look swapped")
+    result["ok"] = not problems
+    result["verdict"] = "; ".join(problems) if problems else "ok"
+    return result
+
+
+def _valid(maps: dict) -> np.ndarray:
+    valid = (np.asarray(maps["col_index"]) >= 0) & (np.asarray(maps["row_index"]) >= 0)
+    if "reason" in maps:
+        valid &= np.asarray(maps["reason"]) == 0
+    return valid
+
+
+def _median_extent(maps: dict, mask: np.ndarray, group) -> tuple:
+    b = _blocks(maps, mask, group)
+    return float(np.median(b["height"])), float(np.median(b["width"]))
+
+
+def _blocks(maps: dict, mask: np.ndarray, group) -> dict:
+    """Centroid and extent of every (row group, column group) block.
+
+    Returns
+    -------
+    blocks : dict of (n,) arrays
+        ``label`` (sorted int64), ``cx cy`` (px), ``height width`` (px, extent + 1).
+    """
+    y, x = np.nonzero(mask)
+    col = np.asarray(maps["col_index"])[y, x].astype(np.int64) // group[1]
+    row = np.asarray(maps["row_index"])[y, x].astype(np.int64) // group[0]
+    label = col * (1 << 20) + row
+    order = np.argsort(label, kind="stable")
+    label, x, y = label[order], x[order], y[order]
+    start = np.flatnonzero(np.r_[True, label[1:] != label[:-1]])
+    count = np.diff(np.r_[start, len(label)])
+    return {
+        "label": label[start],
+        "cx": np.add.reduceat(x.astype(np.float64), start) / count,
+        "cy": np.add.reduceat(y.astype(np.float64), start) / count,
+        "height": np.maximum.reduceat(y, start) - np.minimum.reduceat(y, start) + 1,
+        "width": np.maximum.reduceat(x, start) - np.minimum.reduceat(x, start) + 1,
+    }

@@ -1,0 +1,342 @@
+"""Stereo matching on the rectified grid.
+
+Both cameras' decoded maps (see :mod:`slscan.decode`, remapped by :mod:`slscan.rectify`) are
+dicts of (H, W) arrays: ``col_index``, ``row_index`` (int16, -1 invalid or no row code),
+``col_coord``, ``row_coord`` (float32 projector px, NaN invalid), ``reason`` (uint8, 0 valid)
+and, in paper mode, ``frames`` (F, H, W), the rectified intensity stack.
+
+Disparity is ``x_left - x_right`` in rectified px, for every LEFT pixel, NaN where none.
+
+* :func:`match_coarse` -- the paper's "fast region block search": a left block (a run of
+  equal (column, row) stripe labels along a rectified row) matches the right run with the
+  same label on the same row; block-level disparity, centre to centre.
+* :func:`match_fine` -- ``'precise'``: sub-pixel, where the right row's continuous projector
+  column equals the left pixel's, with a left-right check; ``'paper'``: the paper's SSD of
+  intensities over the frame stack, pixel by pixel inside the matched block.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import reasons
+
+_ROW_BASE = 1 << 16          # label = col_index * _ROW_BASE + row_index + 1
+_ROW_SHIFT = np.int64(1) << 40  # run key = y * _ROW_SHIFT + label
+_MAX_CANDIDATES = 8          # same-label right runs considered per left run
+
+
+# -- parameters from the calibration and the data ----------------------------------------
+def disparity_range(P1, P2_or_Q, z_min_mm: float, z_max_mm: float) -> tuple:
+    """Disparity range that a working distance ``[z_min_mm, z_max_mm]`` maps to.
+
+    Parameters
+    ----------
+    P1 : (3, 4) array_like
+        Left rectified projection matrix (px).
+    P2_or_Q : (3, 4) or (4, 4) array_like
+        Right rectified projection matrix ``P2`` or the reprojection matrix ``Q``
+        (both from ``cv2.stereoRectify``; horizontal rigs only).
+    z_min_mm, z_max_mm : float
+        Nearest and farthest depth (rectified left frame, mm).
+
+    Returns
+    -------
+    (min_disp, max_disp) : tuple of float
+        Disparity ``x_left - x_right`` in px; ``min_disp`` belongs to ``z_max_mm``.
+    """
+    P1 = np.asarray(P1, dtype=np.float64)
+    M = np.asarray(P2_or_Q, dtype=np.float64)
+    if P1.shape != (3, 4):
+        raise ValueError(f"P1 must be 3 x 4, got shape {P1.shape}")
+    if not 0 < z_min_mm < z_max_mm:
+        raise ValueError(f"need 0 < z_min_mm < z_max_mm, got {z_min_mm}, {z_max_mm}")
+    z = np.array([z_min_mm, z_max_mm], dtype=np.float64)
+    if M.shape == (3, 4):
+        if abs(M[1, 3]) > 1e-6 * abs(M[0, 3]):
+            raise ValueError("P2 describes a vertical rig (P2[1, 3] != 0); matching runs along rows")
+        # x_r = f (X + Tx) / Z + cx2 and x_l = f X / Z + cx1, with P2[0, 3] = f Tx
+        d = -M[0, 3] / z + (P1[0, 2] - M[0, 2])
+    elif M.shape == (4, 4):
+        if M[3, 2] == 0:
+            raise ValueError("Q[3, 2] is 0: not a stereo reprojection matrix")
+        # W = Q[3,2] d + Q[3,3] and Z = Q[2,3] / W
+        d = (M[2, 3] / z - M[3, 3]) / M[3, 2]
+    else:
+        raise ValueError(f"second matrix must be P2 (3 x 4) or Q (4 x 4), got shape {M.shape}")
+    return float(d.min()), float(d.max())
+
+
+def valid_mask(dec: dict) -> np.ndarray:
+    """Pixels whose column code and coordinate are usable: (H, W) bool."""
+    return ((np.asarray(dec["reason"]) == reasons.VALID) & (np.asarray(dec["col_index"]) >= 0)
+            & np.isfinite(dec["col_coord"]))
+
+
+def stripe_size(dec: dict) -> tuple:
+    """Typical stripe size on this camera's grid, from its decoded maps.
+
+    Returns
+    -------
+    (bw, bh) : tuple of float
+        Median length in camera px of the runs of equal ``col_index`` along rows (``bw``)
+        and of equal ``row_index`` along columns (``bh``; ``bw`` when there is no row code).
+    """
+    valid = valid_mask(dec)
+    step = max(1, valid.size // 2_000_000)  # a sample of rows / columns is plenty
+    col = np.where(valid, dec["col_index"], -1)[::step].astype(np.int64)
+    bw = _median_run(col)
+    row = np.where(valid & (np.asarray(dec["row_index"]) >= 0), dec["row_index"], -1)[:, ::step]
+    bh = _median_run(np.ascontiguousarray(row.astype(np.int64).T)) if (row >= 0).any() else bw
+    return bw, bh
+
+
+def projector_stripe_px(index, coord) -> float:
+    """Projector px per stripe, from a decoded index map and its continuous coordinate.
+
+    Stripe ``s`` covers about ``[s * px, (s + 1) * px)``, so ``coord / (s + 0.5)`` is close to
+    ``px``; the median over pixels from stripe 2 on is robust to the rounding of the edges.
+    """
+    step = max(1, np.size(index) // 1_000_000)  # a sample is plenty
+    index = np.asarray(index).ravel()[::step]
+    coord = np.asarray(coord).ravel()[::step]
+    ok = (index >= 2) & np.isfinite(coord)
+    if ok.sum() < 100:  # few stripes: the low ones must do
+        ok = (index >= 0) & np.isfinite(coord)
+    if not ok.any():
+        raise ValueError("no decoded pixel: cannot tell the stripe width")
+    return float(np.median(coord[ok] / (index[ok] + 0.5)))
+
+
+def _median_run(lab: np.ndarray) -> float:
+    _, _, x0, x1 = _runs(lab)
+    if x0.size == 0:
+        raise ValueError("no valid decoded pixel: cannot tell the stripe size")
+    return float(np.median(x1 - x0 + 1))
+
+
+# -- labels and runs -------------------------------------------------------------------------
+def labels(dec: dict, use_rows: bool = True) -> np.ndarray:
+    """Block label per pixel: (H, W) int64, -1 where the column code is not valid.
+
+    With ``use_rows`` the label is the (column stripe, row stripe) pair, else the column
+    stripe only.
+    """
+    lab = np.asarray(dec["col_index"]).astype(np.int64) * _ROW_BASE
+    if use_rows:
+        lab += np.asarray(dec["row_index"]).astype(np.int64) + 1
+    return np.where(valid_mask(dec), lab, -1)
+
+
+def _runs(lab: np.ndarray):
+    """Runs of equal non-negative labels along rows: (y, label, x_first, x_last), each (n,)."""
+    h, w = lab.shape
+    flat = lab.ravel()
+    start = np.ones(flat.size, dtype=bool)
+    start[1:] = flat[1:] != flat[:-1]
+    start[::w] = True
+    s = np.flatnonzero(start)
+    e = np.append(s[1:], flat.size) - 1
+    keep = flat[s] >= 0
+    s, e = s[keep], e[keep]
+    y = s // w
+    return y, flat[s], s - y * w, e - y * w
+
+
+def run_ids(lab: np.ndarray) -> np.ndarray:
+    """Index of each pixel's run in :func:`_runs` order, (H, W) int64, -1 where unlabelled."""
+    h, w = lab.shape
+    flat = lab.ravel()
+    start = np.ones(flat.size, dtype=bool)
+    start[1:] = flat[1:] != flat[:-1]
+    start[::w] = True
+    start &= flat >= 0
+    ids = np.cumsum(start) - 1
+    return np.where(flat >= 0, ids, -1).reshape(h, w)
+
+
+def _match_runs(lab_src, lab_dst, min_disp, max_disp, dx=1):
+    """Block disparity ``x_src - x_dst`` of each src run (NaN none) and its reason (uint8)."""
+    ys, ls, s0, s1 = _runs(lab_src)
+    yd, ld, d0, d1 = _runs(np.ascontiguousarray(lab_dst[:, ::dx]))
+    c_src = 0.5 * (s0 + s1)
+    c_dst = 0.5 * (d0 + d1) * dx  # the window steps dx px along the right row
+    kd = yd * _ROW_SHIFT + ld
+    order = np.argsort(kd, kind="stable")
+    kd, c_dst = kd[order], c_dst[order]
+    ks = ys * _ROW_SHIFT + ls
+    lo = np.searchsorted(kd, ks, "left")
+    count = np.searchsorted(kd, ks, "right") - lo
+
+    disp = np.full(ks.size, np.nan)
+    why = np.full(ks.size, reasons.NO_CODE, dtype=np.uint8)
+    why[count > 0] = reasons.DISPARITY_RANGE
+    n = min(int(count.max(initial=0)), _MAX_CANDIDATES)
+    cand = np.full((n, ks.size), np.nan)
+    for k in range(n):
+        has = count > k
+        d = c_src[has] - c_dst[lo[has] + k]
+        cand[k, has] = np.where((d >= min_disp) & (d <= max_disp), d, np.nan)
+    n_ok = np.isfinite(cand).sum(axis=0)
+    unique = n_ok == 1
+    disp[unique] = np.nanmax(cand[:, unique], axis=0) if n else disp[unique]
+    ambiguous = n_ok > 1
+    if ambiguous.any():
+        # the same label more than once on a row (a step in the part): keep the candidate
+        # nearest to the row's unambiguous disparities
+        ref = _row_reference(ys, disp, unique)
+        pick = np.nanargmin(np.abs(cand[:, ambiguous] - ref[ambiguous]), axis=0)
+        disp[ambiguous] = cand[pick, np.flatnonzero(ambiguous)]
+    why[np.isfinite(disp)] = reasons.VALID
+    return disp, why
+
+
+def _row_reference(ys, disp, unique):
+    """Per run: median disparity of its row's unique matches (image median where none)."""
+    y, d = ys[unique], disp[unique]
+    ref_all = np.median(d) if d.size else 0.5 * (np.nanmin(disp, initial=0) + np.nanmax(disp, initial=0))
+    ref_row = np.full(int(ys.max(initial=0)) + 1, ref_all)
+    if d.size:
+        order = np.lexsort((d, y))
+        rows, first, cnt = np.unique(y[order], return_index=True, return_counts=True)
+        ref_row[rows] = d[order][first + cnt // 2]
+    return ref_row[ys]
+
+
+def _coarse_one_way(src, dst, min_disp, max_disp, step=(1, 1)):
+    """Block disparity for every src pixel, (H, W) float32, and reason (H, W) uint8."""
+    dx, dy = (int(s) for s in step)
+    if dx < 1 or dy < 1:
+        raise ValueError(f"step must be positive integers, got {step}")
+    valid = valid_mask(src)
+    reason = np.where(valid, reasons.VALID, np.asarray(src["reason"])).astype(np.uint8)
+    reason[~valid & (reason == reasons.VALID)] = reasons.NO_CODE
+    disp = np.full(valid.shape, np.nan, dtype=np.float32)
+    searched = np.zeros(valid.shape, dtype=bool)
+    searched[::dy] = True
+    has_rows = bool((np.asarray(src["row_index"]) >= 0).any())
+    todo = valid & searched
+    for use_rows in ((True, False) if has_rows else (False,)):
+        # full (column, row) labels first; column labels alone where a row-stripe edge
+        # flips the row code between the cameras (the fine match checks the rows)
+        lab_src = np.where(todo, labels(src, use_rows), -1)
+        run_disp, run_why = _match_runs(lab_src, labels(dst, use_rows), min_disp, max_disp, dx)
+        ids = run_ids(lab_src)
+        got = ids >= 0
+        disp[got] = run_disp[ids[got]]
+        reason[got] = run_why[ids[got]]
+        todo = got & (reason == reasons.NO_CODE)
+    if dy > 1:
+        # rows between searched ones inherit the searched row's block disparity where the
+        # column stripe is the same at the same x (a row-stripe edge may lie between them;
+        # the fine match checks the rows)
+        y0 = (np.arange(valid.shape[0]) // dy) * dy
+        lab = labels(src, use_rows=False)
+        same = (lab == lab[y0]) & valid & ~searched
+        disp[same] = disp[y0][same]
+        reason[same] = reason[y0][same]
+        reason[valid & ~searched & ~same] = reasons.NO_CODE
+    return disp, reason
+
+
+def _check_pair(left: dict, right: dict, keys=("col_index", "row_index", "col_coord", "reason")):
+    for name, dec in (("left", left), ("right", right)):
+        missing = [k for k in keys if k not in dec]
+        if missing:
+            raise ValueError(f"{name} decoded maps lack {missing}")
+    shape = np.shape(left["col_index"])
+    for name, dec in (("left", left), ("right", right)):
+        for k in keys:
+            if np.shape(dec[k])[-2:] != shape:
+                raise ValueError(f"{name} {k} has shape {np.shape(dec[k])}, expected {shape} "
+                                 "(both cameras on one rectified grid)")
+
+
+# -- public matchers -------------------------------------------------------------------------
+def match_coarse(left: dict, right: dict, min_disp: float, max_disp: float,
+                 block=None, step=(1, 1)) -> tuple:
+    """Coarse block match: the paper's fast region block search, vectorised.
+
+    A left block is a run of equal (column stripe, row stripe) labels along a rectified row
+    (one stripe wide and, over consecutive rows, one stripe high); it matches the run of
+    the same label on the same row of the right image. Scanning a window along the row
+    until the labels agree finds the same run; looking the label up (a sort and a binary
+    search over all runs) finds it without the scan. Where a row-stripe edge makes the row
+    codes differ between the cameras, the column label alone is tried.
+
+    Parameters
+    ----------
+    left, right : dict
+        Rectified decoded maps (see module doc), each (H, W).
+    min_disp, max_disp : float
+        Allowed disparity ``x_left - x_right`` in px (see :func:`disparity_range`).
+    block : (bw, bh) or None
+        Block size in camera px; the blocks are the label runs themselves, so it only bounds
+        ``step``. Default :func:`stripe_size` of the left maps.
+    step : (dx, dy)
+        The window's step along the right row (px), and the row step: only every ``dy``-th
+        row is searched, the others take its block disparity where the label is the same.
+        ``dy`` must not exceed the block height.
+
+    Returns
+    -------
+    disparity : (H, W) float32
+        Block-level disparity in px (the same on a whole run), NaN where none.
+    reason : (H, W) uint8
+        0 matched; the left decode reason where the left pixel is invalid; ``NO_CODE`` where
+        the label is not on the right row; ``DISPARITY_RANGE`` where it is only outside the
+        range.
+    """
+    _check_pair(left, right)
+    if not min_disp < max_disp:
+        raise ValueError(f"min_disp {min_disp} must be below max_disp {max_disp}")
+    _, bh = stripe_size(left) if block is None else block
+    if step[1] > max(1.0, bh):
+        raise ValueError(f"row step {step[1]} exceeds the block height {bh:g} px: "
+                         "whole blocks would be skipped")
+    return _coarse_one_way(left, right, min_disp, max_disp, step)
+
+
+def match_fine(left: dict, right: dict, coarse, mode: str = "precise", **params) -> tuple:
+    """Fine match around a coarse disparity.
+
+    Parameters
+    ----------
+    left, right : dict
+        Rectified decoded maps (``frames`` (F, H, W) too in paper mode).
+    coarse : tuple (disparity, reason) or (H, W) float array
+        Output of :func:`match_coarse`.
+    mode : {'precise', 'paper'}
+        ``'precise'``: sub-pixel disparity from the continuous projector column with a
+        left-right check (:func:`slscan.match_fine.match_precise`, whose keyword
+        parameters ``params`` passes on). ``'paper'``: integer disparity of least SSD of the
+        frame stacks inside the block (:func:`slscan.match_fine.match_paper`).
+
+    Returns
+    -------
+    disparity : (H, W) float32
+        px, NaN where none.
+    cost : (H, W) float32
+        precise: left-right residual in projector px; paper: SSD over the frames (DN²).
+    reason : (H, W) uint8
+        0 valid, else the coarse/decode reason or ``NO_CODE``, ``ROW_MISMATCH``,
+        ``OCCLUDED``, ``DISPARITY_RANGE``.
+    """
+    from . import match_fine as fine
+
+    if isinstance(coarse, tuple):
+        coarse_disp, coarse_reason = coarse
+    else:
+        coarse_disp = np.asarray(coarse)
+        coarse_reason = np.where(np.isfinite(coarse_disp), reasons.VALID, reasons.NO_CODE)
+    coarse_disp = np.asarray(coarse_disp, dtype=np.float32)
+    if coarse_disp.shape != np.shape(left["col_index"]):
+        raise ValueError(f"coarse disparity has shape {coarse_disp.shape}, "
+                         f"expected {np.shape(left['col_index'])}")
+    if mode == "precise":
+        _check_pair(left, right)
+        return fine.match_precise(left, right, coarse_disp, np.asarray(coarse_reason), **params)
+    if mode == "paper":
+        _check_pair(left, right, ("col_index", "row_index", "col_coord", "reason", "frames"))
+        return fine.match_paper(left, right, coarse_disp, np.asarray(coarse_reason), **params)
+    raise ValueError(f"mode must be 'precise' or 'paper', got {mode!r}")

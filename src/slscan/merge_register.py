@@ -1,0 +1,695 @@
+"""Multi-view registration of turntable poses into the left camera frame of pose 0.
+
+Every pose's cloud is in its own left camera frame. The steps:
+
+1. **Levels.** Each cloud is voxel-downsampled to coarse-to-fine levels (sizes from the
+   data: point spacing and part size, see :func:`voxel_levels`), with normals facing the
+   camera and FPFH features at the coarse level.
+2. **Neighbour pairs, global search.** Every pair of consecutive poses (and the last with
+   the first) gets several hypotheses - FPFH correspondences with RANSAC (scored by the
+   features it explains), fast global registration, the identity and, when given, the
+   turntable hint - each refined by coarse point-to-plane ICP with a Tukey kernel and
+   ranked by the fraction of points with a partner within a tight distance.
+3. **Turntable consensus.** All relative motions of a turntable are rotations about one
+   line. The consensus axis and step angle are the ones most neighbour pairs agree with;
+   pairs that disagree are registered again from the consensus prediction (rotation
+   about the axis by the step), so a symmetric part cannot pick a wrong rotation.
+4. **More pairs.** Every other pair whose predicted overlap is large enough is refined by
+   ICP from the prediction; edges inconsistent with the chain of poses are dropped.
+5. **Pose graph** (open3d, Levenberg-Marquardt): the data edges carry point-to-plane
+   information matrices, so a pair that only constrains some directions (two views
+   sharing only a flat strip) adds only those; weak turntable-prediction edges between
+   consecutive poses fill in the rest.
+6. **Multi-view ICP**: each pose against the union of the others, a few sweeps.
+7. **Checks**: a pose is registered when it overlaps the union of the other registered
+   poses well (fraction and RMS); the others are reported and left out, never forced in.
+
+Thresholds are multiples of the voxel sizes (or, for the final Tukey kernel, of the
+robust noise of the residuals), never absolute millimetres. Deterministic: the RANSAC
+draws come from a seeded generator and open3d's random state is seeded.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+reg = o3d.pipelines.registration
+
+DEFAULTS = {
+    "seed": 0,                  # seed of the RANSAC draws and of open3d's random state
+    "coarse_divisions": 40.0,   # coarse voxel = part diagonal / this ...
+    "coarse_spacing": 4.0,      # ... but at least this many point spacings
+    "fine_spacing": 1.5,        # finest ICP voxel = this many point spacings ...
+    "fine_points": 20000,       # ... or coarser, so that a pose has at most ~this many points
+    "fine_levels": 3,           # at most 2**fine_levels between the coarse and fine voxels
+    "corr_factor": 2.0,         # ICP correspondence distance = this * level voxel
+    "min_fitness": 0.2,         # minimum overlap fraction of an accepted edge / pose
+    "max_rmse_ratio": 0.3,      # maximum point-to-plane RMS / d_fine of an accepted edge / pose
+    "feature_ratio": 0.9,       # Lowe ratio test on FPFH matches
+    "ransac_samples": 20000,    # correspondence triplets drawn
+    "global_candidates": 3,     # distinct RANSAC hypotheses refined by ICP
+    "icp_iterations": 30,       # per level
+    "tukey_sigmas": 2.5,        # final Tukey kernel width, in robust noise sigmas
+    "axis_tol_deg": 2.0,        # a pair agrees with the turntable when its axis and angle ...
+    "step_tol_deg": 2.0,        # ... are within these of the consensus
+    "consistency_voxels": 2.0,  # and its centroid displacement within this many coarse voxels
+    "prior_weight": 1e-3,       # turntable-prediction edges, relative to a mean data edge
+    "refine_sweeps": 2,         # multi-view ICP sweeps after the pose graph
+}
+
+
+# ----------------------------------------------------------------------------- clouds
+
+def _to_pcd(points, normals=None):
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    if normals is not None:
+        pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
+    return pcd
+
+
+def _check_clouds(clouds, normals):
+    """Validate shapes; drop non-finite points. Returns lists of float64 arrays."""
+    if len(clouds) < 2:
+        raise ValueError(f"register_poses needs at least 2 clouds, got {len(clouds)}")
+    if normals is not None and len(normals) != len(clouds):
+        raise ValueError(f"{len(normals)} normal arrays for {len(clouds)} clouds")
+    pts_out, nrm_out = [], []
+    for i, c in enumerate(clouds):
+        c = np.asarray(c, np.float64)
+        if c.ndim != 2 or c.shape[1] != 3:
+            raise ValueError(f"cloud {i}: expected shape (N, 3) in mm, got {c.shape}")
+        ok = np.isfinite(c).all(axis=1)
+        n = None
+        if normals is not None and normals[i] is not None:
+            n = np.asarray(normals[i], np.float64)
+            if n.shape != c.shape:
+                raise ValueError(f"cloud {i}: normals shape {n.shape} != points {c.shape}")
+            ok &= np.isfinite(n).all(axis=1)
+            n = n[ok]
+        pts_out.append(c[ok])
+        nrm_out.append(n)
+    return pts_out, nrm_out
+
+
+def point_spacing(points) -> float:
+    """Median nearest-neighbour distance of a cloud (mm); NaN for fewer than 2 points."""
+    if len(points) < 2:
+        return float("nan")
+    return float(np.median(np.asarray(_to_pcd(points).compute_nearest_neighbor_distance())))
+
+
+def _robust_diagonal(points) -> float:
+    """Bounding-box diagonal of the central 98% per axis, so stray points do not inflate it."""
+    lo, hi = np.percentile(points, [1, 99], axis=0)
+    return float(np.linalg.norm(hi - lo))
+
+
+def voxel_levels(clouds, voxel_mm=None, **params):
+    """Coarse-to-fine voxel sizes derived from the clouds.
+
+    Parameters
+    ----------
+    clouds : list of (N_i, 3) float arrays, mm.
+    voxel_mm : float, optional
+        Coarse voxel (global registration, FPFH). Default: ``max(diagonal /
+        coarse_divisions, coarse_spacing * spacing)``, medians over the clouds.
+
+    Returns
+    -------
+    levels : (L,) float64 array, mm, decreasing; ``levels[0]`` is the coarse voxel,
+        ``levels[-1]`` the finest ICP voxel: ``fine_spacing`` point spacings, or coarser
+        so that the median pose keeps about ``fine_points`` points.
+    spacing : float, mm, median point spacing.
+    """
+    p = {**DEFAULTS, **params}
+    usable = [c for c in clouds if len(c) >= 10]
+    if not usable:
+        raise ValueError("no cloud has 10 or more points: nothing to register")
+    spacing = float(np.median([point_spacing(c) for c in usable]))
+    if voxel_mm is None:
+        diag = float(np.median([_robust_diagonal(c) for c in usable]))
+        voxel_mm = max(diag / p["coarse_divisions"], p["coarse_spacing"] * spacing)
+    elif not voxel_mm > 0:
+        raise ValueError(f"voxel_mm must be > 0 mm, got {voxel_mm}")
+    # A surface of N points at spacing s covers ~N s^2: a voxel v keeps ~N (s / v)^2.
+    n_median = float(np.median([len(c) for c in usable]))
+    fine = max(p["fine_spacing"] * spacing, spacing * np.sqrt(n_median / p["fine_points"]),
+               voxel_mm / 2 ** p["fine_levels"])
+    n = max(1, int(np.ceil(np.log2(voxel_mm / fine))) + 1) if fine < voxel_mm else 1
+    return np.geomspace(voxel_mm, min(fine, voxel_mm), n), spacing
+
+
+def _level_cloud(points, normals, voxel):
+    """Voxel-downsampled cloud with unit normals facing the camera (origin of its frame)."""
+    pcd = _to_pcd(points, normals).voxel_down_sample(voxel)
+    if normals is None or not pcd.has_normals():
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=30))
+    else:
+        pcd.normalize_normals()
+    # Camera at the origin: every measured surface faced it, so this orients consistently.
+    pcd.orient_normals_towards_camera_location(np.zeros(3))
+    return pcd
+
+
+def _fpfh(pcd, voxel):
+    return reg.compute_fpfh_feature(
+        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel, max_nn=100))
+
+
+# ----------------------------------------------------------------------------- geometry
+
+def _rotation_deg(r):
+    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _rotvec(r):
+    """Axis * angle (rad) of a rotation matrix, angle in [0, pi]."""
+    return cv2.Rodrigues(np.asarray(r, np.float64))[0].ravel()
+
+
+def _screw(axis, point, angle_deg):
+    """4x4 rotation by ``angle_deg`` about the line through ``point`` along unit ``axis``."""
+    r = cv2.Rodrigues(np.asarray(axis, np.float64) * np.deg2rad(angle_deg))[0]
+    t = np.eye(4)
+    t[:3, :3] = r
+    t[:3, 3] = point - r @ point
+    return t
+
+
+def _discrepancy(a, b, centre):
+    """Rotation (deg) between two transforms, and how far they move ``centre`` apart (mm)."""
+    d = np.linalg.inv(b) @ a
+    return _rotation_deg(d[:3, :3]), float(np.linalg.norm(d[:3, :3] @ centre + d[:3, 3] - centre))
+
+
+def _axis_vector(axis):
+    if isinstance(axis, str):
+        try:
+            return np.eye(3)["xyz".index(axis.lower())]
+        except ValueError:
+            raise ValueError(f"hint axis must be 'x', 'y', 'z' or a 3-vector, got {axis!r}")
+    v = np.asarray(axis, np.float64)
+    if v.shape != (3,) or not np.linalg.norm(v) > 0:
+        raise ValueError(f"hint axis must be 'x', 'y', 'z' or a non-zero 3-vector, got {axis!r}")
+    return v / np.linalg.norm(v)
+
+
+def _kabsch(a, b):
+    """Batched least-squares rigid transforms b ~ R a + t; a, b (K, n, 3) -> (K, 4, 4)."""
+    ca, cb = a.mean(axis=1, keepdims=True), b.mean(axis=1, keepdims=True)
+    h = np.einsum("kni,knj->kij", a - ca, b - cb)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(np.einsum("kji,klj->kil", vt, u)))
+    fix = np.ones((len(a), 3))
+    fix[:, 2] = d
+    r = np.einsum("kji,kj,klj->kil", vt, fix, u)
+    t = np.zeros((len(a), 4, 4))
+    t[:, :3, :3] = r
+    t[:, :3, 3] = cb[:, 0] - np.einsum("kij,kj->ki", r, ca[:, 0])
+    t[:, 3, 3] = 1.0
+    return t
+
+
+# ----------------------------------------------------------------------------- pairs
+
+def _correspondences(source, target, transform, dist):
+    """(source points moved by ``transform``, target points, target normals) of the
+    source points with a target point within ``dist``."""
+    corr = np.asarray(reg.evaluate_registration(source, target, dist, transform).correspondence_set)
+    if len(corr) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3))
+    src = np.asarray(source.points)[corr[:, 0]] @ transform[:3, :3].T + transform[:3, 3]
+    return src, np.asarray(target.points)[corr[:, 1]], np.asarray(target.normals)[corr[:, 1]]
+
+
+def _overlap(source, target, transform, dist):
+    """Fraction of source points with a target point within ``dist`` after ``transform``
+    (source -> target), and the RMS point-to-plane distance (target normals) of those."""
+    if len(source.points) == 0 or len(target.points) == 0:
+        return 0.0, float("nan")
+    src, tgt, nrm = _correspondences(source, target, transform, dist)
+    if len(src) == 0:
+        return 0.0, float("nan")
+    r = np.einsum("ij,ij->i", src - tgt, nrm)
+    return len(src) / len(source.points), float(np.sqrt(np.mean(r * r)))
+
+
+def _pair_overlap(src, tgt, transform, dist):
+    """Symmetric overlap: the smaller fraction of the two directions, the larger RMS."""
+    f1, r1 = _overlap(src, tgt, transform, dist)
+    f2, r2 = _overlap(tgt, src, np.linalg.inv(transform), dist)
+    rmse = float(np.nanmax([r1, r2])) if np.isfinite([r1, r2]).any() else float("nan")
+    return min(f1, f2), rmse
+
+
+def _p2plane_information(source, target, transform, dist):
+    """6x6 information matrix (rotation, translation; target frame) of point-to-plane
+    correspondences: sum of J^T J with J = [p x n, n].
+
+    Why not open3d's get_information_matrix_from_point_clouds: it is point-to-point and
+    claims every direction is constrained; two views sharing only a flat strip constrain
+    three directions, and the pose graph must leave the other three to other edges.
+    """
+    _, tgt, nrm = _correspondences(source, target, transform, dist)
+    j = np.hstack([np.cross(tgt, nrm), nrm])
+    return j.T @ j
+
+
+def _match_features(f_src, f_tgt, ratio):
+    """Feature correspondences passing Lowe's ratio test, as (M, 2) index pairs.
+
+    Why the ratio test: on a body of revolution most FPFH features are alike; only the
+    distinctive ones (edges, attached features) carry information about the rotation.
+    """
+    a = np.asarray(f_src.data, np.float64).T
+    b = np.asarray(f_tgt.data, np.float64).T
+    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T
+    two = np.argsort(d2, axis=1)[:, :2]
+    rows = np.arange(len(a))
+    best, second = d2[rows, two[:, 0]], d2[rows, two[:, 1]]
+    keep = np.sqrt(np.maximum(best, 0)) < ratio * np.sqrt(np.maximum(second, 0))
+    return np.stack([rows[keep], two[keep, 0]], axis=1)
+
+
+def _ransac_guesses(src, tgt, f_src, f_tgt, voxel, p):
+    """Candidate transforms source -> target from RANSAC over FPFH correspondences.
+
+    A hypothesis is scored by the number of feature correspondences it explains (on a
+    nearly symmetric part geometric overlap hardly tells rotations apart; the distinctive
+    features agree only with the right one). Returns the best few distinct hypotheses.
+    """
+    corr = _match_features(f_src, f_tgt, p["feature_ratio"])
+    if len(corr) < 3:
+        return []
+    a = np.asarray(src.points)[corr[:, 0]]
+    b = np.asarray(tgt.points)[corr[:, 1]]
+    rng = np.random.default_rng(int(p["seed"]))
+    inlier = 1.5 * voxel
+    idx = rng.integers(0, len(corr), size=(int(p["ransac_samples"]), 3))
+    ta, tb = a[idx], b[idx]
+    la = np.linalg.norm(ta - ta[:, [1, 2, 0]], axis=2)
+    lb = np.linalg.norm(tb - tb[:, [1, 2, 0]], axis=2)
+    # Rigid motions keep edge lengths; short edges give ill-conditioned rotations.
+    ok = ((np.minimum(la, lb) >= 0.9 * np.maximum(la, lb)).all(axis=1)
+          & (la.min(axis=1) > 2 * inlier))
+    if not ok.any():
+        return []
+    hyp = _kabsch(ta[ok], tb[ok])
+    counts = np.concatenate([
+        (np.linalg.norm(np.einsum("kij,nj->kni", h[:, :3, :3], a) + h[:, None, :3, 3] - b,
+                        axis=2) < inlier).sum(axis=1)
+        for h in np.array_split(hyp, max(1, len(hyp) // 512))])
+    out = []
+    for k in np.argsort(-counts, kind="stable"):
+        if len(out) == p["global_candidates"] or counts[k] < 3:
+            break
+        h = hyp[k]
+        if any(_rotation_deg(h[:3, :3] @ o[:3, :3].T) < 10.0 for o in out):
+            continue  # non-maximum suppression: one candidate per rotation
+        inl = np.linalg.norm(a @ h[:3, :3].T + h[:3, 3] - b, axis=1) < inlier
+        out.append(_kabsch(a[None, inl], b[None, inl])[0])
+    return out
+
+
+def _fgr_guess(src, tgt, f_src, f_tgt, voxel, p):
+    """Fast global registration (Zhou et al. 2016) over the same features."""
+    o3d.utility.random.seed(int(p["seed"]))
+    opt = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=1.5 * voxel)
+    return np.asarray(reg.registration_fgr_based_on_feature_matching(
+        src, tgt, f_src, f_tgt, opt).transformation)
+
+
+def _hint_guesses(src, tgt, steps, hint):
+    """Rotations by +-steps*step_deg about the hinted axis through the mean centroid (the
+    axis position is unknown; the part sits near it, and ICP finds the rest)."""
+    axis = _axis_vector(hint.get("axis", "y"))
+    centre = 0.5 * (src.get_center() + tgt.get_center())
+    return [_screw(axis, centre, s * steps * float(hint["step_deg"])) for s in (1.0, -1.0)]
+
+
+def _icp(src_levels, tgt_levels, levels, init, p, final=True):
+    """Point-to-plane ICP with a Tukey kernel, from the coarse to the fine level.
+
+    Why the kernel: partners across sharp edges and at the view boundaries are not on the
+    same surface; unweighted they bias the weakly constrained directions. At each level the
+    kernel width is the level's voxel; at the end (``final``) it is ``tukey_sigmas`` times
+    the robust (MAD) noise of the finest level's residuals.
+    """
+    t = np.asarray(init, np.float64)
+    crit = reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
+                                      max_iteration=int(p["icp_iterations"]))
+
+    def run(src, tgt, v, k, t):
+        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=float(k)))
+        return reg.registration_icp(src, tgt, p["corr_factor"] * v, t, est, crit).transformation
+
+    for src, tgt, v in zip(src_levels, tgt_levels, levels):
+        t = run(src, tgt, v, v, t)
+    if final:
+        src, tgt, v = src_levels[-1], tgt_levels[-1], levels[-1]
+        s, q, n = _correspondences(src, tgt, t, p["corr_factor"] * v)
+        r = np.einsum("ij,ij->i", s - q, n)
+        if len(r) >= 10:
+            sigma = 1.4826 * np.median(np.abs(r - np.median(r)))
+            t = run(src, tgt, v, max(p["tukey_sigmas"] * sigma, 1e-3 * v), t)
+    return np.asarray(t)
+
+
+class _Poses:
+    """The per-pose level clouds and the ICP / overlap helpers over them."""
+
+    def __init__(self, pts, nrm, levels, p):
+        self.levels, self.p = levels, p
+        self.pcd = [[_level_cloud(pts[k], nrm[k], v) for v in levels] for k in range(len(pts))]
+        # fewer coarse points than this cannot give FPFH features or ICP a chance
+        self.usable = [len(lv[0].points) >= 30 for lv in self.pcd]
+        self.feats = [_fpfh(lv[0], levels[0]) if ok else None
+                      for lv, ok in zip(self.pcd, self.usable)]
+        self.d_fine = p["corr_factor"] * levels[-1]
+
+    def fine(self, k):
+        return self.pcd[k][-1]
+
+    def refine(self, i, j, init):
+        """ICP i -> j from ``init`` over all levels; (transform, fitness, rmse)."""
+        t = _icp(self.pcd[i], self.pcd[j], self.levels, init, self.p)
+        fit, rmse = _pair_overlap(self.fine(i), self.fine(j), t, self.d_fine)
+        return t, fit, rmse
+
+    def global_pair(self, i, j, steps, hint):
+        """Best transform i -> j over global, identity and hinted guesses."""
+        a, b, v = self.pcd[i], self.pcd[j], self.levels
+        guesses = _ransac_guesses(a[0], b[0], self.feats[i], self.feats[j], v[0], self.p)
+        guesses.append(_fgr_guess(a[0], b[0], self.feats[i], self.feats[j], v[0], self.p))
+        guesses.append(np.eye(4))
+        if hint is not None:
+            guesses += _hint_guesses(a[0], b[0], steps, hint)
+        # Cheap ranking after ICP on the two coarsest levels, by a tight overlap (the level
+        # voxel, not the correspondence distance: it tells near-misses from alignment);
+        # the best two go on to the finest level, where the same score decides.
+        nc = min(2, len(v))
+        ranked = []
+        for g in guesses:
+            t = _icp(a[:nc], b[:nc], v[:nc], g, self.p, final=False)
+            ranked.append((_pair_overlap(a[nc - 1], b[nc - 1], t, v[nc - 1])[0], t))
+        ranked.sort(key=lambda r: -r[0])
+        best = None
+        for _, t in ranked[:2]:
+            t = _icp(a[nc - 1:], b[nc - 1:], v[nc - 1:], t, self.p)
+            score = _pair_overlap(a[-1], b[-1], t, v[-1])[0]
+            if best is None or score > best[0]:
+                best = (score, t)
+        t = best[1]
+        return (t, *_pair_overlap(a[-1], b[-1], t, self.d_fine))
+
+    def edge_ok(self, fit, rmse):
+        p = self.p
+        return fit >= p["min_fitness"] and np.isfinite(rmse) and rmse <= p["max_rmse_ratio"] * self.d_fine
+
+    def reject_reason(self, fit, rmse):
+        p = self.p
+        if fit < p["min_fitness"]:
+            return f"overlap {fit:.2f} < min_fitness {p['min_fitness']}"
+        return f"point-to-plane RMS {rmse:.3f} mm > {p['max_rmse_ratio']} * {self.d_fine:.3f} mm"
+
+
+# ----------------------------------------------------------------------------- turntable
+
+def turntable_consensus(relative, axis_tol_deg=2.0, step_tol_deg=2.0):
+    """The rotation axis (line) and step most single-step relative motions agree with.
+
+    Parameters
+    ----------
+    relative : list of (4, 4) float arrays
+        Motions of pose k's frame into pose k+1's (one turntable step each), mm.
+    axis_tol_deg, step_tol_deg : float
+        A motion supports a candidate when its rotation axis is within ``axis_tol_deg`` and
+        its angle within ``step_tol_deg`` of the candidate's.
+
+    Returns
+    -------
+    dict or None
+        ``axis`` (3,) unit vector, ``point`` (3,) mm (a point of the axis line),
+        ``step_deg`` (right-handed about ``axis``), ``inliers`` (indices into ``relative``).
+        None when ``relative`` is empty.
+    """
+    if not relative:
+        return None
+    rv = np.array([_rotvec(t[:3, :3]) for t in relative])
+    ang = np.linalg.norm(rv, axis=1)
+    axes = rv / np.maximum(ang, 1e-12)[:, None]
+    cos_tol = np.cos(np.deg2rad(axis_tol_deg))
+    # A rotation's axis-angle is (a, theta) or (-a, -theta): compare |cos| and signed angles.
+    dots = axes @ axes.T
+    support = (np.abs(dots) >= cos_tol) & (np.abs(np.sign(dots) * ang[None, :] - ang[:, None])
+                                            <= np.deg2rad(step_tol_deg))
+    best = int(np.argmax(support.sum(axis=1)))
+    inl = np.flatnonzero(support[best])
+    sign = np.sign(axes[inl] @ axes[best])
+    axis = (axes[inl] * sign[:, None]).mean(axis=0)
+    axis /= np.linalg.norm(axis)
+    # Point on the axis: (I - R) p = t - (a.t) a for every inlier, least squares.
+    rows, rhs = [], []
+    for k in inl:
+        r, t = relative[k][:3, :3], relative[k][:3, 3]
+        rows.append(np.eye(3) - r)
+        rhs.append(t - axis * (axis @ t))
+    point = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
+    step = float(np.degrees(np.median(ang[inl] * sign)))
+    return {"axis": axis, "point": point, "step_deg": step, "inliers": inl.tolist()}
+
+
+def _chain_poses(n, consecutive, tt):
+    """Initial pose k -> pose 0 transforms along the chain 0, 1, ..., n-1: the accepted
+    consecutive edge where there is one, else one turntable step."""
+    poses = [np.eye(4)]
+    for k in range(1, n):
+        e = consecutive.get(k - 1)
+        step = e if e is not None else _screw(tt["axis"], tt["point"], tt["step_deg"])
+        poses.append(poses[-1] @ np.linalg.inv(step))
+    return poses
+
+
+# ----------------------------------------------------------------------------- the graph
+
+def _optimise(nodes, edges, init, prior, prior_weight, ref):
+    """Pose-graph optimisation over ``nodes``; data edges plus weak prior edges."""
+    index = {k: m for m, k in enumerate(nodes)}
+    graph = reg.PoseGraph()
+    for k in nodes:
+        graph.nodes.append(reg.PoseGraphNode(init[k]))
+    mean_info = np.mean([e["information"] for e in edges], axis=0)
+    for e in edges:
+        graph.edges.append(reg.PoseGraphEdge(index[e["source"]], index[e["target"]],
+                                             e["transform"], e["information"], uncertain=False))
+    for s, t, transform in prior:
+        graph.edges.append(reg.PoseGraphEdge(index[s], index[t], transform,
+                                             prior_weight * mean_info, uncertain=False))
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        reg.global_optimization(
+            graph, reg.GlobalOptimizationLevenbergMarquardt(),
+            reg.GlobalOptimizationConvergenceCriteria(),
+            reg.GlobalOptimizationOption(max_correspondence_distance=1.0,
+                                         edge_prune_threshold=0.0,
+                                         preference_loop_closure=1.0,
+                                         reference_node=index[ref]))
+    to_ref = np.linalg.inv(np.asarray(graph.nodes[index[ref]].pose))
+    out = list(init)
+    for k in nodes:
+        out[k] = to_ref @ np.asarray(graph.nodes[index[k]].pose)
+    return out
+
+
+def _multiview_refine(poses, nodes, ref, data, p):
+    """Each pose against the union of the others (fine level), ``refine_sweeps`` sweeps."""
+    v = data.levels[-1]
+    for _ in range(int(p["refine_sweeps"])):
+        for k in nodes:
+            if k == ref:
+                continue
+            others = o3d.geometry.PointCloud()
+            for m in nodes:
+                if m != k:
+                    others += o3d.geometry.PointCloud(data.fine(m)).transform(poses[m])
+            poses[k] = _icp([data.fine(k)], [others], [v], poses[k], p)
+    return poses
+
+
+def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> dict:
+    """Register turntable poses into the left camera frame of pose 0.
+
+    Parameters
+    ----------
+    clouds : list of (N_i, 3) float arrays
+        Measured points of each pose, mm, in that pose's left camera frame (camera at the
+        origin), in turntable order. Non-finite rows are ignored.
+    normals : list of (N_i, 3) float arrays or None, optional
+        Per-point normals; estimated from the points when absent.
+    voxel_mm : float, optional
+        Coarse voxel size (mm) for the global registration; derived from the data when
+        None (see :func:`voxel_levels`).
+    hint : dict, optional
+        Turntable hint ``{'axis': 'x'|'y'|'z' or 3-vector (camera frame), 'step_deg': float}``.
+        Only seeds extra initial guesses; registration does not need it.
+    **params
+        Overrides of :data:`DEFAULTS`.
+
+    Returns
+    -------
+    dict
+        ``transforms`` (P, 4, 4) float64, pose -> reference (pose 0) left frame, mm; NaN for
+        poses left out. ``registered`` (P,) bool. ``fitness`` (P,) float64: overlap fraction
+        with the other registered poses. ``inlier_rmse_mm`` (P,) float64: RMS point-to-plane
+        distance of those overlapping points. ``reasons`` list of P strings ('' when
+        registered). ``edges`` list of dicts (source, target, kind, accepted, reason,
+        pairwise_fitness, pairwise_rmse_mm, fitness, rmse_mm after the optimisation).
+        ``turntable``: consensus ``axis`` (3,), ``point`` (3,) mm, ``step_deg``,
+        ``loop_closure_deg`` (rotation left after chaining a full turn of neighbour pairs;
+        None unless the poses make a full turn), or None. ``voxel_mm`` coarse voxel,
+        ``levels_mm`` the ICP voxel levels, ``spacing_mm`` point spacing,
+        ``correspondence_mm`` the finest correspondence distance, ``reference`` the pose
+        whose frame is used (0 unless pose 0 itself failed).
+    """
+    p = {**DEFAULTS, **params}
+    unknown = set(params) - set(DEFAULTS)
+    if unknown:
+        raise ValueError(f"unknown register_poses parameters: {sorted(unknown)}")
+    if hint is not None and "step_deg" not in hint:
+        raise ValueError("hint needs 'step_deg' (and optionally 'axis'), e.g. {'axis': 'y', 'step_deg': 45}")
+    pts, nrm = _check_clouds(clouds, normals)
+    n = len(pts)
+    levels, spacing = voxel_levels(pts, voxel_mm, **params)
+    data = _Poses(pts, nrm, levels, p)
+    centre = np.median([data.pcd[k][0].get_center() for k in range(n) if data.usable[k]], axis=0)
+    tol_mm = p["consistency_voxels"] * levels[0]
+    edges = {}
+
+    def add(i, j, kind, t, fit, rmse, reason=""):
+        ok = t is not None and data.edge_ok(fit, rmse) and not reason
+        if t is not None and not reason and not ok:
+            reason = data.reject_reason(fit, rmse)
+        edges[(i, j)] = dict(source=i, target=j, kind=kind, accepted=ok, fitness=fit,
+                             rmse_mm=rmse, transform=t, reason=reason)
+
+    # 2. neighbours, global search
+    neighbours = [(k, k + 1) for k in range(n - 1)] + ([(n - 1, 0)] if n > 2 else [])
+    for i, j in neighbours:
+        if not (data.usable[i] and data.usable[j]):
+            add(i, j, "neighbour", None, 0.0, np.nan, "too few points")
+            continue
+        add(i, j, "neighbour", *data.global_pair(i, j, j - i if j > i else 1, hint))
+
+    # 3. turntable consensus over the accepted single steps; re-register the others
+    single = [(k, edges[(k, k + 1)]["transform"]) for k in range(n - 1) if edges[(k, k + 1)]["accepted"]]
+    tt = turntable_consensus([t for _, t in single], p["axis_tol_deg"], p["step_tol_deg"])
+    if tt is None:  # no single step registered: nothing to chain the poses with
+        return _result(n, [None] * n, edges, data, spacing, 0, None, p)
+    inliers = {single[m][0] for m in tt["inliers"]} if single else set()
+    step = _screw(tt["axis"], tt["point"], tt["step_deg"])
+    full_turn = n > 2 and abs(abs(tt["step_deg"]) * n - 360.0) < 0.5 * abs(tt["step_deg"])
+    for k in range(n - 1):
+        e = edges[(k, k + 1)]
+        if k in inliers or not (data.usable[k] and data.usable[k + 1]):
+            continue
+        add(k, k + 1, "neighbour", *data.refine(k, k + 1, step))
+        e = edges[(k, k + 1)]
+        if e["accepted"] and max(np.divide(_discrepancy(e["transform"], step, centre),
+                                           (p["axis_tol_deg"], tol_mm))) > 1:
+            e.update(accepted=False, reason="disagrees with the turntable axis and step")
+    consecutive = {k: edges[(k, k + 1)]["transform"] for k in range(n - 1)
+                   if edges[(k, k + 1)]["accepted"]}
+    init = _chain_poses(n, consecutive, tt)
+    loop_deg = None
+    if full_turn and len(consecutive) == n - 1 and edges[(n - 1, 0)]["accepted"]:
+        loop = init[n - 1] @ np.linalg.inv(edges[(n - 1, 0)]["transform"])
+        loop_deg = _rotation_deg(loop[:3, :3])
+
+    # 4. every other pair (and the cyclic one) from the chain's prediction
+    for i in range(n):
+        for j in range(i + 1, n):
+            done = any(e["accepted"] for e in (edges.get((i, j)), edges.get((j, i))) if e)
+            if done or not (data.usable[i] and data.usable[j]):
+                continue
+            pred = np.linalg.inv(init[j]) @ init[i]
+            if _pair_overlap(data.pcd[i][0], data.pcd[j][0], pred, p["corr_factor"] * levels[0])[0] \
+                    < p["min_fitness"]:
+                continue
+            add(i, j, "loop", *data.refine(i, j, pred))
+    # 4b. loop consistency: an edge must agree with the chain (within the tolerances)
+    for (i, j), e in edges.items():
+        if e["accepted"] and j != i + 1:
+            pred = np.linalg.inv(init[j]) @ init[i]
+            if max(np.divide(_discrepancy(e["transform"], pred, centre),
+                             (p["axis_tol_deg"], tol_mm))) > 1:
+                e.update(accepted=False, reason="inconsistent with the chain of neighbour pairs")
+
+    accepted = [e for e in edges.values() if e["accepted"]]
+    nodes = sorted({e["source"] for e in accepted} | {e["target"] for e in accepted})
+    if not nodes:
+        return _result(n, [None] * n, edges, data, spacing, 0, tt, p, loop_deg)
+    ref = 0 if 0 in nodes else nodes[0]
+    for e in accepted:
+        e["information"] = _p2plane_information(data.fine(e["source"]), data.fine(e["target"]),
+                                                e["transform"], data.d_fine)
+    # 5. pose graph with weak turntable edges between consecutive nodes
+    ring = nodes + ([nodes[0]] if full_turn and len(nodes) > 2 else [])
+    prior = [(s, t, np.linalg.inv(init[t]) @ init[s]) for s, t in zip(ring[:-1], ring[1:])]
+    poses = _optimise(nodes, accepted, init, prior, p["prior_weight"], ref)
+    # 6. multi-view ICP
+    poses = _multiview_refine(poses, nodes, ref, data, p)
+    poses = [poses[k] if k in nodes else None for k in range(n)]
+    return _result(n, poses, edges, data, spacing, ref, tt, p, loop_deg)
+
+
+def _result(n, poses, edges, data, spacing, ref, tt, p, loop_deg=None):
+    """Per-pose overlap with the union of the others; edge residuals after optimisation."""
+    connected = [poses[k] is not None and data.usable[k] for k in range(n)]
+    fitness = np.zeros(n)
+    rmse = np.full(n, np.nan)
+    # Two passes: a pose that fails is taken out of the union the others are checked against.
+    registered = list(connected)
+    for _ in range(2):
+        for k in range(n):
+            if not connected[k]:
+                continue
+            others = o3d.geometry.PointCloud()
+            for m in range(n):
+                if m != k and registered[m]:
+                    others += o3d.geometry.PointCloud(data.fine(m)).transform(poses[m])
+            fitness[k], rmse[k] = ((0.0, np.nan) if len(others.points) == 0 else
+                                   _overlap(data.fine(k), others, poses[k], data.d_fine))
+        registered = [connected[k] and data.edge_ok(fitness[k], rmse[k]) for k in range(n)]
+    reasons = [""] * n
+    for k in range(n):
+        if not data.usable[k]:
+            reasons[k] = "too few points"
+        elif not connected[k]:
+            reasons[k] = "no accepted registration to any other pose"
+        elif not registered[k]:
+            reasons[k] = "after optimisation: " + data.reject_reason(fitness[k], rmse[k])
+    if sum(registered) == 1:  # a lone reference registered nothing
+        registered = [False] * n
+        reasons = [r or "no other pose registered" for r in reasons]
+    transforms = np.full((n, 4, 4), np.nan)
+    for k in range(n):
+        if registered[k]:
+            transforms[k] = poses[k]
+    edge_out = []
+    for e in edges.values():
+        s, t = e["source"], e["target"]
+        out = {key: e[key] for key in ("source", "target", "kind", "accepted", "reason")}
+        out["pairwise_fitness"], out["pairwise_rmse_mm"] = float(e["fitness"]), float(e["rmse_mm"])
+        out["fitness"], out["rmse_mm"] = np.nan, np.nan
+        if registered[s] and registered[t]:
+            rel = np.linalg.inv(poses[t]) @ poses[s]
+            out["fitness"], out["rmse_mm"] = _pair_overlap(data.fine(s), data.fine(t), rel, data.d_fine)
+        edge_out.append(out)
+    turntable = None if tt is None else {
+        "axis": tt["axis"].tolist(), "point": tt["point"].tolist(), "step_deg": tt["step_deg"],
+        "loop_closure_deg": loop_deg}
+    return dict(transforms=transforms, registered=np.array(registered), fitness=fitness,
+                inlier_rmse_mm=rmse, reasons=reasons, edges=edge_out, turntable=turntable,
+                voxel_mm=float(data.levels[0]), levels_mm=[float(v) for v in data.levels],
+                spacing_mm=spacing, correspondence_mm=float(data.d_fine), reference=ref)

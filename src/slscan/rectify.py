@@ -1,0 +1,262 @@
+"""Rectification: make epipolar lines image rows, and carry decoded maps onto that grid.
+
+The rectified grid ("rect") has the raw grid's size; ``P1``/``P2`` share one focal length and,
+for a near-parallel rig, one principal point (``CALIB_ZERO_DISPARITY``), so disparity =
+x_left - x_right and depth Z = -P2[0, 3] / disparity. A converging rig gets principal
+points cx1 != cx2 instead (see :func:`rectification`): then Z = -P2[0, 3] / (disparity -
+(cx1 - cx2)), which ``Q`` encodes. The maps are rect -> raw lookups (for every rectified pixel, where
+to read the raw image), as ``cv2.remap`` wants them.
+
+Decoded maps are remapped with exact bilinear weights in float64 rather than ``cv2.remap``,
+whose fixed-point weights (1/32 px) would add a few thousandths of a pixel to the disparity,
+and so that an interpolated coordinate never blends a valid pixel with an invalid one.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from . import reasons
+from .errors import SlscanError
+
+_RECT_KEYS = ("R1", "R2", "P1", "P2", "Q")
+
+
+def rectification(calib: dict, alpha: float = -1.0, zero_disparity: bool | None = None) -> dict:
+    """Rectifying rotations and projections of a stereo calibration (``cv2.stereoRectify``).
+
+    Parameters
+    ----------
+    calib : dict
+        ``K1 D1 K2 D2 R T image_size`` (see :mod:`slscan.calibrate`).
+    alpha : float
+        OpenCV's free scaling. -1 (default) keeps the cameras' focal length, so a rectified
+        pixel is about a raw pixel; 0 zooms until no rectified pixel lies outside either
+        raw image (strong distortion makes that a large zoom), 1 shrinks until every raw
+        pixel is kept.
+    zero_disparity : bool or None
+        True: one principal point for both views (``CALIB_ZERO_DISPARITY``), so disparity
+        is f * b / Z. False: OpenCV shifts the principal points apart (cx1 != cx2) to keep
+        both views on the grid; disparity then carries the constant offset cx1 - cx2 (``Q``
+        accounts for it). None (default): zero disparity unless it puts the two raw image
+        centres more than half the width apart on the rectified grid (each a quarter of the
+        width off centre), which happens on strongly converging rigs: the GSoC statue rig
+        (25 deg) puts them 1336 px apart on a 1920 px grid, and the part would leave it.
+
+    Returns
+    -------
+    rect : dict
+        ``R1 R2`` (3, 3) float64, ``P1 P2`` (3, 4) float64 px, ``Q`` (4, 4) float64,
+        ``roi1 roi2`` (x, y, w, h) int: the all-valid part of each rectified image.
+
+    Raises
+    ------
+    SlscanError
+        For a rig whose cameras are stacked vertically (slscan matches along rows).
+    """
+    T = np.asarray(calib["T"], np.float64).ravel()
+    if abs(T[1]) > abs(T[0]):
+        raise SlscanError(f"the cameras are above each other (T = {np.round(T, 2).tolist()} mm, "
+                          "|Ty| > |Tx|): slscan matches along image rows and needs a side-by-side rig")
+    size = tuple(int(v) for v in calib["image_size"])
+    K1, D1, K2, D2 = (_f64(calib[k]) for k in ("K1", "D1", "K2", "D2"))
+
+    def rectify(flags):
+        return cv2.stereoRectify(K1, D1, K2, D2, size, _f64(calib["R"]), T.reshape(3, 1),
+                                 flags=flags, alpha=float(alpha), newImageSize=size)
+
+    res = rectify(cv2.CALIB_ZERO_DISPARITY)
+    if zero_disparity is None:
+        centre = np.array([[[(size[0] - 1) / 2, (size[1] - 1) / 2]]])
+        xl = cv2.undistortPoints(centre, K1, D1, R=res[0], P=res[2]).ravel()[0]
+        xr = cv2.undistortPoints(centre, K2, D2, R=res[1], P=res[3]).ravel()[0]
+        zero_disparity = abs(xl - xr) <= size[0] / 2
+    if not zero_disparity:
+        res = rectify(0)
+    R1, R2, P1, P2, Q, roi1, roi2 = res
+    return {"R1": R1, "R2": R2, "P1": P1, "P2": P2, "Q": Q,
+            "roi1": tuple(int(v) for v in roi1), "roi2": tuple(int(v) for v in roi2)}
+
+
+def rectify_maps(calib: dict) -> tuple:
+    """Rect -> raw lookup maps of both cameras.
+
+    Parameters
+    ----------
+    calib : dict
+        A calibration; its ``R1 R2 P1 P2`` are used when present, else computed with
+        :func:`rectification` (default alpha).
+
+    Returns
+    -------
+    left_map_x, left_map_y, right_map_x, right_map_y : (H, W) float32, raw px
+        For rectified pixel (y, x), the raw pixel to read (pixel centres at integers).
+    """
+    rect = calib if all(k in calib for k in _RECT_KEYS) else {**calib, **rectification(calib)}
+    size = tuple(int(v) for v in calib["image_size"])
+    maps = []
+    for K, D, R, P in (("K1", "D1", "R1", "P1"), ("K2", "D2", "R2", "P2")):
+        mx, my = cv2.initUndistortRectifyMap(_f64(calib[K]), _f64(calib[D]), _f64(rect[R]),
+                                             _f64(rect[P]), size, cv2.CV_32FC1)
+        maps += [mx, my]
+    return tuple(maps)
+
+
+def remap_decoded(decoded: dict, map_x: np.ndarray, map_y: np.ndarray,
+                  nearest: tuple = ()) -> dict:
+    """Carry one camera's decoded maps from its raw grid onto the rectified grid.
+
+    Parameters
+    ----------
+    decoded : dict of name -> (..., H_raw, W_raw) ndarray
+        Decoded maps (see :mod:`slscan.decode`). How each is resampled follows its dtype
+        and name:
+
+        * float: bilinear; NaN where any of the 4 raw neighbours with a non-zero weight is
+          NaN (never a blend of a valid and an invalid pixel); NaN outside the raw image.
+        * ``reason`` (or a name ending in ``_reason``): nearest; ``OUTSIDE_VIEW`` outside.
+        * signed integers (stripe indices, labels): nearest; -1 outside.
+        * bool: nearest; False outside.
+        * unsigned integers (images such as ``white``): bilinear, rounded; 0 outside.
+
+        Entries that are not arrays pass through unchanged.
+    map_x, map_y : (H, W) float32
+        Rect -> raw lookup from :func:`rectify_maps`.
+    nearest : tuple of str
+        Names of further unsigned-integer arrays to resample nearest (labels, not images).
+
+    Returns
+    -------
+    rectified : dict
+        The same names on the (H, W) rectified grid, same dtypes; a ``reason`` array is
+        added (VALID / OUTSIDE_VIEW) when ``decoded`` has none.
+    """
+    map_x = np.asarray(map_x, np.float64)
+    map_y = np.asarray(map_y, np.float64)
+    if map_x.shape != map_y.shape or map_x.ndim != 2:
+        raise ValueError(f"map_x {map_x.shape} and map_y {map_y.shape} must be one (H, W) shape")
+    raw_shape = next((v.shape[-2:] for v in decoded.values() if isinstance(v, np.ndarray)), None)
+    if raw_shape is None:
+        raise ValueError("decoded holds no arrays to remap")
+    s = _Sampler(map_x, map_y, raw_shape)
+    out = {}
+    for name, value in decoded.items():
+        if not isinstance(value, np.ndarray):
+            out[name] = value
+            continue
+        if value.shape[-2:] != raw_shape:
+            raise ValueError(f"decoded[{name!r}] is {value.shape[-2:]} but the other maps are "
+                             f"{raw_shape}: all maps of one camera share its raw grid")
+        kind = value.dtype.kind
+        if name == "reason" or name.endswith("_reason"):
+            out[name] = s.nearest(value, reasons.OUTSIDE_VIEW)
+        elif kind == "f":
+            out[name] = s.bilinear(value).astype(value.dtype)
+        elif kind == "b":
+            out[name] = s.nearest(value, False)
+        elif kind == "i" or (kind == "u" and name in nearest):
+            out[name] = s.nearest(value, -1 if kind == "i" else 0)
+        elif kind == "u":
+            info = np.iinfo(value.dtype)
+            img = s.bilinear(value.astype(np.float64))
+            out[name] = np.clip(np.rint(np.nan_to_num(img, nan=0.0)), info.min, info.max).astype(value.dtype)
+        else:
+            raise ValueError(f"decoded[{name!r}] has dtype {value.dtype}, which cannot be remapped")
+    if "reason" not in out:
+        out["reason"] = np.where(s.inside, reasons.VALID, reasons.OUTSIDE_VIEW).astype(np.uint8)
+    return out
+
+
+def remap_stack(frames: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
+    """Rectify a stack of frames (for the paper mode's SSD match).
+
+    Parameters
+    ----------
+    frames : (F, H_raw, W_raw) uint8 or uint16
+    map_x, map_y : (H, W) float32
+        Rect -> raw lookup from :func:`rectify_maps`.
+
+    Returns
+    -------
+    rectified : (F, H, W), dtype of ``frames``
+        Bilinear (``cv2.remap``); 0 outside the raw image.
+    """
+    frames = np.asarray(frames)
+    if frames.ndim != 3:
+        raise ValueError(f"frames must be (F, H, W), got shape {frames.shape}")
+    mx = np.asarray(map_x, np.float32)
+    my = np.asarray(map_y, np.float32)
+    return np.stack([cv2.remap(f, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                               borderValue=0) for f in frames])
+
+
+def truth_disparity(depth_raw: np.ndarray, calib: dict) -> np.ndarray:
+    """Disparity on the rectified grid from a depth map on the raw left grid (for benches).
+
+    Parameters
+    ----------
+    depth_raw : (H, W) float
+        Left camera Z in mm at each raw left pixel, NaN where no surface.
+    calib : dict
+        Calibration with rectification (``R1 P1 P2``; computed when absent).
+
+    Returns
+    -------
+    disparity : (H, W) float32, px
+        x_left - x_right on the rectified grid; NaN where there is no surface or the depth's
+        four raw neighbours are not all known. At depth steps the bilinear depth blends the
+        two sides over one pixel.
+    """
+    rect = calib if all(k in calib for k in _RECT_KEYS) else {**calib, **rectification(calib)}
+    lx, ly, _, _ = rectify_maps(rect)
+    z_raw = _Sampler(lx.astype(np.float64), ly.astype(np.float64), depth_raw.shape).bilinear(
+        np.asarray(depth_raw, np.float64))
+    P1, P2, R1 = _f64(rect["P1"]), _f64(rect["P2"]), _f64(rect["R1"])
+    h, w = lx.shape
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    ray = np.stack([(x - P1[0, 2]) / P1[0, 0], (y - P1[1, 2]) / P1[1, 1], np.ones_like(x)], -1)
+    # the raw depth is Z in the original left frame: scale the rectified ray to match it
+    z_rect = z_raw / (ray @ R1[:, 2])
+    return (P1[0, 2] - P2[0, 2] - P2[0, 3] / z_rect).astype(np.float32)
+
+
+# -- resampling kernel -------------------------------------------------------------------------
+
+class _Sampler:
+    """Precomputed neighbours and weights of one rect -> raw lookup."""
+
+    def __init__(self, map_x: np.ndarray, map_y: np.ndarray, raw_shape):
+        h, w = (int(v) for v in raw_shape)
+        if h < 2 or w < 2:
+            raise ValueError(f"raw grid {h} x {w} is too small to interpolate")
+        # inside: all four bilinear neighbours exist
+        self.inside = (np.isfinite(map_x) & np.isfinite(map_y) & (map_x >= 0) & (map_x <= w - 1)
+                       & (map_y >= 0) & (map_y <= h - 1))
+        x = np.where(self.inside, map_x, 0.0)
+        y = np.where(self.inside, map_y, 0.0)
+        self.x0 = np.clip(np.floor(x).astype(np.intp), 0, w - 2)
+        self.y0 = np.clip(np.floor(y).astype(np.intp), 0, h - 2)
+        self.fx = x - self.x0
+        self.fy = y - self.y0
+        self.xn = np.clip(np.rint(x).astype(np.intp), 0, w - 1)
+        self.yn = np.clip(np.rint(y).astype(np.intp), 0, h - 1)
+
+    def bilinear(self, img: np.ndarray) -> np.ndarray:
+        x0, y0, fx, fy = self.x0, self.y0, self.fx, self.fy
+        out = 0.0
+        for dy, wy in ((0, 1 - fy), (1, fy)):
+            for dx, wx in ((0, 1 - fx), (1, fx)):
+                w = wx * wy
+                # A NaN neighbour makes the result NaN (no valid/invalid blend); one that
+                # gets no weight (an exact pixel position) is not a neighbour at all.
+                out = out + np.where(w > 0, w * img[..., y0 + dy, x0 + dx], 0.0)
+        return np.where(self.inside, out, np.nan)
+
+    def nearest(self, img: np.ndarray, fill) -> np.ndarray:
+        out = img[..., self.yn, self.xn]
+        return np.where(self.inside, out, np.asarray(fill, img.dtype))
+
+
+def _f64(a) -> np.ndarray:
+    return np.asarray(a, np.float64)

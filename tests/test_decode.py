@@ -1,0 +1,243 @@
+"""Decode: synthetic camera views with a known camera -> projector mapping."""
+
+import numpy as np
+import pytest
+
+from slscan import reasons
+from slscan._decode_edges import transition_bits
+from slscan._decode_synth import render_views
+from slscan.decode import MODE_INVERSE, MODE_NONE, MODE_THRESHOLD, decode
+from slscan.patterns import gray_encode, make_pattern_set, paper_sequence, stripe_edges, stripe_index
+
+H, W = 240, 320
+SHADOW = (20, 60, 30, 90)     # y0, y1, x0, x1
+BRIGHT = (150, 190, 200, 250)
+PAPER = make_pattern_set()    # 7 + 7 bits, stripes 854/128 x 480/128, white black first
+OPENCV = make_pattern_set(1280, 800, 11, 10, 1, 1, sequence=(
+    [f"x{k}{i}" for k in range(10, -1, -1) for i in ("", "i")]
+    + [f"y{k}{i}" for k in range(9, -1, -1) for i in ("", "i")] + ["white", "black"]))
+
+
+def _view(pset, **kw):
+    return render_views(pset, H, W, noise_dn=1.5, shadow_box=SHADOW, bright_box=BRIGHT, **kw)
+
+
+@pytest.fixture(scope="module")
+def paper_view():
+    return _view(PAPER)
+
+
+@pytest.fixture(scope="module")
+def paper_decoded(paper_view):
+    return decode(paper_view["frames"], PAPER)
+
+
+def _far_from_edges(true, pset, axis, min_px=1.0):
+    """Pixels more than ``min_px`` camera px from a stripe boundary (local gradient)."""
+    edges = stripe_edges(pset, axis)
+    gy, gx = np.gradient(true)
+    to_edge = np.abs(true[..., None] - edges[None, None, :]).min(axis=-1)
+    return to_edge / np.hypot(gx, gy) > min_px
+
+
+def _scores(view, dec, pset):
+    """Per axis: fraction of the lit, unsaturated pixels away from boundaries with the true
+    stripe, and the RMS / max coordinate error over all lit pixels with a coordinate."""
+    seen = view["lit"] & ~view["saturated"]
+    out = {}
+    for ax, key, name in (("x", "u", "col"), ("y", "v", "row")):
+        true = view[key]
+        far = seen & _far_from_edges(true, pset, ax)
+        right = dec[name + "_index"] == stripe_index(np.floor(true), pset.stripe_px(ax))
+        err = (dec[name + "_coord"] - true)[seen & np.isfinite(dec[name + "_coord"])]
+        out[ax] = {"index": right[far].mean(), "rms": np.sqrt(np.mean(err ** 2)),
+                   "max": np.abs(err).max(), "coord_fraction": np.isfinite(dec[name + "_coord"])[far].mean()}
+    return out
+
+
+def test_transition_bit_is_the_one_gray_bit_that_changes():
+    n = 1000
+    bits = transition_bits(n)
+    m = np.arange(n - 1)
+    assert np.array_equal(gray_encode(m) ^ gray_encode(m + 1), 1 << bits)
+
+
+def test_paper_set_indices_and_coordinates(paper_view, paper_decoded):
+    sc = _scores(paper_view, paper_decoded, PAPER)
+    for ax in "xy":
+        assert sc[ax]["index"] >= 0.995, sc
+        assert sc[ax]["coord_fraction"] >= 0.97, sc     # stripes at shadows have one edge
+        # minified view (2.4 projector px per camera px): ~0.04 px RMS measured
+        assert sc[ax]["rms"] <= 0.1, sc
+    assert paper_decoded["quality"]["x"]["mode"] == MODE_INVERSE
+    assert paper_decoded["quality"]["noise_dn"] == pytest.approx(1.5, rel=0.15)
+
+
+def test_magnified_view_is_a_hundredth_of_a_projector_pixel():
+    """About 4 camera px per projector px (the paper's rig): the crossings are sharp."""
+    view = _view(PAPER, u_range=(300, 380), v_range=(200, 260))
+    sc = _scores(view, decode(view["frames"], PAPER), PAPER)
+    for ax in "xy":
+        assert sc[ax]["index"] >= 0.995 and sc[ax]["rms"] <= 0.03, sc
+
+
+def test_output_types(paper_decoded):
+    d = paper_decoded
+    for k, dt in (("col_index", np.int16), ("row_index", np.int16), ("col_coord", np.float32),
+                  ("row_coord", np.float32), ("contrast", np.float32), ("reason", np.uint8),
+                  ("row_reason", np.uint8), ("white", np.uint8)):
+        assert d[k].dtype == dt and d[k].shape == (H, W), k
+    bad = d["reason"] > 0
+    assert np.all(d["col_index"][bad] == -1) and np.all(np.isnan(d["col_coord"][bad]))
+    # a coordinate never leaves its pixel's stripe (but for float32 rounding)
+    s = d["col_index"]
+    ok = np.isfinite(d["col_coord"])
+    edges = stripe_edges(PAPER, "x")
+    assert np.all(d["col_coord"][ok] >= edges[s[ok]] - 1e-3)
+    assert np.all(d["col_coord"][ok] <= edges[s[ok] + 1] + 1e-3)
+
+
+def test_reasons_in_shadow_and_saturated_patch(paper_view, paper_decoded):
+    r = paper_decoded["reason"]
+    y0, y1, x0, x1 = SHADOW
+    inside = r[y0 + 2:y1 - 2, x0 + 2:x1 - 2]
+    # all rejected; the odd pixel whose noise passes the shadow test fails its bits instead
+    assert np.all(inside != reasons.VALID) and np.mean(inside == reasons.SHADOW) >= 0.99
+    y0, y1, x0, x1 = BRIGHT
+    assert np.all(r[y0:y1, x0:x1] == reasons.SATURATED)
+    # the shadow mask agrees with the truth almost everywhere (penumbra pixels differ)
+    assert ((r == reasons.SHADOW) == ~paper_view["lit"]).mean() >= 0.99
+    assert np.count_nonzero(r == reasons.VALID) / r.size >= 0.93
+
+
+def test_low_contrast_and_out_of_range_and_outliers(paper_view):
+    frames = paper_view["frames"].copy()
+    # interreflection-like: pattern and inverse both near their mean (10 % modulation left)
+    box = (slice(100, 130), slice(20, 60))
+    f = frames[:, box[0], box[1]].astype(np.float32)
+    for k in range(7):
+        p, i = PAPER.index(f"x{k}"), PAPER.index(f"x{k}i")
+        m = 0.5 * (f[p] + f[i])
+        f[p], f[i] = m + 0.1 * (f[p] - m), m - 0.1 * (f[p] - m)
+    frames[:, box[0], box[1]] = np.rint(f).astype(np.uint8)
+    # a code the projector does not have: 7 bits, 7 px stripes leave codes of stripes >= 122
+    pset = make_pattern_set(854, 480, 7, 7, 7, 4)
+    g = int(gray_encode(125))
+    oor = (slice(200, 215), slice(20, 40))
+    for k in range(7):
+        hi, lo = (PAPER.index(f"x{k}"), PAPER.index(f"x{k}i"))[::1 if g >> k & 1 else -1]
+        frames[hi, oor[0], oor[1]], frames[lo, oor[0], oor[1]] = 180, 20
+    # one isolated wrong pixel in the middle of a stripe: flip the top bit
+    y = 120
+    x = 100 + int(np.argmax(_far_from_edges(paper_view["u"], PAPER, "x", 3.0)[y, 100:]))
+    p, i = PAPER.index("x6"), PAPER.index("x6i")
+    frames[p, y, x], frames[i, y, x] = frames[i, y, x], frames[p, y, x]
+    d = decode(frames, pset)
+    r = d["reason"]
+    assert np.mean(r[102:128, 22:58] == reasons.LOW_CONTRAST) >= 0.99
+    assert np.all(r[202:213, 22:38] == reasons.OUT_OF_RANGE)
+    assert r[y, x] == reasons.INCONSISTENT
+    assert np.all(r[y - 1:y + 2, x - 2:x] == reasons.VALID)
+
+
+def test_no_inverses_is_flagged_lower_quality():
+    pset = make_pattern_set(inverses=False)
+    view = _view(pset)
+    d = decode(view["frames"], pset)
+    assert d["quality"]["x"]["mode"] == MODE_THRESHOLD == d["quality"]["y"]["mode"]
+    assert any("inverse" in n for n in d["quality"]["notes"])
+    sc = _scores(view, d, pset)
+    for ax in "xy":
+        assert sc[ax]["index"] >= 0.995 and sc[ax]["rms"] <= 0.15, sc
+
+
+def test_no_row_code():
+    pset = make_pattern_set(bits_y=0, sequence=paper_sequence(7, 0))
+    view = _view(pset)
+    d = decode(view["frames"], pset)
+    assert np.all(d["row_index"] == -1) and np.all(np.isnan(d["row_coord"]))
+    assert d["quality"]["y"]["mode"] == MODE_NONE
+    assert any("no row code" in n for n in d["quality"]["notes"])
+    assert set(np.unique(d["row_reason"])) <= {reasons.VALID, reasons.SHADOW, reasons.SATURATED}
+    seen = view["lit"] & ~view["saturated"]
+    far = seen & _far_from_edges(view["u"], pset, "x")
+    assert np.mean(d["col_index"][far] == stripe_index(np.floor(view["u"][far]), pset.stripe_px_x)) >= 0.995
+
+
+@pytest.mark.parametrize("drop", [("black",), ("white", "black")])
+def test_missing_white_or_black_frames(drop):
+    pset = make_pattern_set(sequence=[n for n in paper_sequence() if n not in drop])
+    view = _view(pset)
+    d = decode(view["frames"], pset)
+    notes = " ".join(d["quality"]["notes"])
+    assert all(f"no {name} frame" in notes for name in drop)
+    sc = _scores(view, d, pset)
+    for ax in "xy":
+        assert sc[ax]["index"] >= 0.995 and sc[ax]["rms"] <= 0.1, sc
+    y0, y1, x0, x1 = SHADOW
+    assert np.mean(d["reason"][y0 + 2:y1 - 2, x0 + 2:x1 - 2] == reasons.SHADOW) >= 0.99
+
+
+def test_opencv_pattern_set():
+    """11 + 10 bits, 1 px stripes, white and black last; ~3 camera px per projector px."""
+    view = _view(OPENCV, u_range=(500, 600), v_range=(300, 380))
+    d = decode(view["frames"], OPENCV)
+    sc = _scores(view, d, OPENCV)
+    for ax in "xy":
+        assert sc[ax]["index"] >= 0.995 and sc[ax]["rms"] <= 0.05, sc
+    assert d["quality"]["x"]["stripes"] == 1280
+
+
+def test_uint16_frames_match_uint8():
+    view = _view(PAPER, dtype=np.uint16)
+    d = decode(view["frames"], PAPER)
+    assert d["white"].dtype == np.uint16
+    assert d["quality"]["saturation_dn"] == 4095
+    y0, y1, x0, x1 = BRIGHT
+    assert np.all(d["reason"][y0:y1, x0:x1] == reasons.SATURATED)
+    sc = _scores(view, d, PAPER)
+    for ax in "xy":
+        assert sc[ax]["index"] >= 0.995 and sc[ax]["rms"] <= 0.1, sc
+
+
+def test_bands_and_threads_do_not_change_the_result(paper_view, paper_decoded):
+    d = decode(paper_view["frames"], PAPER, band_rows=37, threads=1)
+    for k in ("col_index", "row_index", "reason", "row_reason", "white", "contrast"):
+        assert np.array_equal(d[k], paper_decoded[k]), k
+    for k in ("col_coord", "row_coord"):
+        assert np.array_equal(d[k], paper_decoded[k], equal_nan=True), k
+
+
+def test_extrapolation_covers_more_within_the_stripe(paper_view, paper_decoded):
+    d = decode(paper_view["frames"], PAPER, extrapolate=True)
+    n_with = np.isfinite(d["col_coord"]).sum()
+    n_without = np.isfinite(paper_decoded["col_coord"]).sum()
+    assert n_with > n_without
+    assert paper_decoded["quality"]["x"]["extrapolated_fraction_of_valid"] == 0
+    assert d["quality"]["x"]["extrapolated_fraction_of_valid"] > 0
+    # the extra pixels border shadow and saturation: worse, but never beyond their stripe
+    extra = np.isfinite(d["col_coord"]) & np.isnan(paper_decoded["col_coord"])
+    err = np.abs(d["col_coord"] - paper_view["u"])[extra & paper_view["lit"]]
+    assert np.sqrt(np.mean(err ** 2)) < PAPER.stripe_px_x / 2
+
+
+@pytest.mark.parametrize("frames,match", [
+    (np.zeros((29, 8, 8), np.uint8), "29 frames but the pattern sequence has 30"),
+    (np.zeros((30, 8), np.uint8), "dims"),
+    (np.zeros((30, 8, 8), np.float32), "uint8 or uint16"),
+    (np.zeros((30, 1, 8), np.uint8), "too small"),
+])
+def test_bad_frames_raise(frames, match):
+    with pytest.raises(ValueError, match=match):
+        decode(frames, PAPER)
+
+
+def test_bad_parameters_and_sets_raise():
+    frames = np.zeros((30, 8, 8), np.uint8)
+    with pytest.raises(ValueError, match="unknown decode parameter"):
+        decode(frames, PAPER, n_sgima=3)
+    holey = make_pattern_set(sequence=[n for n in paper_sequence() if n != "x3"])
+    with pytest.raises(ValueError, match="x3"):
+        decode(np.zeros((29, 8, 8), np.uint8), holey)
+    with pytest.raises(ValueError, match="PatternSet"):
+        decode(frames, {"bits_x": 7})

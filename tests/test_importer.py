@@ -1,0 +1,65 @@
+"""The OpenCV structured_light importer on the real GSoC statue capture, and self-calibration."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slscan.archive import archive_problems, open_archive
+from slscan.calibfile import read_calibration_file
+from slscan.decode import decode
+from slscan.evaluate_real import plane_noise
+from slscan.images import read_gray
+from slscan.importers.opencv import import_opencv, opencv_pattern_set
+from slscan.selfcal import refine_if_needed
+
+REAL = Path("/work/shared/real/statue_front")
+
+
+@pytest.fixture(scope="module")
+def imported(tmp_path_factory):
+    out = tmp_path_factory.mktemp("real") / "statue_front"
+    res = import_opencv(REAL / "images_statue_front_side.yaml", REAL / "calibrationParameters.yml",
+                        (1280, 800), out)
+    return out, res
+
+
+def test_import_writes_a_valid_archive_with_cam2_left(imported):
+    out, res = imported
+    assert archive_problems(out) == []
+    assert (res["left"], res["right"]) == ("cam2", "cam1")
+    assert "needs refining" in res["why"] and not res["calibration_fits"]
+    # the archive holds the originals in order: frame 0 of its left camera is cam2's first image
+    np.testing.assert_array_equal(read_gray(out / "poses/pose00/left/000.jpg"),
+                                  read_gray(REAL / "statue_front_side/pattern_cam2_im1.jpg"))
+
+
+def test_refined_calibration_passes_the_epipolar_check(imported):
+    out, _ = imported
+    arc = open_archive(out)
+    pset = opencv_pattern_set(1280, 800)
+    assert arc.pset.sequence == pset.sequence
+    maps = [decode(np.stack([read_gray(p) for p in arc.frame_paths("pose00", cam)]), pset)
+            for cam in ("left", "right")]
+    calib = read_calibration_file(out / "calib/calibration.yml")
+    refined, rep = refine_if_needed(calib, [tuple(maps)], pset, mode="auto")
+    assert not rep["check_before"][0]["ok"] and rep["check_before"][0]["rms_row_px"] > 5
+    assert rep["status"] == "refined", rep["reason"]
+    assert rep["check_after"][0]["ok"]
+    assert rep["check_after"][0]["rms_row_px"] <= 0.5
+    assert np.linalg.norm(refined["T"]) == pytest.approx(np.linalg.norm(calib["T"]), rel=1e-9)
+    # refining what now fits is not needed
+    again, rep2 = refine_if_needed(refined, [tuple(maps)], pset, mode="auto")
+    assert rep2["status"] == "not needed" and again is refined
+
+
+def test_plane_noise_of_a_noisy_plane():
+    rng = np.random.default_rng(0)
+    y, x = np.mgrid[0:90, 0:90].astype(float)
+    z = 500 + 0.3 * x - 0.2 * y
+    pts = np.stack([x, y, z + rng.normal(0, 0.1, z.shape)], -1)
+    pts[:9, :9] = np.nan                        # one tile without points
+    res = plane_noise(pts, window=9, min_valid=0.9)
+    assert res["n_windows"] == 99
+    # 81 points, 3 plane parameters: the residual RMS is sigma * sqrt(78 / 81)
+    assert res["median_mm"] == pytest.approx(0.1 * np.sqrt(78 / 81), rel=0.1)

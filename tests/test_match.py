@@ -1,0 +1,196 @@
+"""Coarse and fine matching on a ray-cast synthetic rectified scene (tests/match_scene.py)."""
+
+import cv2
+import numpy as np
+import pytest
+
+from slscan import match, reasons
+from match_scene import matchable, scene
+
+RANGE = (60.0, 160.0)  # the scene's disparities are 84-120 px
+
+
+@pytest.fixture(scope="module")
+def sc():
+    return scene(frames=True)
+
+
+@pytest.fixture(scope="module")
+def coarse(sc):
+    return match.match_coarse(sc["left"], sc["right"], *RANGE)
+
+
+def _occluded(s):
+    return s["lit"] & ~s["seen_by_right"] & (s["left"]["reason"] == reasons.VALID)
+
+
+# -- disparity range ------------------------------------------------------------------------
+def test_disparity_range_from_P2_and_Q_agree_with_f_b_over_z():
+    K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
+    R = cv2.Rodrigues(np.array([0.01, -0.05, 0.002]))[0]
+    T = np.array([[-120.0], [0.5], [1.0]])
+    for flags in (cv2.CALIB_ZERO_DISPARITY, 0):
+        R1, R2, P1, P2, Q, *_ = cv2.stereoRectify(K, np.zeros(5), K, np.zeros(5), (640, 480),
+                                                  R, T, flags=flags, alpha=0)
+        lo_p, hi_p = match.disparity_range(P1, P2, 300.0, 800.0)
+        lo_q, hi_q = match.disparity_range(P1, Q, 300.0, 800.0)
+        assert (lo_p, hi_p) == pytest.approx((lo_q, hi_q), rel=1e-9)
+        f, b = P1[0, 0], np.linalg.norm(T)
+        shift = P1[0, 2] - P2[0, 2]
+        assert hi_p == pytest.approx(f * b / 300.0 + shift, rel=1e-6)
+        assert lo_p == pytest.approx(f * b / 800.0 + shift, rel=1e-6)
+
+
+@pytest.mark.parametrize("z", [(0.0, 500.0), (600.0, 500.0), (-1.0, 2.0)])
+def test_disparity_range_rejects_bad_depths(z):
+    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    with pytest.raises(ValueError, match="z_min"):
+        match.disparity_range(P1, P1, *z)
+
+
+def test_disparity_range_rejects_vertical_rig():
+    P1 = np.array([[800.0, 0, 320, 0], [0, 800, 240, 0], [0, 0, 1, 0]])
+    P2 = P1.copy()
+    P2[1, 3] = -800.0 * 120
+    with pytest.raises(ValueError, match="vertical"):
+        match.disparity_range(P1, P2, 300, 800)
+
+
+# -- coarse ---------------------------------------------------------------------------------
+def test_stripe_size_is_the_stripe_width_in_camera_px(sc):
+    bw, bh = match.stripe_size(sc["left"])
+    # projector 854 px / 128 stripes = 6.67 px, the camera sees ~1.4 projector px per px
+    assert 3.0 <= bw <= 6.5
+    assert 1.5 <= bh <= 4.0
+
+
+def test_coarse_finds_the_block_within_a_stripe(sc, coarse):
+    disp, why = coarse
+    m = matchable(sc, *RANGE)
+    bw, _ = match.stripe_size(sc["left"])
+    ok = m & (why == reasons.VALID)
+    assert ok.sum() >= 0.99 * m.sum()
+    err = np.abs(disp - sc["disparity"])[ok]
+    assert np.mean(err <= bw) >= 0.995
+    assert disp.dtype == np.float32 and why.dtype == np.uint8
+
+
+def test_coarse_carries_left_decode_reasons(sc, coarse):
+    _, why = coarse
+    bad = sc["left"]["reason"] != reasons.VALID
+    assert np.array_equal(why[bad], sc["left"]["reason"][bad])
+    assert np.all(why[~np.isfinite(coarse[0])] != reasons.VALID)
+
+
+def test_coarse_flags_out_of_range_blocks(sc):
+    disp, why = match.match_coarse(sc["left"], sc["right"], 60.0, 110.0)
+    plate = matchable(sc, *RANGE) & (sc["disparity"] > 115)  # the plate: d = 120 px
+    assert plate.sum() > 1000
+    assert np.mean(why[plate] == reasons.DISPARITY_RANGE) > 0.99
+    assert np.nanmax(disp) <= 110.0
+
+
+def test_coarse_row_step_inherits_block_disparity(sc, coarse):
+    disp2, why2 = match.match_coarse(sc["left"], sc["right"], *RANGE, step=(1, 2))
+    both = (why2 == reasons.VALID) & (coarse[1] == reasons.VALID)
+    assert both.sum() > 0.9 * (coarse[1] == reasons.VALID).sum()
+    bw, _ = match.stripe_size(sc["left"])
+    assert np.mean(np.abs(disp2 - coarse[0])[both] <= bw) > 0.99
+    with pytest.raises(ValueError, match="block height"):
+        match.match_coarse(sc["left"], sc["right"], *RANGE, step=(1, 40))
+
+
+def test_coarse_rejects_bad_input(sc):
+    with pytest.raises(ValueError, match="min_disp"):
+        match.match_coarse(sc["left"], sc["right"], 100.0, 50.0)
+    small = {k: v[:10] for k, v in sc["right"].items() if k != "frames"}
+    with pytest.raises(ValueError, match="shape"):
+        match.match_coarse(sc["left"], small, *RANGE)
+    with pytest.raises(ValueError, match="lack"):
+        match.match_coarse(sc["left"], {"col_index": sc["right"]["col_index"]}, *RANGE)
+
+
+# -- precise fine match ---------------------------------------------------------------------
+@pytest.mark.parametrize("kw", [{}, {"proj_f": -850.0}, {"bits": (7, 0)},
+                                {"plate": (-60.0, 40.0, -50.0, 40.0, 470.0)}],
+                         ids=["default", "mirrored projector", "no row code", "small step"])
+def test_precise_accuracy_coverage_and_occlusion(kw):
+    s = scene(noise=0.05, **kw)
+    c = match.match_coarse(s["left"], s["right"], *RANGE)
+    disp, cost, why = match.match_fine(s["left"], s["right"], c)
+    m = matchable(s, *RANGE)
+    ok = m & (why == reasons.VALID)
+    err = (disp - s["disparity"])[ok]
+    assert ok.sum() >= 0.97 * m.sum()
+    assert np.sqrt(np.mean(err ** 2)) <= 0.1
+    assert np.mean(np.abs(err) > 1.0) <= 0.005
+    occ = _occluded(s)
+    assert occ.sum() > 1000
+    assert np.mean(why[occ] != reasons.VALID) >= 0.999
+    # the few accepted are pixels on the visibility edge, still measured right
+    accepted = occ & (why == reasons.VALID)
+    assert np.all(np.abs(disp - s["disparity"])[accepted] < 1.0)
+    assert np.all(np.isfinite(disp) == (why == reasons.VALID))
+    assert np.all(cost[ok] >= 0) and np.isnan(cost[why != reasons.VALID]).all()
+    assert disp.dtype == cost.dtype == np.float32
+
+
+def test_precise_flags_row_mismatch(sc, coarse):
+    right = dict(sc["right"])
+    right["row_coord"] = right["row_coord"].copy()
+    right["row_coord"][:, 100:200] += 20.0  # rows that disagree by five stripes
+    disp, _, why = match.match_fine(sc["left"], right, coarse)
+    m = matchable(sc, *RANGE)
+    x_right = np.arange(disp.shape[1])[None, :] - sc["disparity"]
+    hit = m & (x_right > 102) & (x_right < 198)
+    assert hit.sum() > 1000
+    assert np.mean(why[hit] == reasons.ROW_MISMATCH) > 0.95
+    assert np.isnan(disp[why == reasons.ROW_MISMATCH]).all()
+
+
+def test_precise_carries_coarse_reasons(sc, coarse):
+    _, _, why = match.match_fine(sc["left"], sc["right"], coarse)
+    failed = coarse[1] != reasons.VALID
+    assert np.array_equal(why[failed], coarse[1][failed])
+
+
+def test_precise_range_check(sc, coarse):
+    disp, _, why = match.match_fine(sc["left"], sc["right"], coarse, min_disp=60.0, max_disp=110.0)
+    assert np.nanmax(disp) <= 110.0
+    plate = matchable(sc, *RANGE) & (sc["disparity"] > 115)
+    assert np.mean(why[plate] == reasons.DISPARITY_RANGE) > 0.99
+
+
+# -- paper fine match -----------------------------------------------------------------------
+def test_paper_gives_integer_disparities_inside_the_block(sc, coarse):
+    disp, cost, why = match.match_fine(sc["left"], sc["right"], coarse, mode="paper")
+    m = matchable(sc, *RANGE)
+    ok = m & (why == reasons.VALID)
+    assert ok.sum() >= 0.97 * m.sum()
+    assert np.array_equal(disp[ok], np.round(disp[ok]))
+    bw, _ = match.stripe_size(sc["left"])
+    err = np.abs(disp - sc["disparity"])[ok]
+    assert np.mean(err <= bw) > 0.99
+    assert np.all(cost[ok] >= 0)
+    # the right pixel it picked carries the left pixel's column stripe
+    ys, xs = np.nonzero(ok)
+    xr = (xs - disp[ys, xs]).astype(int)
+    assert np.mean(sc["right"]["col_index"][ys, xr] == sc["left"]["col_index"][ys, xs]) > 0.999
+
+
+def test_match_fine_rejects_bad_input(sc, coarse):
+    with pytest.raises(ValueError, match="mode"):
+        match.match_fine(sc["left"], sc["right"], coarse, mode="sgm")
+    with pytest.raises(ValueError, match="coarse"):
+        match.match_fine(sc["left"], sc["right"], coarse[0][:5])
+    no_frames = {k: v for k, v in sc["left"].items() if k != "frames"}
+    with pytest.raises(ValueError, match="frames"):
+        match.match_fine(no_frames, sc["right"], coarse, mode="paper")
+
+
+def test_precise_does_not_depend_on_banding_or_threads(sc, coarse):
+    ref = match.match_fine(sc["left"], sc["right"], coarse, rows_per_band=sc["left"]["reason"].shape[0])
+    for kw in ({"rows_per_band": 7}, {"rows_per_band": 16, "threads": 2}):
+        got = match.match_fine(sc["left"], sc["right"], coarse, **kw)
+        for a, b in zip(ref, got):
+            assert np.array_equal(a, b, equal_nan=True)

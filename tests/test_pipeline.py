@@ -1,0 +1,121 @@
+"""The DAG end to end on the tiny simulated archive: outputs, frames, reruns, schedulers."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+import zarr
+
+from conftest import REPO, slscan
+from slscan.evaluate import distances_to_mesh, read_mesh
+from slscan.ply import read_ply
+
+STORES = ("ingest", "decode", "calibrate", "rectify", "match_coarse", "match_fine", "fill",
+          "triangulate", "merge")
+
+
+def digests(results: Path) -> dict:
+    return {s: zarr.open_group(str(results / "work" / f"{s}.zarr"), mode="r").attrs["content_digest"]
+            for s in STORES}
+
+
+def snakemake(results: Path, archive: Path, *extra, configfile=REPO / "config.yaml", check=True):
+    cmd = [sys.executable, "-m", "snakemake", "--snakefile", str(REPO / "Snakefile"),
+           "--directory", str(results.parent.parent), "--cores", "2",
+           "--configfile", str(configfile),
+           "--config", f"archives=[\"{archive}\"]", f"results=\"{results.parent}\"", *extra]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    if check and r.returncode != 0:
+        raise AssertionError(r.stdout[-3000:] + r.stderr[-3000:])
+    return r
+
+
+def planned_jobs(text: str) -> set:
+    """Rule names in snakemake's 'Job stats' table of a dry run."""
+    lines = text[text.index("Job stats:"):].splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.startswith("---")) + 1
+    jobs = set()
+    for ln in lines[start:]:
+        if not ln.strip() or ln.startswith("total"):
+            break
+        jobs.add(ln.split()[0])
+    return jobs
+
+
+def test_user_visible_outputs(tiny_results):
+    for rel in ("calibration.yml", "merged.ply", "merged_mesh.ply", "poses.yaml", "report/index.html",
+                "clouds/pose00.ply", "clouds/pose01.ply"):
+        assert (tiny_results / rel).is_file(), rel
+    assert not list(tiny_results.rglob("*.tmp-*"))
+
+
+def test_ply_is_in_the_left_camera_frame(tiny_results, tiny_archive):
+    """The per-pose cloud lies on the true mesh placed in the left camera frame."""
+    R1 = zarr.open_group(str(tiny_results / "work" / "calibrate.zarr"), mode="r")["R1"][...]
+    for pose in ("pose00", "pose01"):
+        c = read_ply(tiny_results / "clouds" / f"{pose}.ply")
+        pts = np.column_stack([c["x"], c["y"], c["z"]])[c["filled"] == 0]
+        verts, tris = read_mesh(Path(str(tiny_archive) + ".truth") / "meshes" / f"{pose}.ply")
+        d = distances_to_mesh(pts, verts, tris)
+        assert len(pts) > 5000
+        # 320 x 240 px: one px of disparity is ~3 mm of depth here, so sub-mm is a real fit
+        assert np.sqrt(np.mean(d ** 2)) < 0.8, np.sqrt(np.mean(d ** 2))
+        # the same points in the rectified frame (x_rect = R1 x_left) would be far off the mesh
+        d_rect = distances_to_mesh(pts @ R1.T, verts, tris)
+        assert np.median(d_rect) > 5 * np.median(d), (np.median(d_rect), np.median(d))
+
+
+def test_rerun_is_a_noop(tiny_results, tiny_archive):
+    r = snakemake(tiny_results, tiny_archive, "--dry-run")
+    assert "Nothing to be done" in r.stdout + r.stderr
+
+
+def test_changing_a_fill_parameter_reruns_only_fill_and_later(tiny_results, tiny_archive, tmp_path):
+    cfg = yaml.safe_load((REPO / "config.yaml").read_text())
+    cfg["fill"]["max_hole_px"] = 7
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(cfg))
+    r = snakemake(tiny_results, tiny_archive, "--dry-run", configfile=tmp_path / "config.yaml")
+    jobs = planned_jobs(r.stdout + r.stderr)
+    assert {"fill", "triangulate", "merge", "report"} <= jobs
+    assert not jobs & {"ingest", "decode", "calibrate", "rectify", "match_coarse", "match_fine"}, jobs
+
+
+def test_rerun_gives_the_same_bytes(tiny_results, tiny_archive, tmp_path):
+    again = tmp_path / "results" / "tiny"
+    slscan("run", tiny_archive, "--results", again.parent)
+    assert digests(again) == digests(tiny_results)
+    for pose in ("pose00", "pose01"):
+        assert (again / "clouds" / f"{pose}.ply").read_bytes() == (tiny_results / "clouds" / f"{pose}.ply").read_bytes()
+
+
+def test_distributed_cluster_gives_the_same_bytes(tiny_results, tmp_path):
+    from distributed import LocalCluster
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        out = tmp_path / "decode.zarr"
+        r = subprocess.run([sys.executable, str(REPO / "stages" / "decode.py"),
+                            "--ingest", str(tiny_results / "work" / "ingest.zarr"), "--store", str(out),
+                            "--params", str(REPO / "tests" / "decode_params.yaml")],
+                           capture_output=True, text=True, env={**os.environ, "SLSCAN_DASK_SCHEDULER": cluster.scheduler_address},
+                           timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+    assert zarr.open_group(str(out), mode="r").attrs["content_digest"] == digests(tiny_results)["decode"]
+
+
+def test_killed_stage_recovers(tiny_results, tiny_archive, tmp_path):
+    """SIGKILL part-way through the DAG; the next run completes and equals an uninterrupted one."""
+    results = tmp_path / "results"
+    cmd = [sys.executable, "-m", "slscan.cli", "run", str(tiny_archive), "--results", str(results)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    work = results / "tiny" / "work"
+    while time.time() < deadline and not (work / "decode.zarr").exists():
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    slscan("run", tiny_archive, "--results", results)
+    assert digests(results / "tiny") == digests(tiny_results)

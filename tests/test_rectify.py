@@ -1,0 +1,230 @@
+"""Calibration files, rectification, remapping decoded maps onto the rectified grid."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from slscan import reasons
+from slscan.calibfile import read_calibration_file, write_calibration_file
+from slscan.errors import SlscanError
+from slscan.rectify import (rectification, rectify_maps, remap_decoded, remap_stack,
+                            truth_disparity)
+
+REAL = Path("/work/shared/real/statue_front/calibrationParameters.yml")
+
+
+def _calib(w=320, h=240):
+    return {
+        "K1": np.array([[400.0, 0, 161.0], [0, 401.0, 118.0], [0, 0, 1]]),
+        "D1": np.array([-0.1, 0.05, 1e-3, -5e-4, 0.0]),
+        "K2": np.array([[402.0, 0, 158.0], [0, 402.5, 122.0], [0, 0, 1]]),
+        "D2": np.array([-0.08, 0.03, -4e-4, 6e-4, 0.0]),
+        "R": cv2.Rodrigues(np.deg2rad([0.4, 12.0, -0.3]))[0],
+        "T": np.array([-118.0, 1.5, 11.0]),
+        "image_size": (w, h),
+        "rms": 0.07,
+    }
+
+
+def _rect_rows(calib, rect, pts):
+    """Rectified (x, y) of 3D left-frame points in both cameras."""
+    out = []
+    for K, D, Rr, P, (rv, t) in (("K1", "D1", "R1", "P1", (np.zeros(3), np.zeros(3))),
+                                  ("K2", "D2", "R2", "P2", (cv2.Rodrigues(calib["R"])[0], calib["T"]))):
+        raw = cv2.projectPoints(pts, rv, t, calib[K], calib[D])[0]
+        out.append(cv2.undistortPoints(raw, calib[K], calib[D], R=rect[Rr], P=rect[P],
+                                       criteria=(cv2.TERM_CRITERIA_COUNT, 50, 0)).reshape(-1, 2))
+    return out
+
+
+# -- files -------------------------------------------------------------------------------------
+
+def test_real_calibration_file_loads_and_rectifies():
+    calib = read_calibration_file(REAL)
+    assert calib["image_size"] == (1920, 1280)
+    assert calib["K1"][0, 0] == pytest.approx(2968.6235389751396)
+    assert calib["D2"].shape == (5,) and calib["rms"] == pytest.approx(0.81485, abs=1e-5)
+    np.testing.assert_allclose(calib["T"], [-1338.1573859355547, -68.725695023467424, 453.45777062926101])
+    rect = rectification(calib)
+    # a point in front of the rig lands on one row in both rectified views
+    pts = np.array([[0.0, 0, 1500], [-200, 150, 1800], [250, -100, 1400]])
+    left, right = _rect_rows(calib, rect, pts)
+    np.testing.assert_allclose(left[:, 1], right[:, 1], atol=1e-3)
+    # the rig converges by 25 deg: the principal points are shifted apart to keep the part
+    # on the grid; depth from Q matches
+    assert rect["P1"][0, 2] != rect["P2"][0, 2]
+    d = left[:, 0] - right[:, 0]
+    xyz = cv2.perspectiveTransform(np.column_stack([left, d])[None], rect["Q"])[0]
+    np.testing.assert_allclose(xyz @ rect["R1"], pts, atol=0.05)   # back into the left frame
+    lx, ly, rx, ry = rectify_maps({**calib, **rect})
+    assert lx.shape == (1280, 1920) and lx.dtype == np.float32
+    # the map takes a rectified pixel back to where the point is in the raw image
+    raw = cv2.projectPoints(pts[:1], np.zeros(3), np.zeros(3), calib["K1"], calib["D1"])[0].ravel()
+    xi, yi = np.rint(left[0]).astype(int)        # nearest rectified pixel: within a pixel
+    np.testing.assert_allclose([lx[yi, xi], ly[yi, xi]], raw, atol=1.0)
+
+
+@pytest.mark.parametrize("suffix", [".yml", ".xml"])
+def test_round_trip(tmp_path, suffix):
+    calib = _calib()
+    path = write_calibration_file(tmp_path / f"calibration{suffix}", calib)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"calibration{suffix}"]  # no temp left
+    back = read_calibration_file(path)
+    for key in ("K1", "D1", "K2", "D2", "R", "T"):
+        np.testing.assert_allclose(back[key], calib[key], rtol=1e-12, err_msg=key)
+    assert back["image_size"] == (320, 240) and back["rms"] == pytest.approx(0.07)
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    rect = rectification(calib)
+    for key in ("R1", "R2", "P1", "P2", "Q"):
+        np.testing.assert_allclose(fs.getNode(key).mat(), rect[key], err_msg=key)
+    fs.release()
+
+
+def _write(path, entries):
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    for key, value in entries.items():
+        fs.write(key, value)
+    fs.release()
+    return path
+
+
+def test_both_key_styles(tmp_path):
+    c = _calib()
+    opencv_sample = _write(tmp_path / "intrinsics.yml", {
+        "M1": c["K1"], "D1": c["D1"].reshape(1, -1), "M2": c["K2"], "D2": c["D2"].reshape(1, -1),
+        "R": c["R"], "T": c["T"].reshape(3, 1)})
+    with pytest.raises(SlscanError, match="no image size"):
+        read_calibration_file(opencv_sample)
+    a = read_calibration_file(opencv_sample, image_size=(320, 240))
+    with pytest.raises(SlscanError, match="for 320 x 240 px images but the frames are 640 x 480"):
+        read_calibration_file(_write(tmp_path / "sized.yml", {
+            "M1": c["K1"], "D1": c["D1"], "M2": c["K2"], "D2": c["D2"], "R": c["R"], "T": c["T"],
+            "image_width": 320, "image_height": 240}), image_size=(640, 480))
+    structured_light = _write(tmp_path / "calibrationParameters.yml", {
+        "cam1_intrinsics": c["K1"], "cam1_distorsion": c["D1"].reshape(1, -1),
+        "cam2_intrinsics": c["K2"], "cam2_distorsion": c["D2"].reshape(1, -1),
+        "R": c["R"], "T": c["T"].reshape(3, 1), "cam1_size": np.array([320, 240])})
+    b = read_calibration_file(structured_light)
+    for key in ("K1", "D1", "K2", "D2", "R", "T"):
+        np.testing.assert_allclose(a[key], c[key], err_msg=key)
+        np.testing.assert_allclose(b[key], c[key], err_msg=key)
+    assert b["image_size"] == (320, 240)
+
+
+def test_bad_files_name_the_key(tmp_path):
+    c = _calib()
+    good = {"K1": c["K1"], "D1": c["D1"], "K2": c["K2"], "D2": c["D2"], "R": c["R"], "T": c["T"],
+            "image_width": 320, "image_height": 240}
+    no_t = _write(tmp_path / "no_t.yml", {k: v for k, v in good.items() if k != "T"})
+    with pytest.raises(SlscanError, match=r"no_t.yml: no T"):
+        read_calibration_file(no_t)
+    bad_k = _write(tmp_path / "bad_k.yml", {**good, "K2": np.eye(4)})
+    with pytest.raises(SlscanError, match=r"bad_k.yml: K2 has shape \(4, 4\)"):
+        read_calibration_file(bad_k)
+    bad_r = _write(tmp_path / "bad_r.yml", {**good, "R": 2 * np.eye(3)})
+    with pytest.raises(SlscanError, match="R is not a rotation"):
+        read_calibration_file(bad_r)
+    garbage = tmp_path / "garbage.yml"
+    garbage.write_text("%YAML:1.0\nK1: [1, 2\n  :: nonsense {{\n")
+    with pytest.raises(SlscanError, match="garbage.yml"):
+        read_calibration_file(garbage)
+    with pytest.raises(SlscanError, match="not found"):
+        read_calibration_file(tmp_path / "missing.yml")
+
+
+# -- rectification ---------------------------------------------------------------------------
+
+def test_rectification_aligns_rows_and_keeps_the_grid():
+    calib = _calib()
+    rect = rectification(calib)
+    assert rect["P1"][0, 2] == rect["P2"][0, 2]          # zero disparity: one principal point
+    assert rect["P2"][0, 3] < 0                          # right camera on the right
+    rng = np.random.default_rng(0)
+    pts = np.column_stack([rng.uniform(-60, 60, 50), rng.uniform(-40, 40, 50), rng.uniform(400, 700, 50)])
+    left, right = _rect_rows(calib, rect, pts)
+    np.testing.assert_allclose(left[:, 1], right[:, 1], atol=1e-4)
+    # Z = -P2[0, 3] / disparity in the rectified left frame
+    z_rect = (pts @ rect["R1"].T)[:, 2]
+    np.testing.assert_allclose(-rect["P2"][0, 3] / (left[:, 0] - right[:, 0]), z_rect, rtol=1e-6)
+    maps = rectify_maps({**calib, **rect})
+    assert all(m.shape == (240, 320) and m.dtype == np.float32 for m in maps)
+
+
+def test_vertical_rig_is_refused():
+    with pytest.raises(SlscanError, match="above each other"):
+        rectification({**_calib(), "T": np.array([2.0, -120.0, 0.0])})
+
+
+def test_truth_disparity_of_a_plane():
+    calib = _calib()
+    rect = {**calib, **rectification(calib)}
+    h, w = 240, 320
+    # a fronto-parallel plane Z = 500 in the left raw frame
+    depth = np.full((h, w), 500.0, np.float32)
+    depth[:, :40] = np.nan
+    disp = truth_disparity(depth, rect)
+    assert disp.shape == (h, w) and disp.dtype == np.float32
+    lx, ly, _, _ = rectify_maps(rect)
+    ok = np.isfinite(disp)
+    assert ok.mean() > 0.5 and not ok[lx < 39].any()
+    # back to 3D with Q: every point on the plane
+    xyz = cv2.reprojectImageTo3D(np.where(ok, disp, 0).astype(np.float32), rect["Q"])[ok]
+    np.testing.assert_allclose((xyz @ rect["R1"])[:, 2], 500.0, rtol=1e-4)
+
+
+# -- remapping ---------------------------------------------------------------------------------
+
+def _decoded(h=40, w=50):
+    y, x = np.mgrid[0:h, 0:w]
+    coord = (3.0 * x + 0.5 * y).astype(np.float32)
+    coord[10, 20] = np.nan
+    reason = np.zeros((h, w), np.uint8)
+    reason[10, 20] = reasons.LOW_CONTRAST
+    return {"col_coord": coord, "col_index": (x // 4).astype(np.int16),
+            "reason": reason, "white": (x * 5).astype(np.uint8), "lit": x < 25,
+            "quality": "inverse"}
+
+
+def test_remap_decoded_interpolates_and_propagates_nan():
+    dec = _decoded()
+    y, x = np.mgrid[0:40, 0:50].astype(np.float32)
+    mx, my = x + 0.25, y + 0.5                      # read a quarter px right, half px down
+    out = remap_decoded(dec, mx, my)
+    c = out["col_coord"]
+    assert c.dtype == np.float32 and out["quality"] == "inverse"
+    expect = 3.0 * mx + 0.5 * my
+    finite = np.isfinite(c)
+    np.testing.assert_allclose(c[finite], expect[finite], atol=1e-4)
+    # NaN exactly where one of the four neighbours is the NaN pixel (10, 20), or outside
+    nan_expected = np.zeros((40, 50), bool)
+    nan_expected[9:11, 19:21] = True
+    nan_expected[-1, :] = nan_expected[:, -1] = True  # reads beyond the last row / column
+    np.testing.assert_array_equal(~finite, nan_expected)
+    assert out["reason"][-1, 5] == reasons.OUTSIDE_VIEW and out["reason"][5, 5] == reasons.VALID
+    assert out["col_index"][-1, 5] == -1 and out["col_index"].dtype == np.int16
+    assert out["col_index"][5, 13] == dec["col_index"][6, 13]      # nearest: 5.5 rounds to 6
+    assert out["white"].dtype == np.uint8 and out["white"][5, 10] == 51   # 5 * 10.25, rounded
+    assert out["lit"].dtype == bool and not out["lit"][-1, 3]
+
+
+def test_remap_decoded_identity_and_outside():
+    dec = _decoded()
+    y, x = np.mgrid[0:40, 0:50].astype(np.float32)
+    same = remap_decoded(dec, x, y)
+    for key in ("col_coord", "col_index", "reason", "white", "lit"):
+        np.testing.assert_array_equal(same[key], dec[key], err_msg=key)
+    far = remap_decoded({k: v for k, v in dec.items() if k != "reason"}, x - 100, y)
+    assert (far["reason"] == reasons.OUTSIDE_VIEW).all() and np.isnan(far["col_coord"]).all()
+    with pytest.raises(ValueError, match="share its raw grid"):
+        remap_decoded({**dec, "white": dec["white"][:-1]}, x, y)
+
+
+def test_remap_stack():
+    frames = np.random.default_rng(0).integers(0, 65535, (3, 40, 50)).astype(np.uint16)
+    y, x = np.mgrid[0:40, 0:50].astype(np.float32)
+    out = remap_stack(frames, x, y)
+    assert out.dtype == np.uint16 and out.shape == (3, 40, 50)
+    np.testing.assert_array_equal(out, frames)
+    assert (remap_stack(frames, x + 100, y) == 0).all()
