@@ -10,12 +10,16 @@ DEMO_ARCHIVE ?= data/sim-vessel
 
 setup: $(VENV)/.installed
 
-# open3d's wheel links against libusb-1.0; install the Debian package when it is missing
+# open3d's wheel links against libusb-1.0, and the report is checked in Debian's chromium:
+# install the Debian packages when they are missing
 $(VENV)/.installed: pyproject.toml
-	@if ! ldconfig -p | grep -q 'libusb-1.0.so.0'; then \
-	  echo "installing libusb-1.0-0 (needed by open3d)"; \
+	@pkgs=""; \
+	ldconfig -p | grep -q 'libusb-1.0.so.0' || pkgs="$$pkgs libusb-1.0-0"; \
+	command -v chromium >/dev/null || pkgs="$$pkgs chromium"; \
+	if [ -n "$$pkgs" ]; then \
+	  echo "installing Debian packages:$$pkgs"; \
 	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
-	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libusb-1.0-0; \
+	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq $$pkgs; \
 	fi
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
@@ -28,6 +32,7 @@ $(DEMO_ARCHIVE)/rig.yaml: | setup
 demo: setup $(DEMO_ARCHIVE)/rig.yaml
 	$(BIN)/slscan validate $(DEMO_ARCHIVE)
 	$(BIN)/slscan run $(DEMO_ARCHIVE) --results results
+	$(BIN)/python -m slscan.report.browser results/$(notdir $(DEMO_ARCHIVE))/report/index.html results/$(notdir $(DEMO_ARCHIVE))/report_screenshot.png
 
 test: setup
 	$(BIN)/python -m pytest -q

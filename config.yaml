@@ -5,9 +5,8 @@ mode: precise       # precise | paper
 dask:
   scheduler: threads
 calibrate:
-  alpha: 0
-  outlier_factor: 3.0
-  min_views: 5
+  alpha: -1
+  refine_extrinsics: auto
 decode:
   n_sigma: 3.0
   min_modulation: 0.2

@@ -36,5 +36,10 @@ def bench_of(stage):
     return f"{RESULTS}/{{name}}/benchmarks/{stage}.tsv"
 
 
+def section(name):
+    """A config section as a rule parameter, keys sorted: reordering config.yaml reruns nothing."""
+    return dict(sorted(config[name].items()))
+
+
 def all_targets():
     return [f"{RESULTS}/{name}/report/index.html" for name in ARCHIVES]

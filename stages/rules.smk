@@ -24,7 +24,7 @@ rule calibrate:
         store=directory(work("calibrate")),
         yml=f"{RESULTS}/{{name}}/calibration.yml",
     params:
-        cfg=config["calibrate"],
+        cfg=section("calibrate"),
     log:
         log_of("calibrate"),
     benchmark:
@@ -39,7 +39,7 @@ rule decode:
     output:
         store=directory(work("decode")),
     params:
-        cfg=config["decode"],
+        cfg=section("decode"),
     log:
         log_of("decode"),
     benchmark:
@@ -72,7 +72,7 @@ rule match_coarse:
     output:
         store=directory(work("match_coarse")),
     params:
-        cfg=config["match"],
+        cfg=section("match"),
     log:
         log_of("match_coarse"),
     benchmark:
@@ -88,7 +88,7 @@ rule match_fine:
     output:
         store=directory(work("match_fine")),
     params:
-        cfg=config["match"],
+        cfg=section("match"),
         mode=config["mode"],
     log:
         log_of("match_fine"),
@@ -105,7 +105,7 @@ rule fill:
     output:
         store=directory(work("fill")),
     params:
-        cfg=config["fill"],
+        cfg=section("fill"),
     log:
         log_of("fill"),
     benchmark:
@@ -124,7 +124,7 @@ rule triangulate:
         store=directory(work("triangulate")),
         clouds=directory(f"{RESULTS}/{{name}}/clouds"),
     params:
-        cfg=config["triangulate"],
+        cfg=section("triangulate"),
     log:
         log_of("triangulate"),
     benchmark:
@@ -143,7 +143,7 @@ rule merge:
         mesh=f"{RESULTS}/{{name}}/merged_mesh.ply",
         poses=f"{RESULTS}/{{name}}/poses.yaml",
     params:
-        cfg=config["merge"],
+        cfg=section("merge"),
     log:
         log_of("merge"),
     benchmark:

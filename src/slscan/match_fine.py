@@ -66,7 +66,13 @@ def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=
         min_disp = float(finite.min()) - bw if min_disp is None else min_disp
         max_disp = float(finite.max()) + bw if max_disp is None else max_disp
     stripe_u = projector_stripe_px(left["col_index"], left["col_coord"])
-    max_step = 0.5 * stripe_u if max_step is None else float(max_step)
+    if max_step is None:
+        # a surface moves u by a steady amount per pixel; a depth edge jumps. Half a stripe
+        # is a jump for wide stripes; for stripes near one projector px, one camera px
+        # already moves u further, so the data's own step sets the scale there.
+        step = max(_median_step(left["col_coord"]), _median_step(right["col_coord"]))
+        max_step = max(0.5 * stripe_u, 4.0 * step)
+    max_step = float(max_step)
     has_rows = bool((np.asarray(left["row_index"]) >= 0).any()
                     and (np.asarray(right["row_index"]) >= 0).any())
     if row_tol is None and has_rows:
@@ -177,6 +183,13 @@ def _seeds_back(h, w, q, a):
     out = np.take_along_axis(seed, np.maximum(src, 0), axis=1)
     out[src < 0] = -1
     return out.ravel()
+
+
+def _median_step(col_coord) -> float:
+    """Median |change of u| between row neighbours (projector px per camera px)."""
+    du = np.abs(np.diff(np.asarray(col_coord, dtype=np.float64)[::4], axis=1))
+    du = du[np.isfinite(du)]
+    return float(np.median(du)) if du.size else 0.0
 
 
 def _u_direction(col_coord) -> float:

@@ -36,6 +36,7 @@ import numpy as np
 import open3d as o3d
 
 reg = o3d.pipelines.registration
+NORMAL_AGREEMENT = 0.5  # cos 60 deg: partners whose normals differ more face opposite ways
 
 DEFAULTS = {
     "seed": 0,                  # seed of the RANSAC draws and of open3d's random state
@@ -55,8 +56,10 @@ DEFAULTS = {
     "axis_tol_deg": 2.0,        # a pair agrees with the turntable when its axis and angle ...
     "step_tol_deg": 2.0,        # ... are within these of the consensus
     "consistency_voxels": 2.0,  # and its centroid displacement within this many coarse voxels
-    "prior_weight": 1e-3,       # turntable-prediction edges, relative to a mean data edge
+    "prior_weight": 0.1,        # turntable-prediction edges, relative to a mean data edge
     "refine_sweeps": 2,         # multi-view ICP sweeps after the pose graph
+    "shared_motions": 3,        # best coarse motions of each neighbour pair tried on the others
+    "max_surface_variation": 0.1,  # a pose whose points spread through a volume is unusable
 }
 
 
@@ -214,14 +217,15 @@ def _kabsch(a, b):
 
 # ----------------------------------------------------------------------------- pairs
 
-def _correspondences(source, target, transform, dist):
-    """(source points moved by ``transform``, target points, target normals) of the
-    source points with a target point within ``dist``."""
+def _correspondences(source, target, transform, dist, normals=False):
+    """(source points moved by ``transform``, target points, target normals[, source
+    normals moved]) of the source points with a target point within ``dist``."""
     corr = np.asarray(reg.evaluate_registration(source, target, dist, transform).correspondence_set)
-    if len(corr) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3))
-    src = np.asarray(source.points)[corr[:, 0]] @ transform[:3, :3].T + transform[:3, 3]
-    return src, np.asarray(target.points)[corr[:, 1]], np.asarray(target.normals)[corr[:, 1]]
+    corr = corr.reshape(-1, 2)
+    rot = transform[:3, :3]
+    src = np.asarray(source.points)[corr[:, 0]] @ rot.T + transform[:3, 3]
+    out = (src, np.asarray(target.points)[corr[:, 1]], np.asarray(target.normals)[corr[:, 1]])
+    return out + (np.asarray(source.normals)[corr[:, 0]] @ rot.T,) if normals else out
 
 
 def _overlap(source, target, transform, dist):
@@ -229,11 +233,14 @@ def _overlap(source, target, transform, dist):
     (source -> target), and the RMS point-to-plane distance (target normals) of those."""
     if len(source.points) == 0 or len(target.points) == 0:
         return 0.0, float("nan")
-    src, tgt, nrm = _correspondences(source, target, transform, dist)
-    if len(src) == 0:
+    src, tgt, nrm, src_nrm = _correspondences(source, target, transform, dist, normals=True)
+    # Partners must face the same way: single-sided views of a slab or shell otherwise fit
+    # just as well turned over (front face onto back face).
+    same_side = np.einsum("ij,ij->i", src_nrm, nrm) > NORMAL_AGREEMENT
+    if not same_side.any():
         return 0.0, float("nan")
-    r = np.einsum("ij,ij->i", src - tgt, nrm)
-    return len(src) / len(source.points), float(np.sqrt(np.mean(r * r)))
+    r = np.einsum("ij,ij->i", src[same_side] - tgt[same_side], nrm[same_side])
+    return same_side.sum() / len(source.points), float(np.sqrt(np.mean(r * r)))
 
 
 def _pair_overlap(src, tgt, transform, dist):
@@ -285,6 +292,8 @@ def _ransac_guesses(src, tgt, f_src, f_tgt, voxel, p):
         return []
     a = np.asarray(src.points)[corr[:, 0]]
     b = np.asarray(tgt.points)[corr[:, 1]]
+    na = np.asarray(src.normals)[corr[:, 0]]
+    nb = np.asarray(tgt.normals)[corr[:, 1]]
     rng = np.random.default_rng(int(p["seed"]))
     inlier = 1.5 * voxel
     idx = rng.integers(0, len(corr), size=(int(p["ransac_samples"]), 3))
@@ -297,10 +306,12 @@ def _ransac_guesses(src, tgt, f_src, f_tgt, voxel, p):
     if not ok.any():
         return []
     hyp = _kabsch(ta[ok], tb[ok])
+    # A correspondence supports a hypothesis when it lands close and facing the same way.
     counts = np.concatenate([
-        (np.linalg.norm(np.einsum("kij,nj->kni", h[:, :3, :3], a) + h[:, None, :3, 3] - b,
-                        axis=2) < inlier).sum(axis=1)
-        for h in np.array_split(hyp, max(1, len(hyp) // 512))])
+        ((np.linalg.norm(np.einsum("kij,nj->kni", h[:, :3, :3], a) + h[:, None, :3, 3] - b,
+                         axis=2) < inlier)
+         & (np.einsum("kij,nj,ni->kn", h[:, :3, :3], na, nb) > NORMAL_AGREEMENT)).sum(axis=1)
+        for h in np.array_split(hyp, max(1, len(hyp) // 256))])
     out = []
     for k in np.argsort(-counts, kind="stable"):
         if len(out) == p["global_candidates"] or counts[k] < 3:
@@ -357,15 +368,34 @@ def _icp(src_levels, tgt_levels, levels, init, p, final=True):
     return np.asarray(t)
 
 
+def surface_variation(pcd, neighbours=20) -> float:
+    """Median of lambda_min / (sum of lambdas) of the local covariances: ~0 for points on a
+    surface, ~0.2 or more for points spread through a volume (noise, a failed pose)."""
+    pcd = o3d.geometry.PointCloud(pcd)
+    pcd.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(neighbours))
+    ev = np.linalg.eigvalsh(np.asarray(pcd.covariances))
+    return float(np.median(ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-30)))
+
+
 class _Poses:
     """The per-pose level clouds and the ICP / overlap helpers over them."""
 
     def __init__(self, pts, nrm, levels, p):
         self.levels, self.p = levels, p
         self.pcd = [[_level_cloud(pts[k], nrm[k], v) for v in levels] for k in range(len(pts))]
-        # fewer coarse points than this cannot give FPFH features or ICP a chance
-        self.usable = [len(lv[0].points) >= 30 for lv in self.pcd]
-        self.feats = [_fpfh(lv[0], levels[0]) if ok else None
+        self.unusable = {}
+        for k, lv in enumerate(self.pcd):
+            # fewer coarse points than this cannot give FPFH features or ICP a chance
+            if len(lv[0].points) < 30:
+                self.unusable[k] = f"too few points ({len(lv[0].points)} at {levels[0]:.2f} mm voxels)"
+            elif (sv := surface_variation(lv[0])) > p["max_surface_variation"]:
+                self.unusable[k] = (f"points do not lie on a surface (surface variation {sv:.2f} > "
+                                    f"{p['max_surface_variation']})")
+        self.usable = [k not in self.unusable for k in range(len(pts))]
+        # Features at the two coarsest levels: the coarse one sees the part's shape, the
+        # next one smaller details (holes, steps) that a flat part is told apart by.
+        self.feat_levels = list(range(min(2, len(levels))))
+        self.feats = [[_fpfh(lv[m], levels[m]) if ok else None for m in self.feat_levels]
                       for lv, ok in zip(self.pcd, self.usable)]
         self.d_fine = p["corr_factor"] * levels[-1]
 
@@ -378,31 +408,39 @@ class _Poses:
         fit, rmse = _pair_overlap(self.fine(i), self.fine(j), t, self.d_fine)
         return t, fit, rmse
 
-    def global_pair(self, i, j, steps, hint):
-        """Best transform i -> j over global, identity and hinted guesses."""
-        a, b, v = self.pcd[i], self.pcd[j], self.levels
-        guesses = _ransac_guesses(a[0], b[0], self.feats[i], self.feats[j], v[0], self.p)
-        guesses.append(_fgr_guess(a[0], b[0], self.feats[i], self.feats[j], v[0], self.p))
-        guesses.append(np.eye(4))
+    def guesses(self, i, j, steps, hint):
+        """Initial transforms i -> j: RANSAC and FGR on the features of the two coarsest
+        levels, the identity and, with a hint, the hinted rotations."""
+        out = [np.eye(4)]
+        for m in self.feat_levels:
+            a, b, v = self.pcd[i][m], self.pcd[j][m], self.levels[m]
+            fa, fb = self.feats[i][m], self.feats[j][m]
+            out += _ransac_guesses(a, b, fa, fb, v, self.p)
+            out.append(_fgr_guess(a, b, fa, fb, v, self.p))
         if hint is not None:
-            guesses += _hint_guesses(a[0], b[0], steps, hint)
-        # Cheap ranking after ICP on the two coarsest levels, by a tight overlap (the level
-        # voxel, not the correspondence distance: it tells near-misses from alignment);
-        # the best two go on to the finest level, where the same score decides.
-        nc = min(2, len(v))
-        ranked = []
-        for g in guesses:
-            t = _icp(a[:nc], b[:nc], v[:nc], g, self.p, final=False)
-            ranked.append((_pair_overlap(a[nc - 1], b[nc - 1], t, v[nc - 1])[0], t))
-        ranked.sort(key=lambda r: -r[0])
+            out += _hint_guesses(self.pcd[i][0], self.pcd[j][0], steps, hint)
+        return out
+
+    def coarse(self, i, j, init):
+        """(score, transform): ICP on the two coarsest levels, scored by the overlap within
+        the second level's voxel (tight: it tells near-misses from alignment)."""
+        nc = min(2, len(self.levels))
+        a, b, v = self.pcd[i][:nc], self.pcd[j][:nc], self.levels[:nc]
+        t = _icp(a, b, v, init, self.p, final=False)
+        return _pair_overlap(a[-1], b[-1], t, v[-1])[0], t
+
+    def finish(self, i, j, ranked):
+        """The best of the ranked coarse results after ICP down to the finest level, scored
+        by the overlap within the finest voxel; (transform, fitness, rmse)."""
+        nc = min(2, len(self.levels))
         best = None
         for _, t in ranked[:2]:
-            t = _icp(a[nc - 1:], b[nc - 1:], v[nc - 1:], t, self.p)
-            score = _pair_overlap(a[-1], b[-1], t, v[-1])[0]
+            t = _icp(self.pcd[i][nc - 1:], self.pcd[j][nc - 1:], self.levels[nc - 1:], t, self.p)
+            score = _pair_overlap(self.fine(i), self.fine(j), t, self.levels[-1])[0]
             if best is None or score > best[0]:
                 best = (score, t)
         t = best[1]
-        return (t, *_pair_overlap(a[-1], b[-1], t, self.d_fine))
+        return (t, *_pair_overlap(self.fine(i), self.fine(j), t, self.d_fine))
 
     def edge_ok(self, fit, rmse):
         p = self.p
@@ -413,6 +451,42 @@ class _Poses:
         if fit < p["min_fitness"]:
             return f"overlap {fit:.2f} < min_fitness {p['min_fitness']}"
         return f"point-to-plane RMS {rmse:.3f} mm > {p['max_rmse_ratio']} * {self.d_fine:.3f} mm"
+
+
+def _distinct(motions, rot_deg, dist_mm, centre):
+    """The motions (score-sorted (score, 4x4) pairs) that differ from every better one."""
+    out = []
+    for s, t in motions:
+        if all(max(np.divide(_discrepancy(t, u, centre), (rot_deg, dist_mm))) > 1 for _, u in out):
+            out.append((s, t))
+    return out
+
+
+def _neighbour_search(data, pairs, hint, centre):
+    """Global registration of the neighbour pairs, sharing what each pair found.
+
+    Every turntable step is the same motion in the (fixed) camera frame, so a motion that
+    aligns one pair is a good start for the others: the best few distinct coarse results
+    of every pair are tried on every other pair. A pair whose own features failed (a flat
+    or symmetric view) is then found from its neighbours' motion. Returns
+    {pair: (transform, fitness, rmse)}.
+    """
+    n = len(data.pcd)
+    tried = {}
+    for i, j in pairs:
+        steps = j - i if j > i else j + n - i
+        tried[(i, j)] = sorted((data.coarse(i, j, g) for g in data.guesses(i, j, steps, hint)),
+                               key=lambda r: -r[0])
+    pool = _distinct(sorted((r for res in tried.values() for r in res[:data.p["shared_motions"]]),
+                            key=lambda r: -r[0]), 2.0, data.levels[0], centre)
+    out = {}
+    for pair in pairs:
+        own = tried[pair]
+        shared = [data.coarse(*pair, t) for _, t in pool
+                  if not any(t is u for _, u in own[:data.p["shared_motions"]])]
+        ranked = sorted(own + shared, key=lambda r: -r[0])
+        out[pair] = data.finish(*pair, ranked)
+    return out
 
 
 # ----------------------------------------------------------------------------- turntable
@@ -562,6 +636,8 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
     n = len(pts)
     levels, spacing = voxel_levels(pts, voxel_mm, **params)
     data = _Poses(pts, nrm, levels, p)
+    if sum(data.usable) < 2:
+        return _result(n, [None] * n, {}, data, spacing, 0, None, p)
     centre = np.median([data.pcd[k][0].get_center() for k in range(n) if data.usable[k]], axis=0)
     tol_mm = p["consistency_voxels"] * levels[0]
     edges = {}
@@ -575,29 +651,29 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
 
     # 2. neighbours, global search
     neighbours = [(k, k + 1) for k in range(n - 1)] + ([(n - 1, 0)] if n > 2 else [])
+    both = [(i, j) for i, j in neighbours if data.usable[i] and data.usable[j]]
     for i, j in neighbours:
-        if not (data.usable[i] and data.usable[j]):
-            add(i, j, "neighbour", None, 0.0, np.nan, "too few points")
-            continue
-        add(i, j, "neighbour", *data.global_pair(i, j, j - i if j > i else 1, hint))
+        if (i, j) not in both:
+            add(i, j, "neighbour", None, 0.0, np.nan, "; ".join(
+                f"pose {k}: {data.unusable[k]}" for k in (i, j) if k in data.unusable))
+    for pair, res in _neighbour_search(data, both, hint, centre).items():
+        add(*pair, "neighbour", *res)
 
     # 3. turntable consensus over the accepted single steps; re-register the others
-    single = [(k, edges[(k, k + 1)]["transform"]) for k in range(n - 1) if edges[(k, k + 1)]["accepted"]]
+    # The last-to-first pair is one step too on a full turn (otherwise it just disagrees).
+    single = [(k, edges[(k, (k + 1) % n)]["transform"]) for k in range(n if n > 2 else 1)
+              if edges[(k, (k + 1) % n)]["accepted"]]
     tt = turntable_consensus([t for _, t in single], p["axis_tol_deg"], p["step_tol_deg"])
     if tt is None:  # no single step registered: nothing to chain the poses with
         return _result(n, [None] * n, edges, data, spacing, 0, None, p)
     inliers = {single[m][0] for m in tt["inliers"]} if single else set()
     step = _screw(tt["axis"], tt["point"], tt["step_deg"])
     full_turn = n > 2 and abs(abs(tt["step_deg"]) * n - 360.0) < 0.5 * abs(tt["step_deg"])
-    for k in range(n - 1):
-        e = edges[(k, k + 1)]
-        if k in inliers or not (data.usable[k] and data.usable[k + 1]):
+    for k in range(n if full_turn else n - 1):
+        j = (k + 1) % n
+        if k in inliers or not (data.usable[k] and data.usable[j]):
             continue
-        add(k, k + 1, "neighbour", *data.refine(k, k + 1, step))
-        e = edges[(k, k + 1)]
-        if e["accepted"] and max(np.divide(_discrepancy(e["transform"], step, centre),
-                                           (p["axis_tol_deg"], tol_mm))) > 1:
-            e.update(accepted=False, reason="disagrees with the turntable axis and step")
+        add(k, j, "neighbour", *data.refine(k, j, step))  # the check in 4b follows
     consecutive = {k: edges[(k, k + 1)]["transform"] for k in range(n - 1)
                    if edges[(k, k + 1)]["accepted"]}
     init = _chain_poses(n, consecutive, tt)
@@ -616,14 +692,18 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
             if _pair_overlap(data.pcd[i][0], data.pcd[j][0], pred, p["corr_factor"] * levels[0])[0] \
                     < p["min_fitness"]:
                 continue
-            add(i, j, "loop", *data.refine(i, j, pred))
-    # 4b. loop consistency: an edge must agree with the chain (within the tolerances)
+            add(i, j, "neighbour" if j == i + 1 else "loop", *data.refine(i, j, pred))
+    # 4b. loop consistency: every edge must agree with the turntable motion between its
+    # poses (a prediction that, unlike a chain of pairs, does not accumulate their errors)
     for (i, j), e in edges.items():
-        if e["accepted"] and j != i + 1:
-            pred = np.linalg.inv(init[j]) @ init[i]
-            if max(np.divide(_discrepancy(e["transform"], pred, centre),
-                             (p["axis_tol_deg"], tol_mm))) > 1:
-                e.update(accepted=False, reason="inconsistent with the chain of neighbour pairs")
+        steps = j - i if j > i or not full_turn else j + n - i
+        pred = _screw(tt["axis"], tt["point"], tt["step_deg"] * steps)
+        if not e["accepted"]:
+            continue
+        rot_deg, move_mm = _discrepancy(e["transform"], pred, centre)
+        if rot_deg > p["step_tol_deg"] or move_mm > tol_mm:
+            e.update(accepted=False, reason=f"disagrees with the turntable motion by {rot_deg:.2f} "
+                     f"deg, {move_mm:.2f} mm (tolerances {p['step_tol_deg']} deg, {tol_mm:.2f} mm)")
 
     accepted = [e for e in edges.values() if e["accepted"]]
     nodes = sorted({e["source"] for e in accepted} | {e["target"] for e in accepted})
@@ -634,8 +714,11 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
         e["information"] = _p2plane_information(data.fine(e["source"]), data.fine(e["target"]),
                                                 e["transform"], data.d_fine)
     # 5. pose graph with weak turntable edges between consecutive nodes
-    ring = nodes + ([nodes[0]] if full_turn and len(nodes) > 2 else [])
-    prior = [(s, t, np.linalg.inv(init[t]) @ init[s]) for s, t in zip(ring[:-1], ring[1:])]
+    prior = [(s, t, _screw(tt["axis"], tt["point"], tt["step_deg"] * (t - s)))
+             for s, t in zip(nodes[:-1], nodes[1:])]
+    if full_turn and len(nodes) > 2:
+        prior.append((nodes[-1], nodes[0],
+                      _screw(tt["axis"], tt["point"], tt["step_deg"] * (nodes[0] + n - nodes[-1]))))
     poses = _optimise(nodes, accepted, init, prior, p["prior_weight"], ref)
     # 6. multi-view ICP
     poses = _multiview_refine(poses, nodes, ref, data, p)
@@ -664,7 +747,7 @@ def _result(n, poses, edges, data, spacing, ref, tt, p, loop_deg=None):
     reasons = [""] * n
     for k in range(n):
         if not data.usable[k]:
-            reasons[k] = "too few points"
+            reasons[k] = data.unusable[k]
         elif not connected[k]:
             reasons[k] = "no accepted registration to any other pose"
         elif not registered[k]:

@@ -54,7 +54,8 @@ def parse_rig(text: str, where: str = "rig.yaml") -> dict:
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         at = f" at line {mark.line + 1}" if mark is not None else ""
-        raise SlscanError(f"{where}: not valid YAML{at}: {getattr(e, 'problem', e)}") from None
+        what = str(getattr(e, "problem", None) or e).strip().splitlines()[0]
+        raise SlscanError(f"{where}: not valid YAML{at}: {what}") from None
     problems = rig_problems(rig, where)
     if problems:
         raise SlscanError("; ".join(problems))

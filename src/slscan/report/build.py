@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__, reasons
+from ..evaluate_real import plane_noise
 from ..evaluate import distances_to_mesh, open_truth, pose_accuracy, read_mesh
 from ..ply import read_ply
 from ..store import open_store
@@ -24,7 +25,22 @@ def _calibration_section(cal, rect, out: Path) -> str:
              f"{esc(a['image_size'][1])} px; baseline {fmt(a.get('baseline_mm'), 2)} mm; stereo RMS "
              f"reprojection error {fmt(a.get('rms'))} px (left {fmt(a.get('rms_left'))}, right "
              f"{fmt(a.get('rms_right'))}).</p>"]
-    parts.append("<p>" + "".join(f"<b>{k}</b>{matrix(cal[k][...])}" for k in ("K1", "D1", "K2", "D2", "R", "T")) + "</p>")
+    rows = []
+    for cam, K, D in (("left", "K1", "D1"), ("right", "K2", "D2")):
+        k, d = cal[K][...], cal[D][...]
+        rows.append([cam, k[0, 0], k[1, 1], k[0, 2], k[1, 2], ", ".join(f"{v:.4g}" for v in d)])
+    parts.append(table(["camera", "fx (px)", "fy (px)", "cx (px)", "cy (px)", "distortion (k1 k2 p1 p2 k3 ...)"], rows))
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(cal["R"][...]) - 1) / 2, -1, 1))))
+    parts.append(f"<p>Right camera: rotated {fmt(angle, 3)}° from the left; T = "
+                 f"{esc(np.round(cal['T'][...], 3).tolist())} mm (left camera frame into the right).</p>")
+    parts.append("<details><summary>matrices</summary>" +
+                 "".join(f"<b>{k}</b>{matrix(cal[k][...])}" for k in ("K1", "D1", "K2", "D2", "R", "T", "P1", "P2", "Q")) +
+                 "</details>")
+    sc = a.get("self_calibration") or {}
+    if sc.get("status"):
+        cls = "bad" if sc["status"] == "refined" else "note"
+        parts.append(f'<p class="{cls}">Check against the scan\'s own correspondences: <b>{esc(sc["status"])}</b>'
+                     f' — {esc(sc.get("reason") or "")}</p>')
     per_view = a.get("per_view") or []
     used = [v for v in per_view if v.get("rms_px") is not None]
     if used:
@@ -103,6 +119,10 @@ def _pose_section(i, pose, st, out: Path, truth, truth_dir, failed) -> tuple:
             parts.append(figure(figures.scalar_map(out / f"{p}_error.png", err, f"{pose}: distance to truth",
                                                    "mm", cmap="magma"), "measured points: distance to the true surface"))
     parts.append(table(["pixels (rectified left grid)", "count"], counts))
+    pts_measured = np.where(filled[..., None], np.nan, tri["points"][i])
+    noise = plane_noise(pts_measured)
+    parts.append(f"<p>Local plane noise (RMS residual of planes fitted to 9 x 9 windows of measured "
+                 f"points, median over {noise['n_windows']} windows): <b>{fmt(noise['median_mm'])} mm</b>.</p>")
     return "".join(parts), acc
 
 

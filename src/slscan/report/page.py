@@ -28,7 +28,7 @@ def table(header: list, rows: list) -> str:
 
 
 def figure(name: str, caption: str) -> str:
-    return (f'<figure><img src="{esc(name)}" alt="{esc(caption)}" loading="lazy">'
+    return (f'<figure><img src="{esc(name)}" alt="{esc(caption)}">'
             f"<figcaption>{esc(caption)}</figcaption></figure>")
 
 

@@ -34,18 +34,12 @@ properties:
         type: number
         minimum: -1
         maximum: 1
-        default: 0
-        description: rectification free scaling (cv2.stereoRectify alpha; -1 = OpenCV default)
-      outlier_factor:
-        type: number
-        exclusiveMinimum: 1
-        default: 3.0
-        description: a view whose reprojection error exceeds this many times the median is left out
-      min_views:
-        type: integer
-        minimum: 3
-        default: 5
-        description: fewest usable board views per camera
+        default: -1
+        description: "rectification free scaling (cv2.stereoRectify alpha): -1 keeps the raw focal length (OpenCV's default), 0 only pixels both views have, 1 every raw pixel"
+      refine_extrinsics:
+        enum: [auto, never, always]
+        default: auto
+        description: "check the calibration against the decoded correspondences; auto: refine R, T (and, where the images demand it, distortion and cx) when the epipolar check fails"
   decode:
     type: object
     default: {}

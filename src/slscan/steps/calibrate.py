@@ -11,8 +11,10 @@ import numpy as np
 from ..calibfile import read_calibration_file, write_calibration_file
 from ..calibrate import calibrate_stereo
 from ..errors import SlscanError
+from ..patterns import from_rig
 from ..rectify import rectification, rectify_maps
-from ..store import open_store, output_store
+from ..selfcal import refine_if_needed
+from ..store import jsonable, open_store, output_store
 
 log = logging.getLogger("slscan")
 STAGE = "calibrate"
@@ -61,17 +63,36 @@ def calibration_of(ing, params: dict) -> dict:
     return calib
 
 
+def decoded_poses(dec) -> list:
+    """Per pose, (left maps, right maps) of the raw-grid decoded maps self-calibration reads."""
+    keys = ("col_index", "row_index", "col_coord", "row_coord", "reason")
+    failed = dec.attrs.get("failed_poses") or {}
+    return [tuple({k: dec[f"{c}/{k}"][i] for k in keys} for c in ("left", "right"))
+            for i, pose in enumerate(dec.attrs["poses"]) if pose not in failed]
+
+
 def run(inputs: dict, outputs: dict, params: dict) -> None:
-    """inputs: ``ingest``; outputs: ``store`` (calibrate.zarr), ``yml`` (calibration.yml)."""
+    """inputs: ``ingest``, ``decode``; outputs: ``store`` (calibrate.zarr), ``yml`` (calibration.yml)."""
     ing = open_store(inputs["ingest"], "ingest")
+    dec = open_store(inputs["decode"], "decode")
     calib = calibration_of(ing, params)
-    calib.update(rectification(calib, alpha=params.get("alpha", 0.0)))
+    source = calib["source"]
+    calib, selfcal = refine_if_needed(calib, decoded_poses(dec), from_rig(ing.attrs["rig"]),
+                                      params.get("refine_extrinsics", "auto"))
+    calib["source"] = source + (" + self-calibration" if selfcal.get("status") == "refined" else "")
+    if selfcal.get("status") == "refined":
+        before = (selfcal.get("check_before") or [{}])[0]
+        log.warning("the %s does not fit the images (pose 1: %s); refined from the "
+                    "structured-light correspondences: %s", source, before.get("verdict"),
+                    selfcal.get("reason"))
+    calib.update(rectification(calib, alpha=params.get("alpha", -1.0)))
     maps = rectify_maps(calib)
     attrs = {k: calib.get(k) for k in ("image_size", "rms", "rms_left", "rms_right", "per_view",
                                        "left_out", "roi1", "roi2", "source")}
     attrs["poses"] = ing.attrs["poses"]
+    attrs["self_calibration"] = jsonable(selfcal)
     attrs["baseline_mm"] = float(np.linalg.norm(calib["T"]))
-    with output_store(outputs["store"], STAGE, params, {"ingest": inputs["ingest"]}, attrs) as w:
+    with output_store(outputs["store"], STAGE, params, dict(inputs), attrs) as w:
         for k, dims in _MATRICES.items():
             w.write(k, np.asarray(calib[k], np.float64).reshape(-1) if len(dims) == 1
                     else np.asarray(calib[k], np.float64), dims, _UNITS[k])

@@ -30,6 +30,15 @@ def pose_clouds(tri, include_filled: bool) -> tuple:
     return clouds, normals
 
 
+def single_pose(points: np.ndarray, voxel_mm) -> dict:
+    """What register_poses returns, for a scan of one pose (identity, nothing to check)."""
+    from ..merge import voxel_levels
+    levels, _ = voxel_levels([points], voxel_mm)
+    return {"transforms": np.eye(4)[None], "registered": [True], "fitness": [1.0],
+            "inlier_rmse_mm": [0.0], "reasons": ["the only pose"], "edges": [],
+            "voxel_mm": float(levels[-1])}
+
+
 def _write_cloud(path, points, normals) -> None:
     """The merged cloud as binary PLY (x y z nx ny nz), atomically."""
     import open3d as o3d
@@ -59,8 +68,11 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     if not usable:
         raise SlscanError(f"archive {ing.attrs['archive']}: no pose has any point to merge")
     hint = ing.attrs["rig"].get("turntable") if params.get("use_turntable_hint", True) else None
-    reg = register_poses([clouds[i] for i in usable], [normals[i] for i in usable],
-                         voxel_mm=params.get("voxel_mm"), hint=hint)
+    if len(usable) == 1:   # one pose: nothing to register, its own frame is the model's
+        reg = single_pose(clouds[usable[0]], params.get("voxel_mm"))
+    else:
+        reg = register_poses([clouds[i] for i in usable], [normals[i] for i in usable],
+                             voxel_mm=params.get("voxel_mm"), hint=hint)
     n = len(poses)
     transforms = np.full((n, 4, 4), np.nan)
     registered = np.zeros(n, bool)
