@@ -167,7 +167,7 @@ def test_board_spec_wrong(sim_copy, tmp_path):
     rig = yaml.safe_load((sim_copy / "rig.yaml").read_text())
     rig["board"]["inner_corners"] = [7, 5]
     (sim_copy / "rig.yaml").write_text(yaml.safe_dump(rig))
-    run_fails(sim_copy, tmp_path / "r", "7 x 5")
+    run_fails(sim_copy, tmp_path / "r", "inner_corners [7, 5] is smaller than the board")
 
 
 def test_calibration_file_with_wrong_shapes(sim_copy, tmp_path):
@@ -238,21 +238,20 @@ def test_tar_symlink_is_refused(tmp_path):
 
 
 def test_huge_declared_size_is_refused(tmp_path):
-    # a tar header may declare any size; the check adds declared sizes before extracting
-    t = tmp_path / "scan.tar"
-    with tarfile.open(t, "w") as tf:
-        for k in range(5):
-            info = tarfile.TarInfo(f"scan/blob{k}.bin")
-            info.size = 1
-            tf.addfile(info, __import__("io").BytesIO(b"x"))
-    data = bytearray(t.read_bytes())
-    # rewrite the first header's size field (octal, 12 bytes at offset 124) to 100 GiB
-    size = f"{100 << 30:011o}\0".encode()
-    data[124:136] = size
-    chk = sum(data[0:148]) + 8 * 32 + sum(data[156:512])
-    data[148:156] = f"{chk:06o}\0 ".encode()
-    t.write_bytes(bytes(data))
-    run_fails(t, tmp_path / "r", "declares more than")
+    # a zip's central directory may declare any size; 17 entries of 4 GiB each exceed the
+    # 64 GiB bound, and the check adds declared sizes before extracting anything
+    z = tmp_path / "scan.zip"
+    with zipfile.ZipFile(z, "w") as zf:
+        for k in range(17):
+            zf.writestr(f"scan/blob{k:02d}.bin", b"x")
+    data = bytearray(z.read_bytes())
+    pos = data.find(b"PK\x01\x02")
+    while pos >= 0:                       # central directory headers: size at offset 24
+        data[pos + 24:pos + 28] = (0xFFFFFFFE).to_bytes(4, "little")
+        pos = data.find(b"PK\x01\x02", pos + 4)
+    z.write_bytes(bytes(data))
+    run_fails(z, tmp_path / "r", "declares more than 64 GiB")
+    assert not (tmp_path / "r" / "scan" / "work" / "archive").exists()
 
 
 # -- killed stage, full disk ---------------------------------------------------------------------

@@ -1,147 +1,135 @@
-"""Merge kernel on a synthetic turntable: an asymmetric part seen from a fixed camera.
+"""Merge kernel on the simulated vessel turntable (6 poses x 60 deg, no hint).
 
-The scene helpers (``make_part``, ``turntable_views``) are also used by bench/merge.py.
+Per-pose clouds come straight from the simulator's ground-truth depth (the points both
+cameras and the projector see) plus 0.05 mm noise, so these tests exercise registration
+and merging alone. The helpers are also used by bench/merge.py.
 """
 
+from pathlib import Path
+
+import cv2
 import numpy as np
 import open3d as o3d
 import pytest
+import zarr
 
+import slscan.sim
+from slscan.evaluate import distances_to_mesh, read_mesh
 from slscan.merge import merge_clouds, mesh_from_cloud, register_poses, write_mesh_ply
 
-
-def _rot(axis, deg):
-    axis = np.asarray(axis, np.float64)
-    return o3d.geometry.get_rotation_matrix_from_axis_angle(axis / np.linalg.norm(axis) * np.deg2rad(deg))
+REPO = Path(__file__).resolve().parents[1]
+NOISE_MM = 0.05
 
 
-def make_part():
-    """Cylinder (r 40, h 100 mm) with a box, a fin and a knob: no symmetry. Part frame: y up."""
-    body = o3d.geometry.TriangleMesh.create_cylinder(radius=40, height=100, resolution=96, split=20)
-    box = o3d.geometry.TriangleMesh.create_box(35, 40, 45).translate((30, -20, -35))
-    fin = o3d.geometry.TriangleMesh.create_box(20, 12, 70).translate((-55, -25, -45))
-    knob = o3d.geometry.TriangleMesh.create_cylinder(radius=12, height=30, resolution=48, split=6)
-    mesh = body + box + fin + knob.translate((15, 12, 60))
-    mesh.rotate(_rot((1, 0, 0), -90), center=(0, 0, 0))  # open3d's cylinders stand on z
-    return mesh
+def render_truth(out_dir, workpiece, n_poses, size=(320, 240)):
+    """Simulate a full turn of ``workpiece`` (no board views); returns the truth folder."""
+    spec = slscan.sim.load_scene(REPO / "data" / "scenes" / f"{workpiece}.yaml")
+    spec.update(width=size[0], height=size[1], poses=n_poses, step_deg=360.0 / n_poses,
+                start_deg=0.0, board_views=0, supersample=1)
+    archive = slscan.sim.simulate(Path(out_dir) / workpiece, spec)
+    return archive.with_name(archive.name + ".truth")
 
 
-def turntable_views(n_poses=6, step_deg=60.0, noise_mm=0.03, size=(320, 240), focal_px=700.0,
-                    seed=0):
-    """Ray-cast the part on a turntable 500 mm in front of a camera pitched 25 deg down.
+def truth_clouds(truth_dir, noise_mm=NOISE_MM, seed=0):
+    """Per-pose clouds from the GT depth: depth x undistorted ray where lit & seen_by_right.
 
     Returns
     -------
-    mesh : open3d TriangleMesh in the part frame.
-    clouds : list of (N_i, 3) float64, mm, camera frame, visible points (not grazing) + noise.
+    clouds : list of (N_i, 3) float64, mm, left camera frame of each pose (+ noise).
     part_to_left : (P, 4, 4) float64.
+    meshes : list of P (vertices, triangles), the part in each pose's left frame.
     """
-    mesh = make_part()
-    table_to_left = np.eye(4)
-    table_to_left[:3, :3] = _rot((1, 0, 0), 25) @ np.diag([1.0, -1.0, -1.0])
-    table_to_left[:3, 3] = (0, 0, 500)
-    part_on_table = np.eye(4)
-    part_on_table[:3, 3] = (8, 0, -5)  # off the turntable axis, as a real part sits
-    w, h = size
-    k = np.array([[focal_px, 0, w / 2], [0, focal_px, h / 2], [0, 0, 1]])
+    truth_dir = Path(truth_dir)
+    t = zarr.open_group(str(truth_dir / "truth.zarr"), mode="r")
+    K, D = np.asarray(t.attrs["K1"], float), np.asarray(t.attrs["D1"], float)
+    depth = t["depth"][:]
+    mask = t["left/lit"][:] & t["left/seen_by_right"][:] & np.isfinite(depth)
+    h, w = depth.shape[1:]
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    ray = cv2.undistortPoints(np.stack([xs, ys], -1).reshape(-1, 1, 2), K, D).reshape(h, w, 2)
     rng = np.random.default_rng(seed)
-    clouds, part_to_left = [], []
-    for p in range(n_poses):
-        turn = np.eye(4)
-        turn[:3, :3] = _rot((0, 1, 0), p * step_deg)
-        pose = table_to_left @ turn @ part_on_table
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(
-            o3d.geometry.TriangleMesh(mesh).transform(pose)))
-        rays = scene.create_rays_pinhole(o3d.core.Tensor(k), o3d.core.Tensor(np.eye(4)), w, h)
-        hit = scene.cast_rays(rays)
-        t = hit["t_hit"].numpy()
-        d = rays.numpy()[..., 3:]
-        cos = np.abs((hit["primitive_normals"].numpy() * d).sum(-1)) / np.linalg.norm(d, axis=-1)
-        ok = np.isfinite(t) & (cos > 0.2)  # grazing views do not decode on a real rig
-        pts = d[ok] * t[ok, None]
+    clouds = []
+    for k in range(len(depth)):
+        z = depth[k][mask[k]].astype(np.float64)
+        pts = np.column_stack([ray[mask[k]] * z[:, None], z])
         clouds.append(pts + rng.normal(0.0, noise_mm, pts.shape))
-        part_to_left.append(pose)
-    return mesh, clouds, np.array(part_to_left)
+    poses = [str(p) for p in t.attrs["poses"]]
+    part_to_left = np.array([t.attrs["part_to_left"][p] for p in poses], np.float64)
+    meshes = [read_mesh(truth_dir / "meshes" / f"{p}.ply") for p in poses]
+    return clouds, part_to_left, meshes
 
 
-def pose_errors(transforms, part_to_left):
-    """Rotation (deg) and translation (mm) error of each pose -> pose 0 transform."""
+def spoil(clouds, k, seed=1):
+    """Replace pose k by random points filling its bounding box (a pose that failed)."""
+    clouds = list(clouds)
+    rng = np.random.default_rng(seed)
+    c = clouds[k]
+    clouds[k] = rng.uniform(c.min(axis=0), c.max(axis=0), c.shape)
+    return clouds
+
+
+def pose_errors(transforms, part_to_left, clouds):
+    """Per pose: rotation error (deg) and displacement error of the cloud's centroid (mm),
+    |(T_est - T_gt) c|, of each pose -> pose 0 transform."""
     out = []
-    for t, p in zip(transforms, part_to_left):
+    for t, p, c in zip(transforms, part_to_left, clouds):
         gt = part_to_left[0] @ np.linalg.inv(p)
         d = np.linalg.inv(gt) @ t
         ang = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
-        out.append((ang, np.linalg.norm(t[:3, 3] - gt[:3, 3])))
+        centre = np.append(np.mean(c, axis=0), 1.0)
+        out.append((ang, np.linalg.norm(((t - gt) @ centre)[:3])))
     return np.array(out)
 
 
-def distance_to_mesh(mesh, points):
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
-    return scene.compute_distance(o3d.core.Tensor(np.asarray(points, np.float32))).numpy()
-
-
-HINT = {"axis": "y", "step_deg": 60.0}
+@pytest.fixture(scope="module")
+def vessel(tmp_path_factory):
+    return truth_clouds(render_truth(tmp_path_factory.mktemp("merge"), "vessel", 6))
 
 
 @pytest.fixture(scope="module")
-def scene():
-    return turntable_views()
+def registered(vessel):
+    return register_poses(vessel[0])  # no hint
 
 
-@pytest.fixture(scope="module")
-def registered(scene):
-    _, clouds, _ = scene
-    return register_poses(clouds, hint=HINT)
-
-
-@pytest.mark.xfail(strict=True, reason="hint-free global registration fails on this part: see merge report")
-def test_poses_match_truth(scene, registered):
-    _, _, part_to_left = scene
+def test_poses_match_truth_without_hint(vessel, registered):
+    clouds, part_to_left, _ = vessel
     assert registered["registered"].all(), registered["reasons"]
-    err = pose_errors(registered["transforms"], part_to_left)
-    assert err[:, 0].max() < 0.1, err
-    assert err[:, 1].max() < 0.2 * 5, err  # see report: origin is 500 mm from the part
     assert registered["transforms"].shape == (6, 4, 4)
     assert np.allclose(registered["transforms"][0], np.eye(4))
+    err = pose_errors(registered["transforms"], part_to_left, clouds)
+    assert err[:, 0].max() < 0.1, err
+    assert err[:, 1].max() < 0.2, err
+    tt = registered["turntable"]
+    assert abs(tt["step_deg"] - 60.0) < 0.1
+    assert tt["loop_closure_deg"] is not None and tt["loop_closure_deg"] < 0.2
 
 
-@pytest.mark.xfail(strict=True, reason="hint-free global registration fails on this part: see merge report")
-def test_garbage_pose_left_out(scene):
-    _, clouds, part_to_left = scene
-    clouds = list(clouds)
-    rng = np.random.default_rng(1)
-    lo, hi = clouds[3].min(axis=0), clouds[3].max(axis=0)
-    clouds[3] = rng.uniform(lo, hi, clouds[3].shape)
-    res = register_poses(clouds, hint=HINT)
+def test_unusable_pose_left_out(vessel):
+    clouds, part_to_left, _ = vessel
+    clouds = spoil(clouds, 3)
+    res = register_poses(clouds)
     assert not res["registered"][3] and res["reasons"][3]
     assert np.isnan(res["transforms"][3]).all()
     others = [0, 1, 2, 4, 5]
     assert res["registered"][others].all(), res["reasons"]
-    err = pose_errors(res["transforms"][others], part_to_left[others])
+    err = pose_errors(res["transforms"][others], part_to_left[others],
+                      [clouds[k] for k in others])
     assert err[:, 0].max() < 0.1, err
+    assert err[:, 1].max() < 0.2, err
 
 
-def test_merged_cloud_and_mesh_on_truth(scene, tmp_path):
-    """Merging and meshing on the true poses (registration is tested above)."""
-    mesh, clouds, part_to_left = scene
-    gt0 = o3d.geometry.TriangleMesh(mesh).transform(part_to_left[0])
-    truth = np.array([part_to_left[0] @ np.linalg.inv(p) for p in part_to_left])
-    pts, nrm = merge_clouds(clouds, truth, voxel_mm=1.0)
-    d = distance_to_mesh(gt0, pts)
-    assert np.sqrt(np.mean(d ** 2)) < 0.1
-    # outward normals: the part's centre is behind every surface point
-    centre = gt0.get_center()
-    assert np.mean(((pts - centre) * nrm).sum(axis=1) > 0) > 0.9
+def test_merged_cloud_and_mesh(vessel, registered, tmp_path):
+    clouds, _, meshes = vessel
+    pts, nrm = merge_clouds(clouds, registered["transforms"], voxel_mm=registered["spacing_mm"])
+    d = distances_to_mesh(pts, *meshes[0])
+    assert np.sqrt(np.mean(d.astype(np.float64) ** 2)) < 0.1
     verts, tris = mesh_from_cloud(pts, nrm, depth=8)
     assert len(tris) > 1000
-    dv = distance_to_mesh(gt0, verts)
+    dv = distances_to_mesh(verts, *meshes[0])
     assert np.median(dv) < 0.2 and np.percentile(dv, 95) < 1.0
     path = tmp_path / "mesh.ply"
     write_mesh_ply(path, verts, tris)
-    back = o3d.io.read_triangle_mesh(str(path))
-    assert len(back.triangles) == len(tris)
+    assert len(o3d.io.read_triangle_mesh(str(path)).triangles) == len(tris)
     assert not list(tmp_path.glob("*.tmp*"))
 
 
@@ -152,3 +140,5 @@ def test_bad_input():
         register_poses([np.zeros((10, 2)), np.zeros((10, 3))])
     with pytest.raises(ValueError, match="unknown"):
         register_poses([np.zeros((10, 3))] * 2, bogus=1)
+    with pytest.raises(ValueError, match="step_deg"):
+        register_poses([np.zeros((10, 3))] * 2, hint={"axis": "y"})

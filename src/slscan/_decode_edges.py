@@ -4,10 +4,18 @@ Private kernel of :mod:`slscan.decode`. It works on "lines": rows of the image f
 column code (u along x), columns for the row code (v along y, the caller passes transposed
 arrays). Lines are independent, so any band of lines can be computed on its own (no halo).
 
-Per line: find adjacent pixels whose stripes differ by one; locate the zero of the changing
-bit's signal between them; give every pixel of a stripe bounded by two located crossings
-``u = A + B x`` through them (one map per line and stripe: a stripe seen twice in one line,
-at a fold or an occlusion, is ambiguous and gets none).
+Per line: find adjacent pixels whose stripes differ by one (or a few, see ``max_jump``);
+locate the zero of each changing bit's signal between them; give every pixel of a stripe
+bounded by two located crossings ``u = A + B x`` through them (one map per line and stripe: a
+stripe seen twice in one line, at a fold or an occlusion, is ambiguous and gets none).
+
+Stripes narrower than a camera pixel (1-px projector stripes seen at ~1 projector px per
+camera px, or a surface seen obliquely) make neighbours differ by two stripes or more. The
+boundaries in between are still there: between stripe ``m`` and ``m + 1`` only Gray bit
+``transition_bits[m]`` changes, and it keeps its new value over the stripes beyond, so each
+of the ``k`` bits that change between the two pixels crosses zero between them, at its own
+boundary. Without this, both stripes beside such a jump lose a boundary and their
+coordinate (on a real 1-px capture, bands of an oblique surface lost ~half their pixels).
 """
 
 from __future__ import annotations
@@ -31,7 +39,7 @@ def transition_bits(n_stripes: int) -> np.ndarray:
 
 def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal, *,
                 extrapolate: bool = False, linearize: bool = True, amplitude=None,
-                max_amplitude_change: float | None = 0.5):
+                max_amplitude_change: float | None = 0.5, max_jump: int = 2):
     """Continuous projector coordinate of every pixel of a band of lines.
 
     Parameters
@@ -54,6 +62,10 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     linearize : bool
         Interpolate atanh of the signal rather than the signal itself: a blurred step is
         close to an erf (~ tanh), and atanh makes it nearly straight between the two pixels.
+    max_jump : int
+        Largest stripe difference between neighbours whose boundaries are located (1: only
+        adjacent stripes; 2 also locates both boundaries of a stripe that falls between two
+        pixels).
     extrapolate : bool
         Give pixels of a stripe with only one located boundary a coordinate from that
         boundary and the slope (projector px per camera px) of the adjacent stripe, clipped
@@ -70,9 +82,12 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     """
     n_lines, n = s.shape
     coord = np.full_like(s, np.nan, dtype=np.float32)   # full_like: keeps a transposed layout
+    if int(max_jump) < 1:
+        raise ValueError(f"max_jump must be at least 1, got {max_jump}")
     a, b = s[:, :-1], s[:, 1:]
-    # int16 wrap-around cannot fake a step of 1: stripes are < 32767 and invalid is -1
-    gap = (np.abs(b - a) == 1) & (np.minimum(a, b) >= 0)
+    # int16 wrap-around cannot fake a small step: stripes are < 32767 and invalid is -1
+    step = np.abs(np.subtract(b, a, dtype=np.int32))
+    gap = (step >= 1) & (step <= int(max_jump)) & (np.minimum(a, b) >= 0)
     li, pi = np.nonzero(gap)                         # sorted by line, then position
     k_count = li.size
     counts = {"crossings": int(k_count), "crossings_rejected": 0, "interpolated": 0,
@@ -92,14 +107,17 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
         counts["crossings_rejected"] = int(np.count_nonzero(~steady))
         if k_count == 0:
             return coord, counts
-    sl = a[li, pi].astype(np.int32)
-    sr = b[li, pi].astype(np.int32)
+    li, pi, sl, sr, first = _boundaries(li, pi, a[li, pi].astype(np.int32),
+                                        b[li, pi].astype(np.int32))
+    k_count = li.size
+    counts["crossings"] = int(k_count)
     lo = np.minimum(sl, sr)
     bit = trans_bit[lo]
     f0 = signal(li, pi, bit).astype(np.float64)
     f1 = signal(li, pi + 1, bit).astype(np.float64)
-    # f0 and f1 have opposite signs by construction (the pair decodes to adjacent stripes,
-    # which differ in this bit only): the zero crossing of the linear interpolant.
+    # f0 and f1 have opposite signs by construction (bit ``bit`` is the only one that differs
+    # between stripes lo and lo + 1, and it keeps its value over the stripes beyond): the zero
+    # crossing of the linear interpolant.
     if linearize:
         # A blurred step is close to an erf (~ tanh); atanh makes it close to a straight
         # line, so that the linear interpolation's bias towards the midpoint of the two
@@ -107,6 +125,11 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
         f0 = np.arctanh(np.clip(f0, -0.999, 0.999))
         f1 = np.arctanh(np.clip(f1, -0.999, 0.999))
     frac = np.clip(f0 / np.where(f0 == f1, -1.0, f0 - f1), 0.0, 1.0)
+    if k_count and not first.all():
+        # the boundaries between one pair of pixels lie in the order of the stripes: noise may
+        # swap the located ones, so give them their positions in order
+        pair = np.cumsum(first) - 1
+        frac = frac[np.lexsort((frac, pair))]
     xc = pi + frac
     ec = lo + 1                                      # edge index: boundary of stripes lo, lo+1
     uc = edges[ec]
@@ -116,7 +139,7 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     same_next = np.zeros(k_count, bool)
     same_next[:-1] = li[1:] == li[:-1]
     nxt = np.minimum(np.arange(k_count) + 1, k_count - 1)
-    seg_ok = same_next & (sr == sl[nxt]) & (ec != ec[nxt])
+    seg_ok = same_next & (sr == sl[nxt]) & (ec != ec[nxt]) & (xc[nxt] > xc)
     with np.errstate(divide="ignore", invalid="ignore"):
         slope = np.where(seg_ok, (uc[nxt] - uc) / (xc[nxt] - xc), np.nan)
     prev_ok = np.zeros(k_count, bool)              # segment k-1 -> k is a whole stripe
@@ -179,6 +202,33 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
         n_ext_px = int(np.count_nonzero(ext))
     counts.update(interpolated=n_done - n_ext_px, extrapolated=n_ext_px)
     return coord, counts
+
+
+def _boundaries(li, pi, sa, sb):
+    """One entry per stripe boundary between neighbours (li, pi) and (li, pi + 1).
+
+    Stripes ``sa`` at ``pi`` and ``sb`` at ``pi + 1`` (``1 <= |sb - sa|``) have ``|sb - sa|``
+    boundaries between them, listed in the order met along the line.
+
+    Returns
+    -------
+    li, pi : (n,) int64
+        The pair of every boundary.
+    sl, sr : (n,) int32
+        The stripes on its two sides (``|sl - sr| == 1``).
+    first : (n,) bool
+        The first boundary of its pair.
+    """
+    k = np.abs(sb - sa)
+    if (k == 1).all():
+        return li, pi, sa, sb, np.ones(li.size, bool)
+    pair = np.repeat(np.arange(li.size), k)
+    starts = np.cumsum(k) - k
+    j = np.arange(pair.size) - starts[pair]        # 0, 1, ... within a pair
+    rising = sb[pair] > sa[pair]
+    sl = np.where(rising, sa[pair] + j, sa[pair] - j).astype(np.int32)
+    sr = np.where(rising, sl + 1, sl - 1).astype(np.int32)
+    return li[pair], pi[pair], sl, sr, j == 0
 
 
 _ROUNDING = 1e-3   # projector px: float32 slack at a stripe's own boundaries

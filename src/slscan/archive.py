@@ -116,37 +116,42 @@ def _check_member_name(archive: Path, name: str) -> PurePosixPath:
 
 
 def _members(path: Path):
-    """(name, size, kind) of every entry, kind in file/dir/link/other, without extracting."""
-    out = []
+    """Yield (name, size, kind) of every entry, kind in file/dir/link/other, without extracting."""
     if path.name.lower().endswith(".zip"):
         try:
             with zipfile.ZipFile(path) as zf:
-                for info in zf.infolist():
-                    mode = (info.external_attr >> 16) & 0o170000
-                    kind = "dir" if info.is_dir() else "link" if mode == 0o120000 else "file"
-                    out.append((info.filename, info.file_size, kind))
-        except (zipfile.BadZipFile, OSError) as e:
+                infos = zf.infolist()
+        except (zipfile.BadZipFile, OSError, ValueError) as e:
             raise SlscanError(f"{path}: not a readable .zip: {e}") from None
-        return out
+        for info in infos:
+            mode = (info.external_attr >> 16) & 0o170000
+            kind = "dir" if info.is_dir() else "link" if mode == 0o120000 else "file"
+            yield info.filename, info.file_size, kind
+        return
     try:
         with tarfile.open(path) as tf:
-            for m in tf.getmembers():
+            # one header at a time: a member declaring an absurd size is refused by the
+            # caller before the reader tries to skip its data
+            while True:
+                m = tf.next()
+                if m is None:
+                    return
                 kind = "file" if m.isfile() else "dir" if m.isdir() else \
                     "link" if (m.issym() or m.islnk()) else "other"
-                out.append((m.name, m.size, kind))
+                yield m.name, m.size, kind
     except (tarfile.TarError, OSError, EOFError) as e:
         raise SlscanError(f"{path}: not a readable tar archive: {e}") from None
-    return out
 
 
 def check_packed(path) -> list:
     """Entries of a packed archive after the safety checks; raise SlscanError on the first breach."""
     path = Path(path)
-    members = _members(path)
-    if len(members) > MAX_ENTRIES:
-        raise SlscanError(f"{path}: {len(members)} entries (more than {MAX_ENTRIES}); refused")
+    members = []
     total = 0
-    for name, size, kind in members:
+    for name, size, kind in _members(path):
+        members.append((name, size, kind))
+        if len(members) > MAX_ENTRIES:
+            raise SlscanError(f"{path}: more than {MAX_ENTRIES} entries; refused")
         _check_member_name(path, name)
         if kind == "link":
             raise SlscanError(f"{path}: entry {name!r} is a link; links are refused")

@@ -131,6 +131,47 @@ def detect_board(image: np.ndarray, inner_corners) -> tuple:
     return corners, float(sharp[0][0])
 
 
+def _saddle_scores(gray: np.ndarray, H: np.ndarray, grid_pts: np.ndarray) -> np.ndarray:
+    """How much each board-grid point looks like a checker X-corner in the image.
+
+    Four samples sit a third of a square diagonally around the point (board coordinates
+    mapped by ``H``): at an X-corner the diagonal pairs agree and the pairs differ. The score
+    is ``|(a + b) - (c + d)| / 2 - |a - b| - |c - d|`` in DN: about the board's contrast at
+    an inner corner, negative at the board's outer edge, near 0 on a plain margin.
+    """
+    offs = np.array([[1, 1], [-1, -1], [1, -1], [-1, 1]], np.float64) / 3.0
+    pts = (grid_pts[:, None, :] + offs[None]).reshape(-1, 1, 2)
+    img_pts = cv2.perspectiveTransform(pts, H).reshape(-1, 4, 2).astype(np.float32)
+    blurred = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 1.0)
+    v = cv2.remap(blurred, img_pts[..., 0], img_pts[..., 1], cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    a, b, c, d = v[:, 0], v[:, 1], v[:, 2], v[:, 3]
+    return np.abs((a + b) - (c + d)) / 2 - np.abs(a - b) - np.abs(c - d)
+
+
+def board_continues(image: np.ndarray, corners: np.ndarray, inner_corners) -> bool:
+    """True when the checker pattern goes on past the detected corners on some side.
+
+    A detector asked for fewer inner corners than the board has finds a part of it; then
+    the grid extended by one square still lands on X-corners. (A correct board ends there
+    in its border.)
+    """
+    cols, rows = _board_size(inner_corners)
+    gray = _to_gray8(image)
+    grid = np.mgrid[0:cols, 0:rows].T.reshape(-1, 2).astype(np.float64)
+    H, _ = cv2.findHomography(grid, corners.reshape(-1, 2).astype(np.float64))
+    if H is None:
+        return False
+    inner = np.nanmedian(_saddle_scores(gray, H, grid))
+    if not inner > 0:
+        return False
+    sides = [np.column_stack([np.full(rows, -1.0), np.arange(rows)]),
+             np.column_stack([np.full(rows, float(cols)), np.arange(rows)]),
+             np.column_stack([np.arange(cols), np.full(cols, -1.0)]),
+             np.column_stack([np.arange(cols), np.full(cols, float(rows))])]
+    return any(np.nanmedian(_saddle_scores(gray, H, side)) > 0.5 * inner for side in sides)
+
+
 def _min_corner_spacing(corners: np.ndarray, size) -> float:
     cols, rows = size
     grid = corners.reshape(rows, cols, 2)
@@ -220,6 +261,7 @@ def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_
     board_points(inner_corners, square_mm)          # check the board spec before the slow part
     image_size = _common_size(left_views, right_views)
     records = {}   # (camera, name) -> per-view record
+    partial_boards = []
     corners = {"left": {}, "right": {}}
     for camera, views in (("left", left_views), ("right", right_views)):
         widths = {}
@@ -234,6 +276,8 @@ def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_
                 continue
             corners[camera][name] = pts
             widths[name] = width
+            if board_continues(image, pts, inner_corners):
+                partial_boards.append(f"calib/{camera}/{name}")
         for name, reason in blurred_views(widths).items():
             records[camera, name]["reason"] = reason
             log.warning("calib/%s/%s: %s; view left out", camera, name, reason)
@@ -244,6 +288,13 @@ def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_
         raise SlscanError(f"no checkerboard with {cols} x {rows} inner corners found in any of the "
                           f"{n} board views: check board.inner_corners (cols x rows of INNER corners) "
                           "and that the views show the whole board")
+    n_found = len(corners["left"]) + len(corners["right"])
+    if partial_boards and len(partial_boards) * 2 >= n_found:
+        cols, rows = _board_size(inner_corners)
+        raise SlscanError(f"board inner_corners [{cols}, {rows}] is smaller than the board in the views: "
+                          f"the checker pattern goes on past the detected corners in {len(partial_boards)} "
+                          f"of {n_found} views (e.g. {partial_boards[0]}); give the board's full count of "
+                          "INNER corners (cols x rows)")
     out = calibrate_from_corners(corners["left"], corners["right"], inner_corners, square_mm,
                                  image_size, fix_k3=fix_k3)
     # merge the detection records with the calibration's

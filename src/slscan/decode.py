@@ -82,6 +82,8 @@ DEFAULTS = {
     "linearize_edges": True,  # locate crossings on atanh of the signal (blurred-step model)
     "max_amplitude_change": 0.5,  # skip crossings where W - B changes more (relative)
     "max_amplitude_step": 0.3,    # no coordinate where W - B steps more to a neighbour
+    "max_jump": 2,            # locate the boundaries between neighbours up to this many stripes apart
+    "both_edges_unsure": None,  # both boundary bits of a stripe may be unsure; None: stripes < 2 px
 }
 
 MODE_INVERSE = "inverse"
@@ -140,7 +142,7 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
     sat = _saturation_level(frames, p["saturation"])
     noise = float(p["noise"]) if p["noise"] is not None else _estimate_noise(frames, plan, sat)
     ctx = _Context(frames, plan, p, noise, sat)
-    ctx.tol = _neighbour_tols(ctx)
+    ctx.tol, ctx.both_edges = _neighbour_tols(ctx)
 
     out = {"white": np.empty((h, w), frames.dtype), "contrast": np.empty((h, w), np.float32),
            "coord_x": np.empty((h, w), np.float32)}
@@ -185,6 +187,7 @@ class _Context:
         n_est = (plan.i_white is None) + (plan.i_black is None)
         self.shadow_thr += n_est * math.sqrt(2.0 * math.log(max(len(plan.code_frames), 2))) * noise
         self.tol = {}
+        self.both_edges = {}
 
 
 # -- set-up ----------------------------------------------------------------------------
@@ -225,6 +228,7 @@ class _Plan:
         self.i_white, self.i_black = pset.index("white"), pset.index("black")
         self.axes = []
         self.pos, self.inv, self.n, self.lut, self.edges, self.trans = {}, {}, {}, {}, {}, {}
+        self.edge_bits = {}
         self.mode = {}
         for ax in ("x", "y"):
             bits = pset.bits_x if ax == "x" else pset.bits_y
@@ -257,6 +261,13 @@ class _Plan:
             self.lut[ax] = lut
             self.edges[ax] = stripe_edges(pset, ax)
             self.trans[ax] = transition_bits(n)
+            # per stripe (indexed by the LUT's output, sentinel included): the bits of its two
+            # boundaries, as a mask on the code word
+            edge_bits = np.zeros(lut.size, lut_dtype)
+            bit_of = (1 << self.trans[ax][: n - 1]).astype(lut_dtype)
+            edge_bits[1:n] |= bit_of              # boundary with the stripe below
+            edge_bits[: n - 1] |= bit_of          # boundary with the stripe above
+            self.edge_bits[ax] = edge_bits
             n_inv = int(np.count_nonzero(self.inv[ax] >= 0))
             self.mode[ax] = MODE_INVERSE if n_inv == bits else MODE_THRESHOLD if n_inv == 0 else MODE_MIXED
             if self.mode[ax] != MODE_INVERSE:
@@ -389,7 +400,7 @@ def _amplitude_steps(amp, step, axis) -> np.ndarray:
 
 def _edge_params(p) -> dict:
     return {"extrapolate": p["extrapolate"], "linearize": p["linearize_edges"],
-            "max_amplitude_change": p["max_amplitude_change"]}
+            "max_amplitude_change": p["max_amplitude_change"], "max_jump": int(p["max_jump"])}
 
 
 def _decode_rows(ctx: _Context, a0, a1):
@@ -441,19 +452,34 @@ def _decode_rows(ctx: _Context, a0, a1):
             gc = g[0].astype(np.uint16) | (g[1].astype(np.uint16) << 8)
             wk = weak[0].astype(np.uint16) | (weak[1].astype(np.uint16) << 8)
             s = cv2.LUT(gc, lut)
-            s2 = cv2.LUT(gc ^ wk, lut)
         else:
+            wk = weak[0]
             s = cv2.LUT(g[0], lut)
-            s2 = cv2.LUT(cv2.bitwise_xor(g[0], weak[0]), lut)
         r = shared.copy()
-        # flipping the unsure bits lands within one stripe: only the boundary bit was unsure
-        np.copyto(r, reasons.LOW_CONTRAST, where=(r == 0) & (cv2.absdiff(s, s2) > 1))
+        np.copyto(r, reasons.LOW_CONTRAST, where=(r == 0) & _unsure_beyond_edges(
+            s, wk, plan.edge_bits[ax], ctx.both_edges.get(ax, False)))
         np.copyto(r, reasons.OUT_OF_RANGE, where=(r == 0) & (s == np.iinfo(lut.dtype).max))
         _mark_inconsistent(s, r, ctx.tol.get(ax, 1))
         s16 = s.astype(np.int16)
         np.copyto(s16, -1, where=r > 0)
         s_out[ax], r_out[ax] = s16, r
     return s_out, r_out, white, amp
+
+
+def _unsure_beyond_edges(s, weak, edge_bits, both: bool) -> np.ndarray:
+    """True where the unsure bits are more than the boundary bits of the decoded stripe.
+
+    Next to a boundary of stripe ``s`` the one Gray bit that changes there is unsure
+    (pattern and inverse cross): flipping it gives the neighbour stripe, so the pixel is
+    still within one stripe. Where stripes are narrower than the blur (``both``), a pixel
+    can be near both boundaries of its stripe and both their bits unsure; any other unsure
+    bit means the code cannot be trusted.
+    """
+    allowed = edge_bits[s]                       # s may be the sentinel: then no bit allowed
+    extra = (weak & ~allowed) != 0
+    if not both:
+        extra |= (weak & (weak - 1)) != 0        # more than one unsure bit
+    return extra
 
 
 def _reduce(op, arrays):
@@ -483,19 +509,23 @@ def _signal(ctx: _Context, out, ax, y, x, bit):
 
 # -- neighbour consistency ---------------------------------------------------------------
 
-def _neighbour_tols(ctx: _Context) -> dict:
-    """Allowed stripe difference to the 3 x 3 median, per axis: 1, more where stripes < 2 px.
+def _neighbour_tols(ctx: _Context) -> tuple:
+    """Per axis: the allowed stripe difference to the 3 x 3 median (1, more where stripes
+    are under 2 px), and whether both boundary bits of a stripe may be unsure (stripes under
+    2 px: see :func:`_unsure_beyond_edges`).
 
-    From a 64-row band in the middle of the image, decoded without the neighbour test.
+    From the mean stripe step between neighbours in a 64-row band in the middle of the
+    image, decoded without the neighbour test and with one unsure bit at most.
     """
-    given = ctx.p["neighbour_tol"]
-    if given is not None:
-        return {ax: int(given) for ax in ctx.plan.axes}
+    given, both = ctx.p["neighbour_tol"], ctx.p["both_edges_unsure"]
+    if given is not None and both is not None:
+        return {ax: int(given) for ax in ctx.plan.axes}, {ax: bool(both) for ax in ctx.plan.axes}
     h = ctx.frames.shape[1]
     a0 = max(h // 2 - 32, 0)
     ctx.tol = {ax: 1 << 15 for ax in ctx.plan.axes}     # i.e. no neighbour test
+    ctx.both_edges = {ax: False for ax in ctx.plan.axes}
     s, _, _, _ = _decode_rows(ctx, a0, min(a0 + 64, h))
-    tols = {}
+    tols, both_edges = {}, {}
     for ax in ctx.plan.axes:
         sa = s[ax].astype(np.int32)
         if ax == "y":
@@ -503,8 +533,9 @@ def _neighbour_tols(ctx: _Context) -> dict:
         pair = (sa[:, 1:] >= 0) & (sa[:, :-1] >= 0)
         step = np.abs(np.diff(sa, axis=1))[pair]
         mean_step = float(np.minimum(step, 8).mean()) if step.size else 0.0
-        tols[ax] = max(1, int(math.ceil(2.0 * mean_step)))
-    return tols
+        tols[ax] = int(given) if given is not None else max(1, int(math.ceil(2.0 * mean_step)))
+        both_edges[ax] = bool(both) if both is not None else mean_step > 0.5
+    return tols, both_edges
 
 
 def _mark_inconsistent(s, r, tol: int) -> None:

@@ -24,12 +24,36 @@ def map_tasks(func, items, scheduler: str | None = None) -> list:
         variable ``SLSCAN_DASK_SCHEDULER`` (set by the Snakefile from config.yaml), else
         threads. It is not a stage parameter: every scheduler gives the same bytes.
     """
-    tasks = [dask.delayed(func, pure=True)(it) for it in items]
+    tasks = [dask.delayed(_captured, pure=True)(func, it) for it in items]
     if not tasks:
         return []
     scheduler = scheduler or os.environ.get("SLSCAN_DASK_SCHEDULER") or "threads"
     if "://" in scheduler:
         from distributed import Client
         with Client(scheduler, set_as_default=False) as client:
-            return list(client.gather(client.compute(tasks)))
-    return list(dask.compute(*tasks, scheduler=scheduler))
+            results = list(client.gather(client.compute(tasks)))
+    else:
+        results = list(dask.compute(*tasks, scheduler=scheduler))
+    for r in results:
+        if isinstance(r, _Failed):
+            raise r.error
+    return results
+
+
+class _Failed:
+    def __init__(self, error: BaseException):
+        self.error = error
+
+
+def _captured(func, item):
+    """Run one task; an exception is returned, not raised, so that every task has finished
+    (and written nothing more) before the caller cleans up its temporary output."""
+    try:
+        return func(item)
+    except Exception as e:   # re-raised by map_tasks once all tasks are done
+        return _Failed(e)
+
+
+def working_poses(poses, failed) -> list:
+    """Indices of the poses still to process: all but those an earlier stage failed."""
+    return [i for i, p in enumerate(poses) if p not in (failed or {})]

@@ -55,7 +55,7 @@ def run_snakemake(cmd: list, archives, results: Path, verbose: bool = False) -> 
         if m and in_error:
             error_logs.append(m.group(1).split(" ")[0])
             in_error = None
-        if line.startswith("ERROR ") and not verbose:
+        if line.startswith(("ERROR ", "WARNING ")) and not verbose:
             sys.stdout.write(line)
     rc = proc.wait()
     if rc != 0:

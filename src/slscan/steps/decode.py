@@ -30,15 +30,23 @@ MAPS = {  # name: (dtype, units, description)
 FAILED_POSE_SHARE = 0.002
 
 
-def pose_verdict(reason: np.ndarray) -> tuple:
-    """(failed, why) of one camera's reason map: a pose fails when almost nothing decodes."""
+def pose_verdict(reason: np.ndarray, white: np.ndarray) -> tuple:
+    """(failed, why) of one camera: a pose fails when almost nothing decodes.
+
+    Why is told from the white frame: mostly at the sensor's maximum is overexposure (every
+    frame saturated reads as white = black, i.e. as a shadow), else a dark scene.
+    """
     valid = float(np.mean(reason == reasons.VALID))
     if valid >= FAILED_POSE_SHARE:
         return False, None
-    codes, counts = np.unique(reason[reason != reasons.VALID], return_counts=True)
-    top = reasons.NAMES.get(int(codes[np.argmax(counts)]), "?") if codes.size else "?"
-    hint = {"shadow": "all dark: projector off or not aimed at the part?",
-            "saturated": "saturated: exposure too long?"}.get(top, top)
+    full = np.iinfo(white.dtype).max if white.dtype.kind in "ui" else float(np.nanmax(white))
+    if float(np.mean(white >= full)) > 0.5:
+        hint = "saturated: exposure too long or projector too bright?"
+    elif float(np.percentile(white, 99)) < 0.1 * full:
+        hint = "all dark: projector off or not aimed at the part?"
+    else:
+        codes, counts = np.unique(reason[reason != reasons.VALID], return_counts=True)
+        hint = reasons.NAMES.get(int(codes[np.argmax(counts)]), "?") if codes.size else "?"
     return True, f"{100 * valid:.2f}% of pixels decoded ({hint})"
 
 
@@ -52,7 +60,7 @@ def _decode_pose(index, ingest, tmp_store, params, poses):
         for name in MAPS:
             out[f"{cam}/{name}"][index] = res[name]
         out[f"{cam}/white"][index] = res["white"]
-        failed, why = pose_verdict(res["reason"])
+        failed, why = pose_verdict(res["reason"], res["white"])
         counts = np.bincount(res["reason"].ravel(), minlength=32)
         summary[cam] = {"failed": failed, "why": why, "quality": res.get("quality"),
                         "reason_counts": {reasons.NAMES.get(i, str(i)): int(c)

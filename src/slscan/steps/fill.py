@@ -9,7 +9,7 @@ import zarr
 
 from .. import reasons
 from ..fill import lanczos_fill
-from ..parallel import map_tasks
+from ..parallel import map_tasks, working_poses
 from ..store import open_store, output_store
 
 STAGE = "fill"
@@ -45,6 +45,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                  description="measured + filled disparity, NaN none")
         w.create("filled", shape, "bool", ("pose", "y", "x"), "1",
                  description="true: interpolated by the fill stage, not measured")
+        todo = working_poses(poses, attrs["failed_poses"])
         counts = map_tasks(partial(_fill_pose, fine=inputs["fine"], rectify=inputs["rectify"],
-                                   tmp_store=str(w.root.store.root), params=params), range(len(poses)))
-        w.set_attrs(filled_pixels=dict(zip(poses, counts)))
+                                   tmp_store=str(w.root.store.root), params=params), todo)
+        w.set_attrs(filled_pixels={poses[i]: c for i, c in zip(todo, counts)})

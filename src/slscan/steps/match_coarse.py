@@ -9,7 +9,7 @@ import zarr
 
 from .. import reasons
 from ..match import disparity_range, match_coarse
-from ..parallel import map_tasks
+from ..parallel import map_tasks, working_poses
 from ..store import open_store, output_store
 
 STAGE = "match_coarse"
@@ -70,7 +70,9 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     with output_store(outputs["store"], STAGE, params, dict(inputs), attrs) as w:
         w.create("disparity", shape, "float32", ("pose", "y", "x"), "px",
                  description="block-level disparity x_left - x_right, NaN none")
-        w.create("reason", shape, "uint8", ("pose", "y", "x"), "code",
+        # a failed pose is never written: its pixels read as POSE_FAILED
+        w.create("reason", shape, "uint8", ("pose", "y", "x"), "code", fill_value=reasons.POSE_FAILED,
                  attrs={"legend": reasons.legend()})
         map_tasks(partial(_match_pose, rectify=inputs["rectify"], tmp_store=str(w.root.store.root),
-                          d_range=tuple(float(d) for d in d_range)), range(len(poses)))
+                          d_range=tuple(float(d) for d in d_range)),
+                  working_poses(poses, attrs["failed_poses"]))

@@ -8,7 +8,7 @@ import zarr
 
 from .. import reasons
 from ..match import match_fine
-from ..parallel import map_tasks
+from ..parallel import map_tasks, working_poses
 from ..store import open_store, output_store
 from .match_coarse import read_maps
 
@@ -50,7 +50,9 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         w.create("cost", shape, "float32", ("pose", "y", "x"),
                  "projector px" if mode == "precise" else "DN^2",
                  description="match residual (lower is better)")
-        w.create("reason", shape, "uint8", ("pose", "y", "x"), "code",
+        # a failed pose is never written: its pixels read as POSE_FAILED
+        w.create("reason", shape, "uint8", ("pose", "y", "x"), "code", fill_value=reasons.POSE_FAILED,
                  attrs={"legend": reasons.legend()})
         map_tasks(partial(_match_pose, rectify=inputs["rectify"], coarse=inputs["coarse"],
-                          tmp_store=str(w.root.store.root), mode=mode, kw=kw), range(len(poses)))
+                          tmp_store=str(w.root.store.root), mode=mode, kw=kw),
+                  working_poses(poses, attrs["failed_poses"]))

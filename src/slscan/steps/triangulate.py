@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from ..parallel import map_tasks
+from ..parallel import map_tasks, working_poses
 from ..ply import write_ply
 from ..store import open_store, output_store
 from ..triangulate import disparity_to_points, point_normals
@@ -73,7 +73,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                      description="Z of the point in the left camera frame (rectified left grid)")
             w.create("filled", shape, "bool", ("pose", "y", "x"), "1",
                      description="true: the point comes from a filled (interpolated) disparity")
-            todo = [i for i, p in enumerate(poses) if p not in failed]
+            todo = working_poses(poses, failed)
             summary = map_tasks(partial(_triangulate_pose, fill=inputs["fill"], fine=inputs["fine"],
                                         rectify=inputs["rectify"], Q=cal["Q"][...], R1=cal["R1"][...],
                                         tmp_store=str(w.root.store.root), clouds_dir=str(tmp_clouds),

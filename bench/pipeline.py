@@ -1,0 +1,130 @@
+"""Pipeline bench at paper resolution: per-stage times, per-pose cost, scaling, peak memory.
+
+A simulated vessel pose at 3856 x 2764 (30 frames per camera) is rendered once and copied
+to make archives of 1, 2, 4 and 8 poses (the per-pose work does not depend on the content).
+The archive carries the true calibration as calib/calibration.yml, so the bench times the
+per-pose stages, not board detection. Each archive runs in a fresh process, every stage
+function called in DAG order (ingest, decode, calibrate, rectify, match_coarse, match_fine,
+fill, triangulate) with the threaded dask scheduler over the poses, config.yaml's
+parameters and precise mode. Figures:
+
+* from ingested zarr to the per-pose PLY, seconds per pose (target <= 3 s on 2 cores);
+* from the archive's PNG files (ingest included), seconds per pose (target <= 8 s);
+* peak memory (max RSS of the process; target <= 6 GB);
+* time per pose for 1, 2, 4, 8 poses (target: within 15 % of each other).
+
+Usage: python bench/pipeline.py [--poses 1 2 4 8] [--width 3856 --height 2764]
+Writes bench/out/pipeline.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from common import WORK, simulated, table, write_json
+
+STAGES = ["ingest", "decode", "calibrate", "rectify", "match_coarse", "match_fine", "fill", "triangulate"]
+
+
+def make_archive(base: Path, n: int) -> Path:
+    """``n`` copies of the base archive's pose, with the true calibration as a file."""
+    from slscan.calibfile import write_calibration_file
+    out = base.parent / f"{base.name}-x{n}"
+    if (out / "rig.yaml").is_file():
+        return out
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "calib").mkdir(parents=True)
+    shutil.copy(base / "rig.yaml", tmp / "rig.yaml")
+    t = zarr.open_group(str(base) + ".truth/truth.zarr", mode="r").attrs
+    write_calibration_file(tmp / "calib" / "calibration.yml",
+                           {k: np.asarray(t[k], float) for k in ("K1", "D1", "K2", "D2", "R", "T")} |
+                           {"image_size": tuple(t["image_size"])})
+    src = base / "poses" / "pose00"
+    for i in range(n):
+        shutil.copytree(src, tmp / "poses" / f"pose{i:02d}")
+    tmp.rename(out)
+    return out
+
+
+def worker(archive: Path, results: Path) -> dict:
+    """Run every stage function in order in this process; seconds per stage and peak RSS."""
+    import importlib
+    from slscan.config import load_config
+    cfg = load_config(Path(__file__).resolve().parents[1] / "config.yaml")
+    work = results / "work"
+    shutil.rmtree(results, ignore_errors=True)
+    work.mkdir(parents=True)
+    s = {k: work / f"{k}.zarr" for k in STAGES}
+    io = {
+        "ingest": ({"archive": archive}, {"store": s["ingest"]}, {}),
+        "decode": ({"ingest": s["ingest"]}, {"store": s["decode"]}, cfg["decode"]),
+        "calibrate": ({"ingest": s["ingest"], "decode": s["decode"]},
+                      {"store": s["calibrate"], "yml": results / "calibration.yml"}, cfg["calibrate"]),
+        "rectify": ({"decode": s["decode"], "calibrate": s["calibrate"], "ingest": s["ingest"]},
+                    {"store": s["rectify"]}, {"mode": "precise"}),
+        "match_coarse": ({"rectify": s["rectify"], "calibrate": s["calibrate"]}, {"store": s["match_coarse"]},
+                         cfg["match"]),
+        "match_fine": ({"rectify": s["rectify"], "coarse": s["match_coarse"]}, {"store": s["match_fine"]},
+                       {**cfg["match"], "mode": "precise"}),
+        "fill": ({"fine": s["match_fine"], "rectify": s["rectify"]}, {"store": s["fill"]}, cfg["fill"]),
+        "triangulate": ({"fill": s["fill"], "fine": s["match_fine"], "rectify": s["rectify"],
+                         "calibrate": s["calibrate"]}, {"store": s["triangulate"], "clouds": results / "clouds"},
+                        cfg["triangulate"]),
+    }
+    times = {}
+    for stage in STAGES:
+        mod = importlib.import_module(f"slscan.steps.{stage}")
+        t = time.perf_counter()
+        mod.run(*io[stage])
+        times[stage] = time.perf_counter() - t
+    return {"seconds": times, "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--poses", type=int, nargs="+", default=[1, 2, 4, 8])
+    ap.add_argument("--width", type=int, default=3856)
+    ap.add_argument("--height", type=int, default=2764)
+    ap.add_argument("--worker", nargs=2, metavar=("ARCHIVE", "RESULTS"), help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.worker:
+        print(json.dumps(worker(Path(a.worker[0]), Path(a.worker[1]))))
+        return
+    base = simulated("vessel", width=a.width, height=a.height, poses=1, board_views=0)
+    runs = {}
+    for n in a.poses:
+        archive = make_archive(base, n)
+        r = subprocess.run([sys.executable, __file__, "--worker", str(archive), str(WORK / f"pipeline-x{n}")],
+                           capture_output=True, text=True)
+        if r.returncode != 0:
+            raise SystemExit(r.stderr[-3000:])
+        runs[n] = json.loads(r.stdout.strip().splitlines()[-1])
+        sec = runs[n]["seconds"]
+        print(f"{n} pose(s): {sum(sec.values()):.1f} s in all, peak {runs[n]['peak_rss_gb']:.2f} GB", flush=True)
+    rows = [[st] + [runs[n]["seconds"][st] / n for n in a.poses] for st in STAGES]
+    per_pose_png = {n: sum(runs[n]["seconds"].values()) / n for n in a.poses}
+    per_pose_zarr = {n: sum(v for k, v in runs[n]["seconds"].items() if k != "ingest") / n for n in a.poses}
+    rows.append(["from zarr (per pose)"] + [per_pose_zarr[n] for n in a.poses])
+    rows.append(["from PNG (per pose)"] + [per_pose_png[n] for n in a.poses])
+    rows.append(["peak memory (GB)"] + [runs[n]["peak_rss_gb"] for n in a.poses])
+    print(f"\n{a.width} x {a.height}, seconds per pose by stage (threaded dask over poses, 2 cores)")
+    print(table(rows, ["stage"] + [f"{n} pose(s)" for n in a.poses]))
+    spread = (max(per_pose_zarr.values()) - min(per_pose_zarr.values())) / min(per_pose_zarr.values())
+    print(f"scaling: per-pose time from zarr varies by {100 * spread:.0f} % over {a.poses} poses")
+    write_json("pipeline", {"size": [a.width, a.height], "runs": runs, "per_pose_from_zarr_s": per_pose_zarr,
+                            "per_pose_from_png_s": per_pose_png, "scaling_spread": spread})
+
+
+if __name__ == "__main__":
+    main()
