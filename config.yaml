@@ -25,4 +25,5 @@ triangulate:
 merge:
   include_filled: false
   voxel_mm: null
+  cloud_voxel_mm: null
   use_turntable_hint: true

@@ -60,7 +60,7 @@ def main():
     a = ap.parse_args()
     rows, out = [], {"size": [a.width, a.height], "results": {}}
     for scene in a.scenes:
-        archive = simulated(scene, width=a.width, height=a.height, poses=a.poses, board_views=20)
+        archive = simulated(scene, width=a.width, height=a.height, poses=a.poses, board_views=40)
         for mode in ("precise", "paper"):
             res = run_pipeline(archive, WORK / f"results-{mode}", mode)
             f = cloud_figures(res, archive)

@@ -31,9 +31,9 @@ def simulated(scene: str, **overrides) -> Path:
 
 
 def run_pipeline(archive: Path, results: Path, mode: str = "precise", cores: int = 2) -> Path:
-    """``slscan run`` on one archive; returns results/NAME."""
+    """``slscan run`` on one archive, every stage rerun (the bench measures this code); returns results/NAME."""
     cmd = [sys.executable, "-m", "slscan.cli", "run", str(archive), "--results", str(results),
-           "--mode", mode, "--cores", str(cores)]
+           "--mode", mode, "--cores", str(cores), "--forceall"]
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
         raise SystemExit(f"pipeline failed on {archive}:\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")

@@ -60,7 +60,7 @@ def disparity_figures(results, archive) -> dict:
 def speed(mode: str) -> float:
     """Seconds to match one paper-resolution pose from its rectified decoded maps."""
     from slscan.match import disparity_range, match_coarse, match_fine
-    archive = simulated("vessel", width=3856, height=2764, poses=1, board_views=20)
+    archive = simulated("vessel", width=3856, height=2764, poses=1, board_views=40)
     res = run_pipeline(archive, WORK / "results-paperres", "precise")
     rect = zarr.open_group(str(res / "work" / "rectify.zarr"), mode="r")
     co = zarr.open_group(str(res / "work" / "match_coarse.zarr"), mode="r")
@@ -89,7 +89,7 @@ def main():
     a = ap.parse_args()
     rows, out = [], {"accuracy": {}, "speed_s": {}}
     for scene in ("vessel", "bracket"):
-        archive = simulated(scene, width=a.width, height=a.height, poses=a.poses, board_views=20)
+        archive = simulated(scene, width=a.width, height=a.height, poses=a.poses, board_views=40)
         for mode in ("precise", "paper"):
             res = run_pipeline(archive, WORK / f"results-{mode}", mode)
             f = disparity_figures(res, archive)

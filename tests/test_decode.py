@@ -241,3 +241,55 @@ def test_bad_parameters_and_sets_raise():
         decode(np.zeros((29, 8, 8), np.uint8), holey)
     with pytest.raises(ValueError, match="PatternSet"):
         decode(frames, {"bits_x": 7})
+
+
+def _lit_coord_scores(view, dec):
+    """Fraction of lit pixels that are valid and that have a coordinate; its RMS error."""
+    lit = view["lit"]
+    has = lit & np.isfinite(dec["col_coord"])
+    err = (dec["col_coord"] - view["u"])[has]
+    return (dec["reason"] == reasons.VALID)[lit].mean(), has.sum() / lit.sum(), np.sqrt(np.mean(err ** 2))
+
+
+def test_stripes_narrower_than_a_pixel_keep_their_coordinates():
+    """1-px stripes at 1.25 projector px per camera px: neighbours often differ by two
+    stripes; both boundaries between them are located (max_jump=2, the default)."""
+    view = _view(OPENCV, u_range=(100, 500), v_range=(100, 400))
+    _, cov_1, _ = _lit_coord_scores(view, decode(view["frames"], OPENCV, max_jump=1))
+    _, cov_2, rms_2 = _lit_coord_scores(view, decode(view["frames"], OPENCV))
+    assert cov_1 < 0.6                  # every skipped stripe costs both neighbours
+    assert cov_2 >= 0.95 and rms_2 <= 0.1   # the rest: the saturated patch, shadow edges
+    with pytest.raises(ValueError, match="max_jump"):
+        decode(view["frames"], OPENCV, max_jump=0)
+
+
+def test_both_boundary_bits_may_be_unsure_on_narrow_blurred_stripes():
+    """1.6 camera px stripes blurred by 2.2 px: near both edges of its stripe a pixel has
+    both boundary bits unsure. Allowed where stripes are under 2 px (the default); the
+    strict one-unsure-bit rule calls a third of the pixels low contrast."""
+    view = _view(OPENCV, u_range=(100, 300), v_range=(100, 250), blur_px=2.2)
+    strict = decode(view["frames"], OPENCV, both_edges_unsure=False)
+    auto = decode(view["frames"], OPENCV)
+    v_strict, _, _ = _lit_coord_scores(view, strict)
+    v_auto, cov, rms = _lit_coord_scores(view, auto)
+    assert v_strict < 0.8
+    assert v_auto >= 0.95 and cov >= 0.94 and rms <= 0.1   # less the saturated patch
+    # wide stripes (the paper set, ~3 camera px): the strict rule stays
+    wide = _view(PAPER)
+    assert np.array_equal(decode(wide["frames"], PAPER)["reason"],
+                          decode(wide["frames"], PAPER, both_edges_unsure=False)["reason"])
+
+
+def test_noise_model_follows_the_level():
+    """sigma**2 = a + b * level is recovered from residuals of that noise."""
+    from slscan.decode import _fit_noise
+    rng = np.random.default_rng(3)
+    level = rng.uniform(2, 200, 200_000)
+    a, b = 0.2, 0.03
+    res = 2.0 * rng.normal(0, np.sqrt(a + b * level))      # residual = 2 x one frame's noise
+    model = _fit_noise(res, level, 2.0)
+    assert model.a == pytest.approx(a, abs=0.1)
+    assert model.b == pytest.approx(b, rel=0.1)
+    assert model.sigma(100.0) == pytest.approx(np.sqrt(a + 100 * b), rel=0.05)
+    flat = _fit_noise(2.0 * rng.normal(0, 1.5, level.size), level, 2.0)
+    assert flat.sigma(5.0) == pytest.approx(1.5, rel=0.05) and flat.sigma(190.0) == pytest.approx(1.5, rel=0.05)

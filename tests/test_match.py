@@ -194,3 +194,24 @@ def test_precise_does_not_depend_on_banding_or_threads(sc, coarse):
         got = match.match_fine(sc["left"], sc["right"], coarse, **kw)
         for a, b in zip(ref, got):
             assert np.array_equal(a, b, equal_nan=True)
+
+
+def test_coarse_falls_back_to_the_neighbour_stripe(sc):
+    """Where the right camera skips a stripe (narrower than a pixel there), left pixels of
+    that stripe find no run with their label: the runs of the stripes beside it seed them,
+    and the fine match still measures them."""
+    right = dict(sc["right"])
+    col = right["col_index"].copy()
+    skipped = (col % 7 == 3) & (col >= 0)
+    col[skipped] += 1                      # the right row never shows stripes 3, 10, 17, ...
+    right["col_index"] = col
+    disp, why = match.match_coarse(sc["left"], right, *RANGE)
+    m = matchable(sc, *RANGE) & (sc["left"]["col_index"] % 7 == 3)
+    bw, _ = match.stripe_size(sc["left"])
+    assert m.sum() > 1000
+    assert np.mean(why[m] == reasons.VALID) > 0.99
+    assert np.mean(np.abs(disp - sc["disparity"])[m & (why == reasons.VALID)] <= bw) > 0.99
+    fine, _, fine_why = match.match_fine(sc["left"], right, (disp, why))
+    ok = m & (fine_why == reasons.VALID)
+    assert ok.sum() > 0.97 * m.sum()
+    assert np.sqrt(np.mean((fine - sc["disparity"])[ok] ** 2)) <= 0.1

@@ -138,7 +138,7 @@ def test_bad_files_name_the_key(tmp_path):
 
 def test_rectification_aligns_rows_and_keeps_the_grid():
     calib = _calib()
-    rect = rectification(calib)
+    rect = rectification(calib, zero_disparity=True)
     assert rect["P1"][0, 2] == rect["P2"][0, 2]          # zero disparity: one principal point
     assert rect["P2"][0, 3] < 0                          # right camera on the right
     rng = np.random.default_rng(0)
@@ -150,6 +150,24 @@ def test_rectification_aligns_rows_and_keeps_the_grid():
     np.testing.assert_allclose(-rect["P2"][0, 3] / (left[:, 0] - right[:, 0]), z_rect, rtol=1e-6)
     maps = rectify_maps({**calib, **rect})
     assert all(m.shape == (240, 320) and m.dtype == np.float32 for m in maps)
+
+
+def test_converging_rig_keeps_both_views_on_the_grid():
+    """By default a converging rig gets two principal points, so neither view slides off."""
+    calib = _calib()
+    rect = rectification(calib)
+    w, h = calib["image_size"]
+    centre = np.array([[[(w - 1) / 2, (h - 1) / 2]]])
+    for K, D, R, P in (("K1", "D1", "R1", "P1"), ("K2", "D2", "R2", "P2")):
+        x = cv2.undistortPoints(centre, calib[K], calib[D], R=rect[R], P=rect[P]).ravel()[0]
+        assert abs(x - (w - 1) / 2) < 0.1 * w
+    rng = np.random.default_rng(1)
+    pts = np.column_stack([rng.uniform(-60, 60, 50), rng.uniform(-40, 40, 50), rng.uniform(400, 700, 50)])
+    left, right = _rect_rows(calib, rect, pts)
+    np.testing.assert_allclose(left[:, 1], right[:, 1], atol=1e-4)
+    offset = rect["P1"][0, 2] - rect["P2"][0, 2]
+    z_rect = (pts @ rect["R1"].T)[:, 2]
+    np.testing.assert_allclose(-rect["P2"][0, 3] / (left[:, 0] - right[:, 0] - offset), z_rect, rtol=1e-6)
 
 
 def test_vertical_rig_is_refused():

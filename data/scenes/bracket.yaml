@@ -5,7 +5,7 @@ height: 960
 poses: 3
 start_deg: -30.0
 step_deg: 30.0
-board_views: 20
+board_views: 40
 noise: 1.0
 ambient: 0.05
 albedo: 0.55

@@ -140,8 +140,12 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
     plan = _Plan(pset)
     h, w = frames.shape[1:]
     sat = _saturation_level(frames, p["saturation"])
-    noise = float(p["noise"]) if p["noise"] is not None else _estimate_noise(frames, plan, sat)
-    ctx = _Context(frames, plan, p, noise, sat)
+    if p["noise"] is not None:
+        model = NoiseModel(float(p["noise"]) ** 2, 0.0, 0.0)
+    else:
+        model = _estimate_noise(frames, plan, sat)
+    noise = model.sigma(model.level)
+    ctx = _Context(frames, plan, p, model, sat)
     ctx.tol, ctx.both_edges = _neighbour_tols(ctx)
 
     out = {"white": np.empty((h, w), frames.dtype), "contrast": np.empty((h, w), np.float32),
@@ -157,7 +161,8 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
         out["coord_y"], counts["y"] = _coords_y(ctx, out)
 
     result = {"white": out["white"], "contrast": out["contrast"]}
-    quality = {"noise_dn": noise, "shadow_threshold_dn": ctx.shadow_thr, "saturation_dn": sat,
+    quality = {"noise_dn": noise, "noise_model": model.as_dict(),
+               "shadow_threshold_dn": ctx.shadow_threshold(model.level), "saturation_dn": sat,
                "white": plan.white_source, "black": plan.black_source, "notes": list(plan.notes)}
     for ax, name, key in (("x", "col", "reason"), ("y", "row", "row_reason")):
         if ax not in plan.axes:       # only the row code can be missing
@@ -179,15 +184,20 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
 class _Context:
     """What every band needs: frames, plan, parameters and the derived thresholds."""
 
-    def __init__(self, frames, plan, p, noise, sat):
-        self.frames, self.plan, self.p, self.noise, self.sat = frames, plan, p, noise, sat
-        self.shadow_thr = p["shadow_snr"] * noise * math.sqrt(2.0)
-        # a white (black) estimated as the max (min) of n noisy frames sits ~sqrt(2 ln n)
-        # sigmas above (below) the truth even in the dark
+    def __init__(self, frames, plan, p, model, sat):
+        self.frames, self.plan, self.p, self.model, self.sat = frames, plan, p, model, sat
+        # shadow: W - B (noise of two frames) below shadow_snr sigmas; a white (black)
+        # estimated as the max (min) of n noisy frames sits ~sqrt(2 ln n) sigmas above
+        # (below) the truth even in the dark
         n_est = (plan.i_white is None) + (plan.i_black is None)
-        self.shadow_thr += n_est * math.sqrt(2.0 * math.log(max(len(plan.code_frames), 2))) * noise
+        self.shadow_k = (p["shadow_snr"] * math.sqrt(2.0)
+                         + n_est * math.sqrt(2.0 * math.log(max(len(plan.code_frames), 2))))
         self.tol = {}
         self.both_edges = {}
+
+    def shadow_threshold(self, level: float) -> float:
+        """The shadow threshold on W - B (DN) at a mean level ``(W + B) / 2`` (DN)."""
+        return self.shadow_k * self.model.sigma(level)
 
 
 # -- set-up ----------------------------------------------------------------------------
@@ -311,12 +321,39 @@ def _mad_sigma(r: np.ndarray) -> float:
     return float(np.sqrt(np.mean(core * core))) / 0.997 if core.size else coarse
 
 
-def _estimate_noise(frames: np.ndarray, plan: _Plan, sat: float) -> float:
-    """Noise sigma of one frame (DN), from replicate sums on a subsample of rows.
+class NoiseModel:
+    """Noise of one frame as a function of its level: ``sigma(m)**2 = a + b m`` (DN).
+
+    ``b m`` is the shot noise (and, in compressed images, the detail the codec keeps in
+    bright areas); ``a`` the read noise. Floor: quantisation, ``sigma**2 >= 1 / 12``.
+    ``level`` is the median level (DN) of the pixels the model was fitted on.
+    """
+
+    def __init__(self, a: float, b: float, level: float):
+        self.a, self.b, self.level = float(a), max(float(b), 0.0), float(level)
+
+    def sigma(self, level):
+        """sigma (DN) at mean level(s) ``level`` (DN); float or float32 array."""
+        var = self.a + self.b * np.asarray(level, np.float32)
+        out = np.sqrt(np.maximum(var, np.float32(_QUANT_VAR)))
+        return float(out) if out.ndim == 0 else out
+
+    def as_dict(self) -> dict:
+        return {"a_dn2": self.a, "b_dn": self.b, "level_dn": self.level}
+
+
+_QUANT_VAR = 1.0 / 12.0    # variance of rounding to integer DN
+
+
+def _estimate_noise(frames: np.ndarray, plan: _Plan, sat: float) -> NoiseModel:
+    """Noise model of one frame (DN), from replicate sums on a subsample of rows.
 
     Pattern + inverse = white + black whatever the blur, so differences of such sums (or of
     one sum and white + black) are noise. Without inverses, patterns off their edges equal
-    white or black: the residual against the nearer one. Floor: quantisation (1/sqrt(12)).
+    white or black: the residual against the nearer one. The residual's robust sigma in
+    bins of the pixels' mean level gives ``sigma**2 = a + b level`` (a weighted straight-line
+    fit): real sensors (and JPEG) are far less noisy in the dark than in the light, and one
+    sigma for all would hide the dark parts' codes.
     """
     rows = _sample_rows(frames.shape[1])
     sub = frames[:, rows].astype(np.float32)
@@ -324,18 +361,44 @@ def _estimate_noise(frames: np.ndarray, plan: _Plan, sat: float) -> float:
     sums = [sub[plan.pos[ax][k]] + sub[plan.inv[ax][k]]
             for ax in plan.axes for k in range(len(plan.pos[ax])) if plan.inv[ax][k] >= 0]
     if len(sums) >= 2:
-        # the two coarsest pairs: their sums are least affected by sensor nonlinearity
-        sigma = _mad_sigma((sums[-1] - sums[-2])[ok]) / 2.0
+        # the two coarsest pairs: their sums are least affected by sensor nonlinearity;
+        # each sum holds two frames of mean level (sum / 2)
+        res, level, scale = (sums[-1] - sums[-2])[ok], ((sums[-1] + sums[-2]) / 4.0)[ok], 2.0
     elif len(sums) == 1 and plan.i_white is not None and plan.i_black is not None:
-        sigma = _mad_sigma((sums[0] - sub[plan.i_white] - sub[plan.i_black])[ok]) / 2.0
+        wb = sub[plan.i_white] + sub[plan.i_black]
+        res, level, scale = (sums[0] - wb)[ok], ((sums[0] + wb) / 4.0)[ok], 2.0
     else:
         white = sub[plan.i_white] if plan.i_white is not None else sub[plan.code_frames].max(axis=0)
         black = sub[plan.i_black] if plan.i_black is not None else sub[plan.code_frames].min(axis=0)
         lit = ok & (white - black > 0.25 * np.percentile(white - black, 90))
         p = sub[plan.code_frames[-1]]
         near = np.where(np.abs(p - white) < np.abs(p - black), white, black)
-        sigma = _mad_sigma((p - near)[lit]) / math.sqrt(2.0)
-    return max(sigma, 1.0 / math.sqrt(12.0))
+        res, level, scale = (p - near)[lit], ((p + near) / 2.0)[lit], math.sqrt(2.0)
+    return _fit_noise(res, level, scale)
+
+
+def _fit_noise(res, level, scale, n_bins: int = 12) -> NoiseModel:
+    """``sigma**2 = a + b level`` from residuals ``res`` (= ``scale`` x one frame's noise)."""
+    if res.size == 0:
+        return NoiseModel(_QUANT_VAR, 0.0, 0.0)
+    edges = np.unique(np.percentile(level, np.linspace(0, 100, n_bins + 1)))
+    which = np.clip(np.searchsorted(edges, level, "right") - 1, 0, max(edges.size - 2, 0))
+    m, var, cnt = [], [], []
+    for k in range(max(edges.size - 1, 1)):
+        sel = which == k
+        if sel.sum() < 50:
+            continue
+        m.append(float(np.median(level[sel])))
+        var.append((_mad_sigma(res[sel]) / scale) ** 2)
+        cnt.append(float(sel.sum()))
+    median_level = float(np.median(level))
+    if len(m) < 2:
+        return NoiseModel(max((_mad_sigma(res) / scale) ** 2, _QUANT_VAR), 0.0, median_level)
+    m, var, cnt = np.array(m), np.array(var), np.array(cnt)
+    b, a = np.polyfit(m, var, 1, w=np.sqrt(cnt))
+    if b < 0:                       # no level dependence: one sigma
+        a, b = float(np.average(var, weights=cnt)), 0.0
+    return NoiseModel(a, b, median_level)
 
 
 # -- the per-pixel pass, one band of rows ------------------------------------------------
@@ -408,14 +471,21 @@ def _decode_rows(ctx: _Context, a0, a1):
 
     The 5 x 5 and 3 x 3 neighbourhood tests are exact from 3 rows inside the band on.
     """
-    plan, p, noise = ctx.plan, ctx.p, ctx.noise
+    plan, p = ctx.plan, ctx.p
     f = ctx.frames[:, a0:a1]
     code = [f[i] for i in plan.code_frames]
     white = f[plan.i_white] if plan.i_white is not None else _reduce(cv2.max, code)
     black = f[plan.i_black] if plan.i_black is not None else _reduce(cv2.min, code)
     amp = cv2.subtract(white, black)
+    # one frame's noise at this pixel's level (W + B) / 2, and thresholds in DN rounded up
+    # (the data are integers: d < t  <=>  d < ceil(t))
+    sigma = ctx.model.sigma(cv2.addWeighted(white, 0.5, black, 0.5, 0.0, dtype=cv2.CV_32F))
+
+    def dn(x):
+        return np.ceil(np.minimum(x, np.iinfo(amp.dtype).max)).astype(amp.dtype)
+
     shared = cv2.bitwise_and(cv2.compare(white, ctx.sat, cv2.CMP_GE), reasons.SATURATED)
-    dark = cv2.compare(amp, ctx.shadow_thr, cv2.CMP_LT)
+    dark = cv2.compare(amp, dn(ctx.shadow_k * sigma), cv2.CMP_LT)
     if p["penumbra"]:
         # penumbra: much darker than the brightest pixel within 2 px AND within 2 px of a
         # shadow (a dark but lit surface, e.g. at grazing incidence, is not a penumbra)
@@ -428,8 +498,9 @@ def _decode_rows(ctx: _Context, a0, a1):
     mid = None
     # unsure-bit thresholds: against the inverse the amplitude is white - black and the
     # difference has the noise of two frames; against the mid-level, half and sqrt(1.5)
-    thr_inv = cv2.max(cv2.multiply(amp, p["min_modulation"]), p["n_sigma"] * noise * math.sqrt(2.0))
-    thr_mid = cv2.max(cv2.multiply(amp, 0.5 * p["min_modulation"]), p["n_sigma"] * noise * math.sqrt(1.5))
+    thr_inv = cv2.max(cv2.multiply(amp, p["min_modulation"]), dn(p["n_sigma"] * math.sqrt(2.0) * sigma))
+    thr_mid = cv2.max(cv2.multiply(amp, 0.5 * p["min_modulation"]),
+                      dn(p["n_sigma"] * math.sqrt(1.5) * sigma))
     s_out, r_out = {}, {}
     for ax in plan.axes:
         wide = plan.lut[ax].dtype != np.uint8

@@ -21,8 +21,7 @@ import numpy as np
 
 from . import reasons
 
-_ROW_BASE = 1 << 16          # label = col_index * _ROW_BASE + row_index + 1
-_ROW_SHIFT = np.int64(1) << 40  # run key = y * _ROW_SHIFT + label
+_ROW_BITS = 15               # label = col_index << _ROW_BITS | (row_index + 1), int32
 _MAX_CANDIDATES = 8          # same-label right runs considered per left run
 
 
@@ -69,8 +68,12 @@ def disparity_range(P1, P2_or_Q, z_min_mm: float, z_max_mm: float) -> tuple:
 
 def valid_mask(dec: dict) -> np.ndarray:
     """Pixels whose column code and coordinate are usable: (H, W) bool."""
-    return ((np.asarray(dec["reason"]) == reasons.VALID) & (np.asarray(dec["col_index"]) >= 0)
-            & np.isfinite(dec["col_coord"]))
+    ok = np.asarray(dec["reason"]) == reasons.VALID
+    ok &= np.asarray(dec["col_index"]) >= 0
+    # u == u is False only for NaN (cheaper than isfinite; a decoded u is never infinite)
+    coord = np.asarray(dec["col_coord"])
+    ok &= coord == coord
+    return ok
 
 
 def stripe_size(dec: dict) -> tuple:
@@ -82,12 +85,15 @@ def stripe_size(dec: dict) -> tuple:
         Median length in camera px of the runs of equal ``col_index`` along rows (``bw``)
         and of equal ``row_index`` along columns (``bh``; ``bw`` when there is no row code).
     """
-    valid = valid_mask(dec)
-    step = max(1, valid.size // 2_000_000)  # a sample of rows / columns is plenty
-    col = np.where(valid, dec["col_index"], -1)[::step].astype(np.int64)
+    h, w = np.shape(dec["col_index"])
+    # a sample of about 256 rows and 256 columns is plenty
+    rows, cols = slice(None, None, max(1, h // 256)), slice(None, None, max(1, w // 256))
+    sub = {k: np.asarray(dec[k])[rows] for k in ("reason", "col_index", "col_coord")}
+    col = np.where(valid_mask(sub), sub["col_index"], -1).astype(np.int32)
     bw = _median_run(col)
-    row = np.where(valid & (np.asarray(dec["row_index"]) >= 0), dec["row_index"], -1)[:, ::step]
-    bh = _median_run(np.ascontiguousarray(row.astype(np.int64).T)) if (row >= 0).any() else bw
+    sub = {k: np.asarray(dec[k])[:, cols] for k in ("reason", "col_index", "col_coord", "row_index")}
+    row = np.where(valid_mask(sub) & (sub["row_index"] >= 0), sub["row_index"], -1)
+    bh = _median_run(np.ascontiguousarray(row.astype(np.int32).T)) if (row >= 0).any() else bw
     return bw, bh
 
 
@@ -109,86 +115,107 @@ def projector_stripe_px(index, coord) -> float:
 
 
 def _median_run(lab: np.ndarray) -> float:
-    _, _, x0, x1 = _runs(lab)
-    if x0.size == 0:
+    runs = _Runs(np.ascontiguousarray(lab))
+    n = runs.length[runs.label >= 0]
+    if n.size == 0:
         raise ValueError("no valid decoded pixel: cannot tell the stripe size")
-    return float(np.median(x1 - x0 + 1))
+    return float(np.median(n))
 
 
 # -- labels and runs -------------------------------------------------------------------------
-def labels(dec: dict, use_rows: bool = True) -> np.ndarray:
-    """Block label per pixel: (H, W) int64, -1 where the column code is not valid.
+def labels(dec: dict, use_rows: bool = True, valid=None) -> np.ndarray:
+    """Block label per pixel: (H, W) int32, -1 where the column code is not valid.
 
-    With ``use_rows`` the label is the (column stripe, row stripe) pair, else the column
-    stripe only.
+    With ``use_rows`` the label is the (column stripe, row stripe) pair
+    ``col * 2**15 + row + 1``, else the column stripe only. ``valid``: (H, W) bool, the
+    pixels to label (default :func:`valid_mask`).
     """
-    lab = np.asarray(dec["col_index"]).astype(np.int64) * _ROW_BASE
+    valid = valid_mask(dec) if valid is None else valid
+    lab = np.asarray(dec["col_index"]).astype(np.int32)
     if use_rows:
-        lab += np.asarray(dec["row_index"]).astype(np.int64) + 1
-    return np.where(valid_mask(dec), lab, -1)
+        np.multiply(lab, 1 << _ROW_BITS, out=lab)
+        np.add(lab, np.asarray(dec["row_index"]), out=lab, casting="unsafe")
+        np.add(lab, 1, out=lab)
+    np.copyto(lab, -1, where=~valid)
+    return lab
 
 
-def _runs(lab: np.ndarray):
-    """Runs of equal non-negative labels along rows: (y, label, x_first, x_last), each (n,)."""
-    h, w = lab.shape
-    flat = lab.ravel()
-    start = np.ones(flat.size, dtype=bool)
-    start[1:] = flat[1:] != flat[:-1]
-    start[::w] = True
-    s = np.flatnonzero(start)
-    e = np.append(s[1:], flat.size) - 1
-    keep = flat[s] >= 0
-    s, e = s[keep], e[keep]
-    y = s // w
-    return y, flat[s], s - y * w, e - y * w
+class _Runs:
+    """Runs of equal labels along the rows of an (H, W) int32 label map (-1 runs included).
+
+    ``y``, ``x0`` (first px), ``length``, ``label`` per run, in raster order; ``paint``
+    spreads one value per run back onto the pixels (one ``np.repeat``, no per-pixel index).
+    """
+
+    def __init__(self, lab: np.ndarray):
+        self.shape = lab.shape
+        h, w = lab.shape
+        flat = lab.ravel()
+        start = np.empty(flat.size, dtype=bool)
+        start[0] = True
+        np.not_equal(flat[1:], flat[:-1], out=start[1:])
+        start[::w] = True
+        s = np.flatnonzero(start)
+        self.length = np.diff(np.append(s, flat.size))
+        self.y = s // w
+        self.x0 = s - self.y * w
+        self.label = flat[s]
+
+    def centre(self) -> np.ndarray:
+        return self.x0 + 0.5 * (self.length - 1)
+
+    def paint(self, values, fill) -> np.ndarray:
+        """(H, W) array of each pixel's run value; ``fill`` on runs labelled -1."""
+        v = np.where(self.label >= 0, values, fill)
+        return np.repeat(v, self.length).reshape(self.shape)
 
 
-def run_ids(lab: np.ndarray) -> np.ndarray:
-    """Index of each pixel's run in :func:`_runs` order, (H, W) int64, -1 where unlabelled."""
-    h, w = lab.shape
-    flat = lab.ravel()
-    start = np.ones(flat.size, dtype=bool)
-    start[1:] = flat[1:] != flat[:-1]
-    start[::w] = True
-    start &= flat >= 0
-    ids = np.cumsum(start) - 1
-    return np.where(flat >= 0, ids, -1).reshape(h, w)
+def _run_keys(runs: _Runs) -> np.ndarray:
+    return runs.y.astype(np.int64) << 32 | (runs.label.astype(np.int64) & 0xFFFFFFFF)
 
 
-def _match_runs(lab_src, lab_dst, min_disp, max_disp, dx=1):
-    """Block disparity ``x_src - x_dst`` of each src run (NaN none) and its reason (uint8)."""
-    ys, ls, s0, s1 = _runs(lab_src)
-    yd, ld, d0, d1 = _runs(np.ascontiguousarray(lab_dst[:, ::dx]))
-    c_src = 0.5 * (s0 + s1)
-    c_dst = 0.5 * (d0 + d1) * dx  # the window steps dx px along the right row
-    kd = yd * _ROW_SHIFT + ld
-    order = np.argsort(kd, kind="stable")
-    kd, c_dst = kd[order], c_dst[order]
-    ks = ys * _ROW_SHIFT + ls
-    lo = np.searchsorted(kd, ks, "left")
-    count = np.searchsorted(kd, ks, "right") - lo
+class _RunIndex:
+    """The labelled runs of the right (destination) rows, sorted for lookup by (row, label)."""
 
-    disp = np.full(ks.size, np.nan)
-    why = np.full(ks.size, reasons.NO_CODE, dtype=np.uint8)
-    why[count > 0] = reasons.DISPARITY_RANGE
-    n = min(int(count.max(initial=0)), _MAX_CANDIDATES)
-    cand = np.full((n, ks.size), np.nan)
-    for k in range(n):
-        has = count > k
-        d = c_src[has] - c_dst[lo[has] + k]
-        cand[k, has] = np.where((d >= min_disp) & (d <= max_disp), d, np.nan)
-    n_ok = np.isfinite(cand).sum(axis=0)
-    unique = n_ok == 1
-    disp[unique] = np.nanmax(cand[:, unique], axis=0) if n else disp[unique]
-    ambiguous = n_ok > 1
-    if ambiguous.any():
-        # the same label more than once on a row (a step in the part): keep the candidate
-        # nearest to the row's unambiguous disparities
-        ref = _row_reference(ys, disp, unique)
-        pick = np.nanargmin(np.abs(cand[:, ambiguous] - ref[ambiguous]), axis=0)
-        disp[ambiguous] = cand[pick, np.flatnonzero(ambiguous)]
-    why[np.isfinite(disp)] = reasons.VALID
-    return disp, why
+    def __init__(self, runs: _Runs, dx: int):
+        keep = runs.label >= 0
+        key = _run_keys(runs)[keep]
+        order = np.argsort(key, kind="stable")
+        self.key = key[order]
+        self.centre = (runs.centre()[keep] * dx)[order]   # the window steps dx px along the row
+
+    def match(self, ys, ls, c_src, min_disp, max_disp):
+        """Block disparity (NaN none) and reason of src runs (row ``ys``, label ``ls``)."""
+        ks = ys.astype(np.int64) << 32 | (ls.astype(np.int64) & 0xFFFFFFFF)
+        lo = np.searchsorted(self.key, ks, "left")
+        count = np.searchsorted(self.key, ks, "right") - lo
+        disp = np.full(ks.size, np.nan)
+        why = np.full(ks.size, reasons.NO_CODE, dtype=np.uint8)
+        why[count > 0] = reasons.DISPARITY_RANGE
+        # most labels are once on the right row: no candidate table for those
+        one = np.flatnonzero(count == 1)
+        d = c_src[one] - self.centre[lo[one]]
+        disp[one] = np.where((d >= min_disp) & (d <= max_disp), d, np.nan)
+        multi = np.flatnonzero(count > 1)
+        if multi.size:
+            n = min(int(count[multi].max()), _MAX_CANDIDATES)
+            cand = np.full((n, multi.size), np.nan)
+            for k in range(n):
+                has = np.flatnonzero(count[multi] > k)
+                d = c_src[multi[has]] - self.centre[lo[multi[has]] + k]
+                cand[k, has] = np.where((d >= min_disp) & (d <= max_disp), d, np.nan)
+            n_ok = np.isfinite(cand).sum(axis=0)
+            unique = n_ok == 1
+            disp[multi[unique]] = np.nanmax(cand[:, unique], axis=0)
+            ambiguous = n_ok > 1
+            if ambiguous.any():
+                # the same label more than once on a row (a step in the part): keep the
+                # candidate nearest to the row's unambiguous disparities
+                ref = _row_reference(ys, disp, np.isfinite(disp))[multi[ambiguous]]
+                pick = np.nanargmin(np.abs(cand[:, ambiguous] - ref), axis=0)
+                disp[multi[ambiguous]] = cand[pick, np.flatnonzero(ambiguous)]
+        why[np.isfinite(disp)] = reasons.VALID
+        return disp, why
 
 
 def _row_reference(ys, disp, unique):
@@ -203,35 +230,71 @@ def _row_reference(ys, disp, unique):
     return ref_row[ys]
 
 
+def _match_label_runs(lab_src, lab_dst, min_disp, max_disp, dx, neighbours=False):
+    """Block disparity and reason per src run; the src runs.
+
+    With ``neighbours``, src runs whose label is not on the right row try the stripes
+    beside theirs (labels are column stripes then): where the right camera sees a surface
+    more obliquely its stripes can be narrower than a pixel, so one is skipped between two
+    neighbours, and a left pixel near a boundary may carry the stripe on the other side of
+    it. The crossing is then beside the run of stripe ``s - 1`` or ``s + 1``: their centres
+    (averaged when both are found) seed the fine match.
+    """
+    src = _Runs(lab_src)
+    dst = _RunIndex(_Runs(np.ascontiguousarray(lab_dst[:, ::dx])), dx)
+    has = np.flatnonzero(src.label >= 0)
+    ys, ls, c = src.y[has], src.label[has], src.centre()[has]
+    d, why = dst.match(ys, ls, c, min_disp, max_disp)
+    if neighbours:
+        miss = np.flatnonzero(why == reasons.NO_CODE)
+        found = np.stack([dst.match(ys[miss], ls[miss] + shift, c[miss], min_disp, max_disp)[0]
+                          for shift in (-1, 1)])
+        n = np.isfinite(found).sum(axis=0)
+        got = n > 0
+        d[miss[got]] = np.nansum(found[:, got], axis=0) / n[got]
+        why[miss[got]] = reasons.VALID
+    disp = np.full(src.label.size, np.nan)
+    reason = np.full(src.label.size, reasons.NO_CODE, dtype=np.uint8)
+    disp[has], reason[has] = d, why
+    return src, disp, reason
+
+
 def _coarse_one_way(src, dst, min_disp, max_disp, step=(1, 1)):
     """Block disparity for every src pixel, (H, W) float32, and reason (H, W) uint8."""
     dx, dy = (int(s) for s in step)
     if dx < 1 or dy < 1:
         raise ValueError(f"step must be positive integers, got {step}")
     valid = valid_mask(src)
-    reason = np.where(valid, reasons.VALID, np.asarray(src["reason"])).astype(np.uint8)
-    reason[~valid & (reason == reasons.VALID)] = reasons.NO_CODE
+    valid_dst = valid_mask(dst)
+    # a decoded pixel without a coordinate has nothing to match: NO_CODE
+    reason = np.asarray(src["reason"]).astype(np.uint8)
+    np.copyto(reason, np.uint8(reasons.NO_CODE), where=valid | (reason == reasons.VALID))
     disp = np.full(valid.shape, np.nan, dtype=np.float32)
-    searched = np.zeros(valid.shape, dtype=bool)
-    searched[::dy] = True
+    todo = valid.copy()
+    if dy > 1:
+        todo[np.arange(valid.shape[0]) % dy != 0] = False
     has_rows = bool((np.asarray(src["row_index"]) >= 0).any())
-    todo = valid & searched
-    for use_rows in ((True, False) if has_rows else (False,)):
-        # full (column, row) labels first; column labels alone where a row-stripe edge
-        # flips the row code between the cameras (the fine match checks the rows)
-        lab_src = np.where(todo, labels(src, use_rows), -1)
-        run_disp, run_why = _match_runs(lab_src, labels(dst, use_rows), min_disp, max_disp, dx)
-        ids = run_ids(lab_src)
-        got = ids >= 0
-        disp[got] = run_disp[ids[got]]
-        reason[got] = run_why[ids[got]]
-        todo = got & (reason == reasons.NO_CODE)
+    passes = [(True, False)] if has_rows else []
+    # full (column, row) labels first; column labels alone where a row-stripe edge flips
+    # the row code between the cameras (the fine match checks the rows), then the stripes
+    # beside the column label
+    for use_rows, neighbours in passes + [(False, True)]:
+        runs, run_disp, run_why = _match_label_runs(
+            labels(src, use_rows, todo), labels(dst, use_rows, valid_dst), min_disp, max_disp,
+            dx, neighbours)
+        why = runs.paint(run_why, np.uint8(reasons.NO_CODE))
+        got = todo & (why != reasons.NO_CODE)
+        np.copyto(disp, runs.paint(run_disp.astype(np.float32), np.float32(np.nan)), where=got)
+        np.copyto(reason, why, where=got)
+        todo &= ~got
     if dy > 1:
         # rows between searched ones inherit the searched row's block disparity where the
         # column stripe is the same at the same x (a row-stripe edge may lie between them;
         # the fine match checks the rows)
+        searched = np.zeros(valid.shape, dtype=bool)
+        searched[::dy] = True
         y0 = (np.arange(valid.shape[0]) // dy) * dy
-        lab = labels(src, use_rows=False)
+        lab = labels(src, use_rows=False, valid=valid)
         same = (lab == lab[y0]) & valid & ~searched
         disp[same] = disp[y0][same]
         reason[same] = reason[y0][same]
@@ -290,7 +353,7 @@ def match_coarse(left: dict, right: dict, min_disp: float, max_disp: float,
     _check_pair(left, right)
     if not min_disp < max_disp:
         raise ValueError(f"min_disp {min_disp} must be below max_disp {max_disp}")
-    _, bh = stripe_size(left) if block is None else block
+    _, bh = (stripe_size(left) if step[1] > 1 else (1.0, 1.0)) if block is None else block
     if step[1] > max(1.0, bh):
         raise ValueError(f"row step {step[1]} exceeds the block height {bh:g} px: "
                          "whole blocks would be skipped")

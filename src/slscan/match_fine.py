@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from concurrent.futures import ThreadPoolExecutor
 
+import cv2
 import numpy as np
 
 from . import reasons
@@ -26,7 +27,7 @@ from .match import labels, projector_stripe_px, stripe_size, valid_mask
 # -- precise ---------------------------------------------------------------------------------
 def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=None,
                   max_disp=None, lr_tol_px: float = 0.5, row_tol=None, max_step=None,
-                  rows_per_band: int = 32, threads: int = 1) -> tuple:
+                  rows_per_band: int = 32, threads: int = 1, row_err_px: float = 1.0) -> tuple:
     """Sub-pixel disparity where the continuous projector columns are equal.
 
     Parameters
@@ -43,8 +44,9 @@ def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=
     lr_tol_px : float
         Largest disagreement (px) between the left match and the right-to-left match.
     row_tol : float, optional
-        Largest ``|v_L - v_R|`` (projector px) between matched pixels. Default half a row
-        stripe, measured from the maps; no row check without row codes.
+        Largest ``|v_L - v_R|`` (projector px) between matched pixels. Default: half a row
+        stripe, or ``row_err_px`` rectified rows' worth of v if that is more (both measured
+        from the maps); no row check without row codes.
     max_step : float, optional
         Largest change of ``u`` (projector px) between neighbouring pixels of one surface.
         Default half a column stripe, measured from the maps.
@@ -52,14 +54,17 @@ def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=
         Rows matched at once (rows are independent; bands keep the work in cache).
     threads : int
         Bands matched in parallel (numpy releases the GIL in the heavy operations).
+    row_err_px : float
+        How far (camera px) the two cameras' rectified rows may disagree (calibration);
+        sets the default ``row_tol`` where row stripes are narrow.
 
     Returns
     -------
     disparity : (H, W) float32 px, cost : (H, W) float32 projector px, reason : (H, W) uint8
     """
     h, w = coarse_disp.shape
-    bw, _ = stripe_size(left)
     if min_disp is None or max_disp is None:
+        bw, _ = stripe_size(left)
         finite = coarse_disp[np.isfinite(coarse_disp)]
         if finite.size == 0:
             raise ValueError("the coarse match found nothing: no disparity to refine")
@@ -76,10 +81,22 @@ def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=
     has_rows = bool((np.asarray(left["row_index"]) >= 0).any()
                     and (np.asarray(right["row_index"]) >= 0).any())
     if row_tol is None and has_rows:
-        row_tol = 0.5 * projector_stripe_px(left["row_index"], left["row_coord"])
+        # half a row stripe; for stripes of ~1 projector px the rectified rows' own
+        # disagreement (row_err_px camera px, times v's change per camera row) sets it
+        row_tol = max(0.5 * projector_stripe_px(left["row_index"], left["row_coord"]),
+                      row_err_px * _median_step(left["row_coord"], axis=0))
 
     # u must rise along the row for the segments; a mirrored projector makes it fall
     sign = _u_direction(left["col_coord"])
+    # one key span for all bands: segment * span + (u - u_min) sorts by segment, then u
+    with np.errstate(invalid="ignore"):
+        lim = [f(np.asarray(d["col_coord"])) for d in (left, right) for f in (np.nanmin, np.nanmax)]
+    if not np.isfinite(lim).all():
+        reason = np.asarray(coarse_reason, dtype=np.uint8).copy()
+        reason[reason == reasons.VALID] = reasons.NO_CODE
+        return np.full((h, w), np.nan, np.float32), np.full((h, w), np.nan, np.float32), reason
+    u_min = min(sign * lim[0], sign * lim[1], sign * lim[2], sign * lim[3])
+    span = max(lim) - min(lim) + 1.0
     disparity = np.full((h, w), np.nan, dtype=np.float32)
     cost = np.full((h, w), np.nan, dtype=np.float32)
     reason = np.asarray(coarse_reason, dtype=np.uint8).copy()
@@ -90,7 +107,7 @@ def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=
         disparity[rs], cost[rs], reason[rs] = _precise_rows(
             {k: left[k][rs] for k in keys}, {k: right[k][rs] for k in keys}, coarse_disp[rs],
             reason[rs], sign, min_disp, max_disp, lr_tol_px, row_tol if has_rows else None,
-            max_step)
+            max_step, u_min, span)
 
     starts = range(0, h, rows_per_band)
     if threads > 1:
@@ -103,7 +120,7 @@ def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=
 
 
 def _precise_rows(left, right, coarse_disp, coarse_reason, sign, min_disp, max_disp, lr_tol_px,
-                  row_tol, max_step):
+                  row_tol, max_step, umin, span):
     """:func:`match_precise` on a band of rows, its parameters settled."""
     h, w = coarse_disp.shape
     has_rows = row_tol is not None
@@ -114,8 +131,6 @@ def _precise_rows(left, right, coarse_disp, coarse_reason, sign, min_disp, max_d
     if not (okL.any() and okR.any()):
         return (np.full((h, w), np.nan, np.float32), np.full((h, w), np.nan, np.float32),
                 np.where(coarse_reason == reasons.VALID, reasons.NO_CODE, coarse_reason))
-    umin = min(uL[okL].min(), uR[okR].min())
-    span = max(uL[okL].max(), uR[okR].max()) - umin + 1.0
     segL = _Segments(uL, okL, w, max_step, umin, span)
     segR = _Segments(uR, okR, w, max_step, umin, span)
 
@@ -126,20 +141,22 @@ def _precise_rows(left, right, coarse_disp, coarse_reason, sign, min_disp, max_d
     x_q = q % w
     seed = q - x_q + np.clip(np.rint(x_q - cd[q]), 0, w - 1).astype(np.int64)
     xr, a, t = segR.lookup(uL[q], q, seed)
+    found = np.isfinite(xr)
+    reason[q[~found]] = reasons.NO_CODE
+    q, xr, a, t, x_q = q[found], xr[found], a[found], t[found], x_q[found]
+    b = a + 1
 
-    # right -> left, for the consistency check: each right pixel is searched in the left
-    # segment of the nearest left pixel that matched beside it
-    seedR = _seeds_back(h, w, q[np.isfinite(xr)], a[np.isfinite(xr)])
-    r = np.flatnonzero(okR & (seedR >= 0))
+    # right -> left, for the consistency check: the two right pixels around each match are
+    # searched in the left segment of the pixel that matched between them
+    seedR = np.full(h * w, -1, dtype=np.int64)
+    seedR[a] = q
+    seedR[b] = q
+    r = np.flatnonzero(seedR >= 0)
     xl_of_r, _, _ = segL.lookup(uR[r], r, seedR[r])
     dR = np.full(h * w, np.nan)
     dR[r] = xl_of_r - r % w  # disparity x_L - x_R of each right pixel
 
-    found = np.isfinite(xr)
-    reason[q[~found]] = reasons.NO_CODE
-    q, xr, a, t, x_q = q[found], xr[found], a[found], t[found], x_q[found]
     d = x_q - xr
-    b = a + 1
     d_back = (1 - t) * dR[a] + t * dR[b]
     # a segment's end pixel may have no match back (its u lies just past the other
     # camera's segment): then the neighbour alone checks the match
@@ -165,36 +182,21 @@ def _precise_rows(left, right, coarse_disp, coarse_reason, sign, min_disp, max_d
     return disparity.reshape(h, w), cost.reshape(h, w), reason.reshape(h, w)
 
 
-def _seeds_back(h, w, q, a):
-    """Per right pixel (flat, (h * w,) int64): a left pixel to seed its reverse search, -1 none.
-
-    ``q`` left pixels matched between right pixels ``a`` and ``a + 1``; right pixels between
-    those take the nearest one to their left on the row (else to their right).
-    """
-    seed = np.full(h * w, -1, dtype=np.int64)
-    seed[a] = q
-    seed[a + 1] = q
-    seed = seed.reshape(h, w)
-    x = np.arange(w)
-    has = seed >= 0
-    prev = np.maximum.accumulate(np.where(has, x, -1), axis=1)
-    nxt = np.minimum.accumulate(np.where(has, x, w)[:, ::-1], axis=1)[:, ::-1]
-    src = np.where(prev >= 0, prev, np.where(nxt < w, nxt, -1))
-    out = np.take_along_axis(seed, np.maximum(src, 0), axis=1)
-    out[src < 0] = -1
-    return out.ravel()
-
-
-def _median_step(col_coord) -> float:
-    """Median |change of u| between row neighbours (projector px per camera px)."""
-    du = np.abs(np.diff(np.asarray(col_coord, dtype=np.float64)[::4], axis=1))
+def _median_step(coord, axis: int = 1) -> float:
+    """Median |change of a coordinate| between neighbours along ``axis`` (projector px per
+    camera px), from every 4th line."""
+    coord = np.asarray(coord)
+    step = max(4, coord.shape[1 - axis] // 256)   # 256 lines are plenty
+    sample = coord[::step] if axis == 1 else coord[:, ::step]
+    du = np.abs(np.diff(sample.astype(np.float64), axis=axis))
     du = du[np.isfinite(du)]
     return float(np.median(du)) if du.size else 0.0
 
 
 def _u_direction(col_coord) -> float:
     """+1 when the projector column rises left to right along rectified rows, else -1."""
-    du = np.diff(np.asarray(col_coord)[::4], axis=1)
+    col_coord = np.asarray(col_coord)
+    du = np.diff(col_coord[:: max(4, col_coord.shape[0] // 256)], axis=1)
     du = du[np.isfinite(du)]
     if du.size == 0:
         return 1.0
@@ -202,21 +204,32 @@ def _u_direction(col_coord) -> float:
 
 
 class _Segments:
-    """The monotonic segments of ``u`` along the rows of one camera, as one sorted key array."""
+    """The monotonic segments of ``u`` along the rows of one camera, as one sorted key array.
+
+    ``seg`` (per pixel, -1 invalid) names each pixel's segment; the valid pixels, in raster
+    order, have ``pos`` (flat index), ``seg_c``, ``u_c`` and the key ``seg * span + u``,
+    which rises through the array (segments are numbered in raster order and u rises
+    within one), so that one ``searchsorted`` finds a crossing in any segment.
+    """
 
     def __init__(self, u, ok, w, max_step, umin, span):
         n = u.size
         cont = np.zeros(n, dtype=bool)
         du = u[1:] - u[:-1]
-        cont[1:] = ok[1:] & ok[:-1] & (du > 0) & (du <= max_step)
+        np.logical_and(ok[1:], ok[:-1], out=cont[1:])
+        cont[1:] &= du > 0
+        cont[1:] &= du <= max_step
         cont[::w] = False  # segments never wrap to the next row
         start = ok & ~cont
-        seg = np.cumsum(start) - 1
-        seg[~ok] = -1
-        self.seg, self.u, self.w = seg, u, w
+        seg = np.cumsum(start, dtype=np.int32)
+        seg -= 1
+        np.copyto(seg, np.int32(-1), where=~ok)
+        self.seg, self.w = seg, w
         self.pos = np.flatnonzero(ok)
+        self.seg_c = seg[self.pos]
+        self.u_c = u[self.pos]
         self.umin, self.span = umin, span
-        self.key = seg[self.pos] * span + (u[self.pos] - umin)  # sorted: segment, then u
+        self.key = self.seg_c * span + (self.u_c - umin)  # sorted: segment, then u
 
     def lookup(self, uq, q, seed):
         """Sub-pixel x where ``u`` equals ``uq`` on the segment at ``seed`` (or one beside it).
@@ -235,7 +248,8 @@ class _Segments:
         x = np.full(q.size, np.nan)
         a_out = np.zeros(q.size, dtype=np.int64)
         t_out = np.zeros(q.size)
-        if self.key.size < 2 or q.size == 0:
+        n_key = self.key.size
+        if n_key < 2 or q.size == 0:
             return x, a_out, t_out
         seg0 = self.seg[seed]
         pending = np.flatnonzero(seg0 >= 0)
@@ -244,16 +258,19 @@ class _Segments:
             if pending.size == 0:
                 break
             s = seg0[pending] + delta
-            j = np.searchsorted(self.key, s * self.span + (uq[pending] - self.umin), "right")
-            inside = (j >= 1) & (j < self.key.size)  # below the first / past the last key
-            np.clip(j, 1, self.key.size - 1, out=j)
-            a, b = self.pos[j - 1], self.pos[j]
-            ok = inside & (self.seg[a] == s) & (self.seg[b] == s)
+            uq_p = uq[pending]
+            j = np.searchsorted(self.key, s * self.span + (uq_p - self.umin), "right")
+            inside = (j >= 1) & (j < n_key)  # below the first / past the last key
+            np.clip(j, 1, n_key - 1, out=j)
+            ok = inside & (self.seg_c[j - 1] == s)
+            ok &= self.seg_c[j] == s
+            a = self.pos[j - 1]
             if delta:  # a neighbour segment may start on the next row
                 ok &= a // self.w == q[pending] // self.w
             hit = pending[ok]
-            a, b = a[ok], b[ok]
-            t = (uq[hit] - self.u[a]) / (self.u[b] - self.u[a])
+            j, a = j[ok], a[ok]
+            u0 = self.u_c[j - 1]
+            t = (uq_p[ok] - u0) / (self.u_c[j] - u0)
             x[hit] = a % self.w + t
             a_out[hit], t_out[hit] = a, t
             pending = pending[~ok]
@@ -261,8 +278,19 @@ class _Segments:
 
 
 # -- paper -----------------------------------------------------------------------------------
+def _pack4(frames) -> list:
+    """(F, H, W) frames as ceil(F / 4) (H, W, 4) images (zero frames pad the last)."""
+    f = np.asarray(frames)
+    if f.dtype not in (np.uint8, np.uint16):
+        f = f.astype(np.float32)
+    pad = -f.shape[0] % 4
+    if pad:
+        f = np.concatenate([f, np.zeros((pad,) + f.shape[1:], f.dtype)])
+    return [cv2.merge(list(f[i:i + 4])) for i in range(0, f.shape[0], 4)]
+
+
 def match_paper(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=None,
-                max_disp=None, half_window=None, rows_per_chunk: int = 32) -> tuple:
+                max_disp=None, half_window=None, rows_per_chunk: int = 256) -> tuple:
     """The paper's fine match: least SSD of the frame stacks, pixel by pixel in the block.
 
     For each left pixel the candidates are the right pixels on the same row within
@@ -283,7 +311,7 @@ def match_paper(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=No
         Candidates ``coarse - k`` for ``|k| <= half_window``; default one stripe width
         (:func:`slscan.match.stripe_size`), which covers blocks up to twice the typical width.
     rows_per_chunk : int
-        Rows processed at once (memory: about 3 x F x rows x W x 4 bytes).
+        Rows processed at once (memory: about 40 x rows x W bytes).
 
     Returns
     -------
@@ -304,30 +332,42 @@ def match_paper(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=No
             raise ValueError("the coarse match found nothing: no disparity to refine")
         min_disp = float(finite.min()) - bw if min_disp is None else min_disp
         max_disp = float(finite.max()) + bw if max_disp is None else max_disp
-    lab_l = labels(left, use_rows=False)
-    lab_r = labels(right, use_rows=False)
+    # stripe labels as int16 (what cv2.remap takes): -1 where not valid
+    lab_l = labels(left, use_rows=False).astype(np.int16)
+    lab_r = labels(right, use_rows=False).astype(np.int16)
     reason = np.asarray(coarse_reason, dtype=np.uint8).copy()
     todo = (reason == reasons.VALID) & np.isfinite(coarse_disp)
-    centre = np.where(todo, np.rint(np.nan_to_num(coarse_disp)), 0).astype(np.int64)
+    centre = np.where(todo, np.rint(np.nan_to_num(coarse_disp)), 0).astype(np.int32)
     best = np.full((h, w), np.inf, dtype=np.float32)
-    best_d = np.zeros((h, w), dtype=np.int64)
-    xs = np.arange(w)
+    best_d = np.zeros((h, w), dtype=np.int32)
+    # frames four to a pixel (4-channel images): one remap moves four frames
+    packed_l, packed_r = _pack4(fl), _pack4(fr)
+    exact = np.float32 if fl.dtype == np.uint8 else np.float64  # sums of squares stay exact
     offsets = sorted(range(-k_max, k_max + 1), key=abs)  # nearest first wins ties
     for r0 in range(0, h, rows_per_chunk):
-        rs = slice(r0, min(h, r0 + rows_per_chunk))
-        a = fl[:, rs].astype(np.float32)
-        b = fr[:, rs].astype(np.float32)
+        r1 = min(h, r0 + rows_per_chunk)
+        rs = slice(r0, r1)
+        # nearest-neighbour lookup map (x, y) of the candidate right pixel, int16 pairs
+        grid = np.empty((r1 - r0, w, 2), np.int16)
+        grid[..., 1] = np.arange(r0, r1, dtype=np.int16)[:, None]
+        x_minus_c = np.arange(w, dtype=np.int32)[None, :] - centre[rs]
         for k in offsets:
-            d = centre[rs] + k
-            xr = xs - d
-            inside = (xr >= 0) & (xr < w)
-            xr = np.clip(xr, 0, w - 1)
-            same = todo[rs] & inside & (np.take_along_axis(lab_r[rs], xr, axis=1) == lab_l[rs])
-            diff = a - np.take_along_axis(b, xr[None], axis=2)
-            ssd = np.einsum("fij,fij->ij", diff, diff)
+            xr = x_minus_c - k
+            # outside the right image: the border value -1 is no label, 0 DN no frame
+            grid[..., 0] = np.clip(xr, -1, w).astype(np.int16)
+            lab = cv2.remap(lab_r, grid, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                            borderValue=-1)
+            same = todo[rs] & (lab == lab_l[rs])
+            if not same.any():
+                continue
+            acc = np.zeros((r1 - r0, w, 4), exact)
+            for pl, pr in zip(packed_l, packed_r):
+                moved = cv2.remap(pr, grid, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+                cv2.accumulateSquare(cv2.absdiff(pl[rs], moved), acc)
+            ssd = acc.sum(axis=2, dtype=exact).astype(np.float32)
             better = same & (ssd < best[rs])
-            best[rs][better] = ssd[better]
-            best_d[rs][better] = d[better]
+            np.copyto(best[rs], ssd, where=better)
+            np.copyto(best_d[rs], centre[rs] + k, where=better)
     found = np.isfinite(best)
     reason[todo & ~found] = reasons.NO_CODE
     out_range = found & ((best_d < min_disp) | (best_d > max_disp))

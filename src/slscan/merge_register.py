@@ -37,6 +37,7 @@ import open3d as o3d
 
 reg = o3d.pipelines.registration
 NORMAL_AGREEMENT = 0.5  # cos 60 deg: partners whose normals differ more face opposite ways
+QUANTUM = 1e-7  # rad and mm: open3d's results are rounded to this (see _quantise)
 
 DEFAULTS = {
     "seed": 0,                  # seed of the RANSAC draws and of open3d's random state
@@ -52,12 +53,15 @@ DEFAULTS = {
     "ransac_samples": 20000,    # correspondence triplets drawn
     "global_candidates": 3,     # distinct RANSAC hypotheses refined by ICP
     "icp_iterations": 30,       # per level
+    "icp_tol": 1e-3,            # ICP stops when a step moves the points less than this * voxel
     "tukey_sigmas": 2.5,        # final Tukey kernel width, in robust noise sigmas
+    "normal_max_deg": 45.0,     # final ICP: partners whose normals differ more are rejected
     "axis_tol_deg": 2.0,        # a pair agrees with the turntable when its axis and angle ...
     "step_tol_deg": 2.0,        # ... are within these of the consensus
     "consistency_voxels": 2.0,  # and its centroid displacement within this many coarse voxels
     "prior_weight": 0.1,        # turntable-prediction edges, relative to a mean data edge
-    "refine_sweeps": 2,         # multi-view ICP sweeps after the pose graph
+    "refine_sweeps": 3,         # multi-view ICP sweeps after the pose graph ...
+    "refine_iterations": 10,    # ... and ICP steps per pose and sweep
     "shared_motions": 3,        # best coarse motions of each neighbour pair tried on the others
     "max_surface_variation": 0.1,  # a pose whose points spread through a volume is unusable
 }
@@ -144,8 +148,45 @@ def voxel_levels(clouds, voxel_mm=None, **params):
     return np.geomspace(voxel_mm, min(fine, voxel_mm), n), spacing
 
 
+class _Cloud:
+    """Points (N, 3) and unit normals (N, 3), float64 mm, with an exact nearest-neighbour
+    index built on first use (open3d.core's search: exact, and the same answer every run,
+    unlike open3d's ICP whose parallel sums differ in the last bits from run to run)."""
+
+    def __init__(self, points, normals):
+        self.pts = np.ascontiguousarray(points, np.float64)
+        self.nrm = np.ascontiguousarray(normals, np.float64)
+        self._index = None
+
+    def __len__(self):
+        return len(self.pts)
+
+    def nearest(self, query):
+        """Index (M,) int64 and distance (M,) float64 mm of each query point's nearest point."""
+        if self._index is None:
+            self._index = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(self.pts))
+            self._index.knn_index()
+        idx, d2 = self._index.knn_search(o3d.core.Tensor(np.ascontiguousarray(query)), 1)
+        return idx.numpy()[:, 0], np.sqrt(d2.numpy()[:, 0])
+
+    def moved(self, transform):
+        """(points, normals) after ``transform`` (4x4)."""
+        return _apply(transform, self.pts), _apply_rotation(transform, self.nrm)
+
+    def pcd(self):
+        return _to_pcd(self.pts, self.nrm)
+
+
+def _union(clouds, transforms):
+    """One _Cloud of several clouds, each moved by its transform."""
+    moved = [c.moved(t) for c, t in zip(clouds, transforms)]
+    if not moved:
+        return _Cloud(np.zeros((0, 3)), np.zeros((0, 3)))
+    return _Cloud(np.vstack([m[0] for m in moved]), np.vstack([m[1] for m in moved]))
+
+
 def _level_cloud(points, normals, voxel):
-    """Voxel-downsampled cloud with unit normals facing the camera (origin of its frame)."""
+    """Voxel-downsampled _Cloud with unit normals facing the camera (origin of its frame)."""
     pcd = _to_pcd(points, normals).voxel_down_sample(voxel)
     if normals is None or not pcd.has_normals():
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=30))
@@ -153,15 +194,37 @@ def _level_cloud(points, normals, voxel):
         pcd.normalize_normals()
     # Camera at the origin: every measured surface faced it, so this orients consistently.
     pcd.orient_normals_towards_camera_location(np.zeros(3))
-    return pcd
+    return _Cloud(np.asarray(pcd.points), np.asarray(pcd.normals))
 
 
-def _fpfh(pcd, voxel):
+def _fpfh(cloud, voxel):
     return reg.compute_fpfh_feature(
-        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel, max_nn=100))
+        cloud.pcd(), o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel, max_nn=100))
 
 
 # ----------------------------------------------------------------------------- geometry
+
+def _apply(transform, points):
+    """Points (N, 3) moved by a 4x4 transform. einsum, not BLAS: a fixed order of sums."""
+    return np.einsum("ij,nj->ni", transform[:3, :3], points) + transform[:3, 3]
+
+
+def _apply_rotation(transform, vectors):
+    return np.einsum("ij,nj->ni", transform[:3, :3], vectors)
+
+
+def _quantise(transform, step=QUANTUM):
+    """The transform with its rotation vector (rad) and translation (mm) rounded to ``step``.
+
+    Why: open3d's FGR and pose graph sum in parallel, so their results differ in the last
+    bits from run to run; rounded, they are the same start for the deterministic steps
+    after them (a value within ~1e-15 of a rounding boundary is the only, negligible, risk).
+    """
+    t = np.eye(4)
+    t[:3, :3] = cv2.Rodrigues(np.round(_rotvec(transform[:3, :3]) / step) * step)[0]
+    t[:3, 3] = np.round(np.asarray(transform[:3, 3], np.float64) / step) * step
+    return t
+
 
 def _rotation_deg(r):
     return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
@@ -217,30 +280,28 @@ def _kabsch(a, b):
 
 # ----------------------------------------------------------------------------- pairs
 
-def _correspondences(source, target, transform, dist, normals=False):
-    """(source points moved by ``transform``, target points, target normals[, source
-    normals moved]) of the source points with a target point within ``dist``."""
-    corr = np.asarray(reg.evaluate_registration(source, target, dist, transform).correspondence_set)
-    corr = corr.reshape(-1, 2)
-    rot = transform[:3, :3]
-    src = np.asarray(source.points)[corr[:, 0]] @ rot.T + transform[:3, 3]
-    out = (src, np.asarray(target.points)[corr[:, 1]], np.asarray(target.normals)[corr[:, 1]])
-    return out + (np.asarray(source.normals)[corr[:, 0]] @ rot.T,) if normals else out
+def _correspondences(source, target, transform, dist):
+    """Source points within ``dist`` (mm) of their nearest target point after ``transform``:
+    (moved source points, their normals moved, target points, target normals)."""
+    src, src_nrm = source.moved(transform)
+    idx, d = target.nearest(src)
+    near = d <= dist
+    return src[near], src_nrm[near], target.pts[idx[near]], target.nrm[idx[near]]
 
 
 def _overlap(source, target, transform, dist):
     """Fraction of source points with a target point within ``dist`` after ``transform``
     (source -> target), and the RMS point-to-plane distance (target normals) of those."""
-    if len(source.points) == 0 or len(target.points) == 0:
+    if len(source) == 0 or len(target) == 0:
         return 0.0, float("nan")
-    src, tgt, nrm, src_nrm = _correspondences(source, target, transform, dist, normals=True)
+    src, src_nrm, tgt, nrm = _correspondences(source, target, transform, dist)
     # Partners must face the same way: single-sided views of a slab or shell otherwise fit
     # just as well turned over (front face onto back face).
     same_side = np.einsum("ij,ij->i", src_nrm, nrm) > NORMAL_AGREEMENT
     if not same_side.any():
         return 0.0, float("nan")
     r = np.einsum("ij,ij->i", src[same_side] - tgt[same_side], nrm[same_side])
-    return same_side.sum() / len(source.points), float(np.sqrt(np.mean(r * r)))
+    return same_side.sum() / len(source), float(np.sqrt(np.mean(r * r)))
 
 
 def _pair_overlap(src, tgt, transform, dist):
@@ -259,9 +320,9 @@ def _p2plane_information(source, target, transform, dist):
     claims every direction is constrained; two views sharing only a flat strip constrain
     three directions, and the pose graph must leave the other three to other edges.
     """
-    _, tgt, nrm = _correspondences(source, target, transform, dist)
+    _, _, tgt, nrm = _correspondences(source, target, transform, dist)
     j = np.hstack([np.cross(tgt, nrm), nrm])
-    return j.T @ j
+    return np.einsum("ni,nj->ij", j, j)
 
 
 def _match_features(f_src, f_tgt, ratio):
@@ -273,8 +334,10 @@ def _match_features(f_src, f_tgt, ratio):
     a = np.asarray(f_src.data, np.float64).T
     b = np.asarray(f_tgt.data, np.float64).T
     d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T
-    two = np.argsort(d2, axis=1)[:, :2]
+    if d2.shape[1] < 2:
+        return np.zeros((0, 2), np.int64)
     rows = np.arange(len(a))
+    two = np.argpartition(d2, 1, axis=1)[:, :2]   # the two nearest, the first the nearest
     best, second = d2[rows, two[:, 0]], d2[rows, two[:, 1]]
     keep = np.sqrt(np.maximum(best, 0)) < ratio * np.sqrt(np.maximum(second, 0))
     return np.stack([rows[keep], two[keep, 0]], axis=1)
@@ -290,10 +353,8 @@ def _ransac_guesses(src, tgt, f_src, f_tgt, voxel, p):
     corr = _match_features(f_src, f_tgt, p["feature_ratio"])
     if len(corr) < 3:
         return []
-    a = np.asarray(src.points)[corr[:, 0]]
-    b = np.asarray(tgt.points)[corr[:, 1]]
-    na = np.asarray(src.normals)[corr[:, 0]]
-    nb = np.asarray(tgt.normals)[corr[:, 1]]
+    a, b = src.pts[corr[:, 0]], tgt.pts[corr[:, 1]]
+    na, nb = src.nrm[corr[:, 0]], tgt.nrm[corr[:, 1]]
     rng = np.random.default_rng(int(p["seed"]))
     inlier = 1.5 * voxel
     idx = rng.integers(0, len(corr), size=(int(p["ransac_samples"]), 3))
@@ -328,16 +389,102 @@ def _fgr_guess(src, tgt, f_src, f_tgt, voxel, p):
     """Fast global registration (Zhou et al. 2016) over the same features."""
     o3d.utility.random.seed(int(p["seed"]))
     opt = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=1.5 * voxel)
-    return np.asarray(reg.registration_fgr_based_on_feature_matching(
-        src, tgt, f_src, f_tgt, opt).transformation)
+    return _quantise(np.asarray(reg.registration_fgr_based_on_feature_matching(
+        src.pcd(), tgt.pcd(), f_src, f_tgt, opt).transformation))
 
 
 def _hint_guesses(src, tgt, steps, hint):
     """Rotations by +-steps*step_deg about the hinted axis through the mean centroid (the
     axis position is unknown; the part sits near it, and ICP finds the rest)."""
     axis = _axis_vector(hint.get("axis", "y"))
-    centre = 0.5 * (src.get_center() + tgt.get_center())
+    centre = 0.5 * (src.pts.mean(axis=0) + tgt.pts.mean(axis=0))
     return [_screw(axis, centre, s * steps * float(hint["step_deg"])) for s in (1.0, -1.0)]
+
+
+def _tukey(r, c):
+    """Tukey biweight weights of residuals ``r`` for kernel width ``c``."""
+    u = np.clip(1.0 - (r / c) ** 2, 0.0, None)
+    return u * u
+
+
+def _robust_sigma(r):
+    """Noise (sigma) of residuals from their median absolute deviation."""
+    return 1.4826 * float(np.median(np.abs(r - np.median(r))))
+
+
+def _icp_step(src, tgt, nrm, kernel, kernel_floor):
+    """One Gauss-Newton step of weighted point-to-plane ICP: the 4x4 motion (target frame)
+    that best moves ``src`` onto the tangent planes of its partners, how far it moves them
+    (RMS, mm), and the Tukey width used; or None.
+
+    The width is ``kernel`` (mm), but at least ``kernel_floor`` times the residuals' robust
+    noise when that is given. The 6x6 normal equations are summed with einsum (a fixed
+    order: the same bits every run) about the partners' centroid (well conditioned) and
+    solved by least squares (directions a pair does not constrain are left unmoved).
+    """
+    r = np.einsum("ij,ij->i", src - tgt, nrm)
+    if kernel_floor is not None:
+        kernel = max(kernel, kernel_floor * _robust_sigma(r))
+    w = _tukey(r, kernel)
+    if np.count_nonzero(w) < 6:
+        return None
+    centre = np.einsum("n,ni->i", w, src) / w.sum()
+    d = src - centre
+    j = np.hstack([np.cross(d, nrm), nrm])
+    jw = j * w[:, None]
+    x = np.linalg.lstsq(np.einsum("ni,nj->ij", jw, j), -np.einsum("ni,n->i", jw, r),
+                        rcond=1e-12)[0]
+    step = np.eye(4)
+    step[:3, :3] = cv2.Rodrigues(x[:3])[0]
+    step[:3, 3] = centre + x[3:] - step[:3, :3] @ centre
+    moved = np.linalg.norm(x[:3]) * np.sqrt(np.einsum("ni,ni->", d, d) / len(d)) + np.linalg.norm(x[3:])
+    return step, float(moved), kernel
+
+
+def icp_point_to_plane(source, target, init, dist, kernel, iterations=30, min_cos=None,
+                       tol=1e-6, noise_sigmas=None, shrink=0.7):
+    """Robust point-to-plane ICP of ``source`` onto ``target`` (both _Cloud), deterministic.
+
+    Parameters
+    ----------
+    source, target : _Cloud
+        Points and unit normals (mm) in their own frames.
+    init : (4, 4) float64, source -> target start.
+    dist : float, mm. Partners farther apart are not partners.
+    kernel : float, mm
+        Tukey width of the point-to-plane residual at the start.
+    iterations : int, the most Gauss-Newton steps.
+    min_cos : float, optional
+        Partners whose normals make a larger angle than ``arccos(min_cos)`` are rejected:
+        they lie on different faces (across an edge), and pairing them biases the pose.
+    tol : float, mm. Stop when a step moves the points by less than this (RMS).
+    noise_sigmas : float, optional
+        When given, the width shrinks by ``shrink`` per step down to ``noise_sigmas`` times
+        the robust (MAD) noise of the residuals. Why gradually: a narrow kernel at once
+        would reject the very partners (on small faces that alone fix a sliding direction)
+        that are still too far off.
+
+    Returns
+    -------
+    (4, 4) float64, source -> target.
+    """
+    t = np.array(init, np.float64)
+    width = float(kernel)
+    for _ in range(int(iterations)):
+        src, src_nrm, tgt, nrm = _correspondences(source, target, t, dist)
+        if min_cos is not None:
+            keep = np.einsum("ij,ij->i", src_nrm, nrm) >= min_cos
+            src, tgt, nrm = src[keep], tgt[keep], nrm[keep]
+        res = _icp_step(src, tgt, nrm, width, noise_sigmas) if len(src) >= 6 else None
+        if res is None:
+            break
+        t = res[0] @ t
+        annealed = noise_sigmas is None or res[2] > width
+        if res[1] < tol and annealed:
+            break
+        if noise_sigmas is not None:
+            width *= shrink
+    return t
 
 
 def _icp(src_levels, tgt_levels, levels, init, p, final=True):
@@ -346,32 +493,25 @@ def _icp(src_levels, tgt_levels, levels, init, p, final=True):
     Why the kernel: partners across sharp edges and at the view boundaries are not on the
     same surface; unweighted they bias the weakly constrained directions. At each level the
     kernel width is the level's voxel; at the end (``final``) it is ``tukey_sigmas`` times
-    the robust (MAD) noise of the finest level's residuals.
+    the robust (MAD) noise of the residuals, and partners must face the same way.
     """
     t = np.asarray(init, np.float64)
-    crit = reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7,
-                                      max_iteration=int(p["icp_iterations"]))
-
-    def run(src, tgt, v, k, t):
-        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=float(k)))
-        return reg.registration_icp(src, tgt, p["corr_factor"] * v, t, est, crit).transformation
-
     for src, tgt, v in zip(src_levels, tgt_levels, levels):
-        t = run(src, tgt, v, v, t)
+        t = icp_point_to_plane(src, tgt, t, p["corr_factor"] * v, v, p["icp_iterations"],
+                               tol=p["icp_tol"] * v)
     if final:
         src, tgt, v = src_levels[-1], tgt_levels[-1], levels[-1]
-        s, q, n = _correspondences(src, tgt, t, p["corr_factor"] * v)
-        r = np.einsum("ij,ij->i", s - q, n)
-        if len(r) >= 10:
-            sigma = 1.4826 * np.median(np.abs(r - np.median(r)))
-            t = run(src, tgt, v, max(p["tukey_sigmas"] * sigma, 1e-3 * v), t)
-    return np.asarray(t)
+        t = icp_point_to_plane(src, tgt, t, p["corr_factor"] * v, v, p["icp_iterations"],
+                               np.cos(np.deg2rad(p["normal_max_deg"])), tol=p["icp_tol"] * v,
+                               noise_sigmas=p["tukey_sigmas"])
+    return t
 
 
-def surface_variation(pcd, neighbours=20) -> float:
-    """Median of lambda_min / (sum of lambdas) of the local covariances: ~0 for points on a
-    surface, ~0.2 or more for points spread through a volume (noise, a failed pose)."""
-    pcd = o3d.geometry.PointCloud(pcd)
+def surface_variation(points, neighbours=20) -> float:
+    """Median of lambda_min / (sum of lambdas) of the local covariances of (N, 3) points:
+    ~0 for points on a surface, ~0.2 or more for points spread through a volume (noise, a
+    failed pose)."""
+    pcd = _to_pcd(points)
     pcd.estimate_covariances(o3d.geometry.KDTreeSearchParamKNN(neighbours))
     ev = np.linalg.eigvalsh(np.asarray(pcd.covariances))
     return float(np.median(ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-30)))
@@ -386,9 +526,9 @@ class _Poses:
         self.unusable = {}
         for k, lv in enumerate(self.pcd):
             # fewer coarse points than this cannot give FPFH features or ICP a chance
-            if len(lv[0].points) < 30:
-                self.unusable[k] = f"too few points ({len(lv[0].points)} at {levels[0]:.2f} mm voxels)"
-            elif (sv := surface_variation(lv[0])) > p["max_surface_variation"]:
+            if len(lv[0]) < 30:
+                self.unusable[k] = f"too few points ({len(lv[0])} at {levels[0]:.2f} mm voxels)"
+            elif (sv := surface_variation(lv[0].pts)) > p["max_surface_variation"]:
                 self.unusable[k] = (f"points do not lie on a surface (surface variation {sv:.2f} > "
                                     f"{p['max_surface_variation']})")
         self.usable = [k not in self.unusable for k in range(len(pts))]
@@ -572,22 +712,26 @@ def _optimise(nodes, edges, init, prior, prior_weight, ref):
     to_ref = np.linalg.inv(np.asarray(graph.nodes[index[ref]].pose))
     out = list(init)
     for k in nodes:
-        out[k] = to_ref @ np.asarray(graph.nodes[index[k]].pose)
+        out[k] = _quantise(to_ref @ np.asarray(graph.nodes[index[k]].pose))
     return out
 
 
 def _multiview_refine(poses, nodes, ref, data, p):
-    """Each pose against the union of the others (fine level), ``refine_sweeps`` sweeps."""
-    v = data.levels[-1]
+    """Each pose against the union of the others (fine level), ``refine_sweeps``
+    Gauss-Seidel sweeps in pose order, the reference fixed: robust point-to-plane ICP with
+    partners facing the same way. Deterministic (numpy sums, exact neighbours), so the
+    same (quantised) start gives the same bits."""
+    min_cos = np.cos(np.deg2rad(p["normal_max_deg"]))
     for _ in range(int(p["refine_sweeps"])):
         for k in nodes:
             if k == ref:
                 continue
-            others = o3d.geometry.PointCloud()
-            for m in nodes:
-                if m != k:
-                    others += o3d.geometry.PointCloud(data.fine(m)).transform(poses[m])
-            poses[k] = _icp([data.fine(k)], [others], [v], poses[k], p)
+            others = [m for m in nodes if m != k]
+            union = _union([data.fine(m) for m in others], [poses[m] for m in others])
+            poses[k] = icp_point_to_plane(data.fine(k), union, poses[k], data.d_fine,
+                                          data.levels[-1], p["refine_iterations"], min_cos,
+                                          tol=1e-5 * data.levels[-1],
+                                          noise_sigmas=p["tukey_sigmas"])
     return poses
 
 
@@ -638,7 +782,7 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
     data = _Poses(pts, nrm, levels, p)
     if sum(data.usable) < 2:
         return _result(n, [None] * n, {}, data, spacing, 0, None, p)
-    centre = np.median([data.pcd[k][0].get_center() for k in range(n) if data.usable[k]], axis=0)
+    centre = np.median([data.pcd[k][0].pts.mean(axis=0) for k in range(n) if data.usable[k]], axis=0)
     tol_mm = p["consistency_voxels"] * levels[0]
     edges = {}
 
@@ -737,11 +881,9 @@ def _result(n, poses, edges, data, spacing, ref, tt, p, loop_deg=None):
         for k in range(n):
             if not connected[k]:
                 continue
-            others = o3d.geometry.PointCloud()
-            for m in range(n):
-                if m != k and registered[m]:
-                    others += o3d.geometry.PointCloud(data.fine(m)).transform(poses[m])
-            fitness[k], rmse[k] = ((0.0, np.nan) if len(others.points) == 0 else
+            others = [m for m in range(n) if m != k and registered[m]]
+            others = _union([data.fine(m) for m in others], [poses[m] for m in others])
+            fitness[k], rmse[k] = ((0.0, np.nan) if len(others) == 0 else
                                    _overlap(data.fine(k), others, poses[k], data.d_fine))
         registered = [connected[k] and data.edge_ok(fitness[k], rmse[k]) for k in range(n)]
     reasons = [""] * n

@@ -39,10 +39,11 @@ def rectification(calib: dict, alpha: float = -1.0, zero_disparity: bool | None 
         True: one principal point for both views (``CALIB_ZERO_DISPARITY``), so disparity
         is f * b / Z. False: OpenCV shifts the principal points apart (cx1 != cx2) to keep
         both views on the grid; disparity then carries the constant offset cx1 - cx2 (``Q``
-        accounts for it). None (default): zero disparity unless it puts the two raw image
-        centres more than half the width apart on the rectified grid (each a quarter of the
-        width off centre), which happens on strongly converging rigs: the GSoC statue rig
-        (25 deg) puts them 1336 px apart on a 1920 px grid, and the part would leave it.
+        accounts for it). None (default): zero disparity only for a nearly parallel rig, where
+        it puts the two raw image centres within 5 % of the width of each other on the
+        rectified grid. A converging rig's views would otherwise slide off the grid by half
+        that gap each: the simulated paper rig (14 deg) puts them ~600 px apart on a 1280 px
+        grid, cutting off the ends of a centred part; the GSoC statue rig (25 deg), 1336 px.
 
     Returns
     -------
@@ -71,7 +72,7 @@ def rectification(calib: dict, alpha: float = -1.0, zero_disparity: bool | None 
         centre = np.array([[[(size[0] - 1) / 2, (size[1] - 1) / 2]]])
         xl = cv2.undistortPoints(centre, K1, D1, R=res[0], P=res[2]).ravel()[0]
         xr = cv2.undistortPoints(centre, K2, D2, R=res[1], P=res[3]).ravel()[0]
-        zero_disparity = abs(xl - xr) <= size[0] / 2
+        zero_disparity = abs(xl - xr) <= 0.05 * size[0]
     if not zero_disparity:
         res = rectify(0)
     R1, R2, P1, P2, Q, roi1, roi2 = res

@@ -126,6 +126,10 @@ properties:
         type: [number, "null"]
         default: null
         description: registration voxel size; null = derived from the clouds' point spacing
+      cloud_voxel_mm:
+        type: [number, "null"]
+        default: null
+        description: voxel of the merged cloud; null = two point spacings of the per-pose clouds
       use_turntable_hint:
         type: boolean
         default: true

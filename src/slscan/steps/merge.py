@@ -33,10 +33,10 @@ def pose_clouds(tri, include_filled: bool) -> tuple:
 def single_pose(points: np.ndarray, voxel_mm) -> dict:
     """What register_poses returns, for a scan of one pose (identity, nothing to check)."""
     from ..merge import voxel_levels
-    levels, _ = voxel_levels([points], voxel_mm)
+    levels, spacing = voxel_levels([points], voxel_mm)
     return {"transforms": np.eye(4)[None], "registered": [True], "fitness": [1.0],
             "inlier_rmse_mm": [0.0], "reasons": ["the only pose"], "edges": [],
-            "voxel_mm": float(levels[-1])}
+            "voxel_mm": float(levels[0]), "spacing_mm": float(spacing)}
 
 
 def _write_cloud(path, points, normals) -> None:
@@ -73,6 +73,11 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     else:
         reg = register_poses([clouds[i] for i in usable], [normals[i] for i in usable],
                              voxel_mm=params.get("voxel_mm"), hint=hint)
+    if not any(reg["registered"]):
+        # the first usable pose is the model's frame by definition, whatever its neighbours do
+        reg["transforms"][0] = np.eye(4)
+        reg["registered"][0] = True
+        reg["reasons"][0] = f"reference pose; no other pose registered ({reg['reasons'][0]})"
     n = len(poses)
     transforms = np.full((n, 4, 4), np.nan)
     registered = np.zeros(n, bool)
@@ -92,10 +97,12 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
             log.warning("pose %s left out of the merged model: %s", pose, rec["reason"])
         per_pose.append(rec)
     idx = [i for i in range(n) if registered[i]]
-    pts, nrm = merge_clouds([clouds[i] for i in idx], transforms[idx], reg["voxel_mm"],
+    # the model keeps the scan's detail: a voxel of about two point spacings
+    cloud_voxel = params.get("cloud_voxel_mm") or 2.0 * float(reg["spacing_mm"])
+    pts, nrm = merge_clouds([clouds[i] for i in idx], transforms[idx], cloud_voxel,
                             normals=[normals[i] for i in idx])
     verts, tris = mesh_from_cloud(pts, nrm)
-    attrs = {"poses": poses, "per_pose": per_pose, "voxel_mm": reg["voxel_mm"],
+    attrs = {"poses": poses, "per_pose": per_pose, "voxel_mm": reg["voxel_mm"], "cloud_voxel_mm": cloud_voxel,
              "edges": reg.get("edges", []), "frame": "left camera of the first registered pose, mm"}
     with output_store(outputs["store"], STAGE, params, dict(inputs), attrs) as w:
         w.write("poses", transforms, ("pose", "row", "col"), "mm",
