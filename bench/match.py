@@ -60,7 +60,8 @@ def disparity_figures(results, archive) -> dict:
 def speed(mode: str) -> float:
     """Seconds to match one paper-resolution pose from its rectified decoded maps."""
     from slscan.match import disparity_range, match_coarse, match_fine
-    archive = simulated("vessel", width=3856, height=2764, poses=1, board_views=40)
+    from pipeline import make_archive      # the paper-size pose with the true calibration as a file
+    archive = make_archive(simulated("vessel", width=3856, height=2764, poses=1, board_views=0), 1)
     res = run_pipeline(archive, WORK / "results-paperres", "precise")
     rect = zarr.open_group(str(res / "work" / "rectify.zarr"), mode="r")
     co = zarr.open_group(str(res / "work" / "match_coarse.zarr"), mode="r")

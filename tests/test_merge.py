@@ -104,6 +104,36 @@ def test_poses_match_truth_without_hint(vessel, registered):
     assert tt["loop_closure_deg"] is not None and tt["loop_closure_deg"] < 0.2
 
 
+def test_registration_is_bit_identical(vessel, registered):
+    # open3d's ICP differs in the last bits from run to run; the merge stage's poses must not
+    again = register_poses(vessel[0])
+    assert again["transforms"].tobytes() == registered["transforms"].tobytes()
+    assert again["fitness"].tobytes() == registered["fitness"].tobytes()
+
+
+def test_icp_point_to_plane_recovers_a_motion():
+    from slscan.merge_register import _Cloud, icp_point_to_plane
+    # a box corner (three perpendicular faces) constrains all six directions
+    rng = np.random.default_rng(3)
+    faces = []
+    for axis in range(3):
+        f = rng.uniform(0, 40, (3000, 3))
+        f[:, axis] = 0.0
+        faces.append(f)
+    pts = np.vstack(faces)
+    nrm = np.repeat(np.eye(3), 3000, axis=0)
+    motion = np.eye(4)
+    motion[:3, :3] = cv2.Rodrigues(np.array([0.01, -0.02, 0.015]))[0]
+    motion[:3, 3] = [0.5, -0.3, 0.4]
+    moved = pts @ motion[:3, :3].T + motion[:3, 3] + rng.normal(0, 0.02, pts.shape)
+    src = _Cloud(pts, nrm)
+    tgt = _Cloud(moved, nrm @ motion[:3, :3].T)
+    t = icp_point_to_plane(src, tgt, np.eye(4), 3.0, 2.0, 40, min_cos=0.7, noise_sigmas=2.5)
+    assert np.abs(t - motion).max() < 2e-3, t - motion
+    again = icp_point_to_plane(src, tgt, np.eye(4), 3.0, 2.0, 40, min_cos=0.7, noise_sigmas=2.5)
+    assert t.tobytes() == again.tobytes()
+
+
 def test_unusable_pose_left_out(vessel):
     clouds, part_to_left, _ = vessel
     clouds = spoil(clouds, 3)

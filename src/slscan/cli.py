@@ -107,19 +107,46 @@ def _snakemake_cmd(a, targets=None) -> list:
     return cmd
 
 
+def _exclusive(results: Path):
+    """Hold a lock on the results folder for this run, and clear a dead run's snakemake lock.
+
+    The lock (flock) dies with its process, even under SIGKILL, so holding it proves that no
+    other ``slscan run`` works on these results; a snakemake lock left there then belongs to
+    a killed run and is removed, so that the next run simply finishes the work.
+    """
+    import fcntl
+    results.mkdir(parents=True, exist_ok=True)
+    fh = open(results / ".slscan-run.lock", "w")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise SlscanError(f"{results}: another slscan run is working on these results; wait for it") from None
+    locks = results.resolve().parent / ".snakemake" / "locks"
+    return fh, locks.is_dir() and any(locks.iterdir())
+
+
+def _run_locked(a, cmd) -> int:
+    from .progress import run_snakemake
+    import subprocess
+    fh, stale = _exclusive(Path(a.results))
+    try:
+        if stale:
+            subprocess.run(cmd + ["--unlock"], capture_output=True, text=True)
+        return run_snakemake(cmd, a.archives, Path(a.results), verbose=a.verbose)
+    finally:
+        fh.close()
+
+
 def cmd_run(a) -> int:
     """Run the pipeline DAG (snakemake) on archives."""
-    from .progress import run_snakemake
-    return run_snakemake(_snakemake_cmd(a), a.archives, Path(a.results), verbose=a.verbose)
+    return _run_locked(a, _snakemake_cmd(a))
 
 
 def cmd_report(a) -> int:
     """Rebuild just the report of archives already run."""
     from .archive import archive_name
-    from .progress import run_snakemake
     targets = [str(Path(a.results).resolve() / archive_name(p) / "report" / "index.html") for p in a.archives]
-    cmd = _snakemake_cmd(a, targets) + ["--forcerun", "report"]
-    return run_snakemake(cmd, a.archives, Path(a.results), verbose=a.verbose)
+    return _run_locked(a, _snakemake_cmd(a, targets) + ["--forcerun", "report"])
 
 
 def cmd_import_opencv(a) -> int:

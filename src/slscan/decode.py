@@ -35,8 +35,10 @@ Validity, per pixel (codes of :mod:`slscan.reasons`):
   min_modulation * amplitude)``, the amplitude being the pixel's own ``W - B`` (half of it
   against the (W + B) / 2 reference). A pixel next to a stripe boundary always has one
   unsure bit (pattern and inverse cross there), and by the Gray code that bit is the one that
-  separates its stripe from the adjacent one; so the pixel is trusted when flipping all its
-  unsure bits lands within one stripe of its code, and LOW_CONTRAST otherwise.
+  separates its stripe from the adjacent one; so the pixel is trusted when its only unsure
+  bit is one of its stripe's two boundary bits. Where stripes are under 2 camera px (from
+  the data; ``both_edges_unsure``) a pixel can be near both boundaries of its stripe, and
+  both boundary bits may be unsure. Any other unsure bit: LOW_CONTRAST.
 * OUT_OF_RANGE: the code decodes to a stripe the projector does not have.
 * INCONSISTENT: the stripe differs by more than ``neighbour_tol`` from the 3 x 3 median of
   the valid codes, or the pixel has fewer than two valid 8-neighbours.
@@ -48,6 +50,14 @@ are in the extra output ``row_reason``.
 The noise (DN, one frame) is estimated from the data: pattern + inverse = W + B whatever
 the blur, so ``(P_a + I_a) - (P_b + I_b)`` over a subsample of rows is pure noise (robust
 sigma; without inverses, the residual of pattern frames against the nearer of W and B).
+It is fitted as a function of the level, ``sigma**2 = a + b (W + B) / 2`` (:class:`NoiseModel`),
+and every noise threshold above uses the pixel's own sigma: sensors (and JPEG) are far less
+noisy in the dark than in the light (real 8-bit JPEG capture: 0.45 DN at level 5, 1.1 DN at
+level 100), and one sigma for all hid the dark parts' codes. ``noise`` given: one sigma.
+
+Neighbours whose stripes differ by up to ``max_jump`` (2) get all the boundaries between
+them located (:mod:`slscan._decode_edges`): 1-px stripes seen at about one projector px per
+camera px skip a stripe between neighbours all the time.
 
 Chunking: the per-pixel pass and the column coordinate run in bands of ``band_rows`` rows
 with a halo of 3 rows (:data:`HALO`: the 5 x 5 penumbra test and the 3 x 3 neighbour test);

@@ -9,7 +9,8 @@ Disparity is ``x_left - x_right`` in rectified px, for every LEFT pixel, NaN whe
 
 * :func:`match_coarse` -- the paper's "fast region block search": a left block (a run of
   equal (column, row) stripe labels along a rectified row) matches the right run with the
-  same label on the same row; block-level disparity, centre to centre.
+  same label on the same row; block-level disparity, centre to centre. Then the column
+  stripe alone, then the stripes beside it (where the right camera skips the stripe).
 * :func:`match_fine` -- ``'precise'``: sub-pixel, where the right row's continuous projector
   column equals the left pixel's, with a left-right check; ``'paper'``: the paper's SSD of
   intensities over the frame stack, pixel by pixel inside the matched block.
@@ -325,7 +326,11 @@ def match_coarse(left: dict, right: dict, min_disp: float, max_disp: float,
     the same label on the same row of the right image. Scanning a window along the row
     until the labels agree finds the same run; looking the label up (a sort and a binary
     search over all runs) finds it without the scan. Where a row-stripe edge makes the row
-    codes differ between the cameras, the column label alone is tried.
+    codes differ between the cameras, the column label alone is tried; where that is not
+    on the right row either (the right camera sees the surface more obliquely and skips
+    the stripe between two pixels), the runs of the stripes beside it give the block.
+    Runs are found and painted back with whole-array operations (int32 labels), so the
+    cost is a few passes over the image.
 
     Parameters
     ----------

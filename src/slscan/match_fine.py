@@ -21,13 +21,13 @@ import cv2
 import numpy as np
 
 from . import reasons
-from .match import labels, projector_stripe_px, stripe_size, valid_mask
+from .match import _Runs, labels, projector_stripe_px, stripe_size, valid_mask
 
 
 # -- precise ---------------------------------------------------------------------------------
 def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=None,
                   max_disp=None, lr_tol_px: float = 0.5, row_tol=None, max_step=None,
-                  rows_per_band: int = 32, threads: int = 1, row_err_px: float = 1.0) -> tuple:
+                  rows_per_band: int = 32, threads: int = 2, row_err_px: float = 1.0) -> tuple:
     """Sub-pixel disparity where the continuous projector columns are equal.
 
     Parameters
@@ -278,6 +278,36 @@ class _Segments:
 
 
 # -- paper -----------------------------------------------------------------------------------
+def _candidate_span(left, right, coarse_disp, todo, k_max):
+    """First and last right x (int32, (H, W); lo > hi: none) of each left pixel's candidates.
+
+    The matched block: the right run of the left pixel's column stripe found at its coarse
+    match (or at its left run's centre minus the coarse disparity: the right run's centre),
+    within ``k_max`` px of the pixel's own coarse match.
+    """
+    h, w = coarse_disp.shape
+    lab_l = labels(left, use_rows=False)
+    lab_r = labels(right, use_rows=False)
+    runs_l, runs_r = _Runs(lab_l), _Runs(lab_r)
+    centre_l = runs_l.paint(runs_l.centre(), np.nan)
+    start_r = runs_r.paint(runs_r.x0, -1)
+    end_r = runs_r.paint(runs_r.x0 + runs_r.length - 1, -1)
+    d = np.nan_to_num(coarse_disp)
+    rows = np.arange(h)[:, None]
+    x_match = np.arange(w)[None, :] - d
+    # the pixel's own coarse match, else the run centre's (the block's centre)
+    xc = np.clip(np.rint(x_match), 0, w - 1).astype(np.intp)
+    found = todo & (lab_r[rows, xc] == lab_l)
+    xc2 = np.clip(np.rint(np.nan_to_num(centre_l) - d), 0, w - 1).astype(np.intp)
+    use2 = todo & ~found & (lab_r[rows, xc2] == lab_l)
+    xc[use2] = xc2[use2]
+    found |= use2
+    lo = np.maximum(start_r[rows, xc], np.ceil(x_match - k_max)).astype(np.int32)
+    hi = np.minimum(end_r[rows, xc], np.floor(x_match + k_max)).astype(np.int32)
+    lo[~found], hi[~found] = 1, 0
+    return lo, hi
+
+
 def _pack4(frames) -> list:
     """(F, H, W) frames as ceil(F / 4) (H, W, 4) images (zero frames pad the last)."""
     f = np.asarray(frames)
@@ -290,14 +320,19 @@ def _pack4(frames) -> list:
 
 
 def match_paper(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=None,
-                max_disp=None, half_window=None, rows_per_chunk: int = 256) -> tuple:
+                max_disp=None, half_window=None, rows_per_chunk: int = 64) -> tuple:
     """The paper's fine match: least SSD of the frame stacks, pixel by pixel in the block.
 
-    For each left pixel the candidates are the right pixels on the same row within
-    ``half_window`` px of the coarse match that carry the same column stripe (the matched
-    block); the winner has the smallest sum over the frames of squared intensity
+    For each left pixel the candidates are the right pixels of the matched block -- the
+    run of the pixel's column stripe at its coarse match -- within ``half_window`` px of the
+    coarse match; the winner has the smallest sum over the frames of squared intensity
     differences. Ties (a uniform stripe looks the same everywhere) go to the candidate
     nearest the coarse match.
+
+    Vectorised over pixels, looped over the candidate's place in the block (about one
+    stripe width of passes): each pass moves the right frames, four to an image, with one
+    nearest-neighbour ``cv2.remap`` per four frames and sums the squared differences with
+    ``cv2.accumulateSquare`` (exact: integer sums below 2**24 for uint8 frames).
 
     Parameters
     ----------
@@ -332,42 +367,41 @@ def match_paper(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=No
             raise ValueError("the coarse match found nothing: no disparity to refine")
         min_disp = float(finite.min()) - bw if min_disp is None else min_disp
         max_disp = float(finite.max()) + bw if max_disp is None else max_disp
-    # stripe labels as int16 (what cv2.remap takes): -1 where not valid
-    lab_l = labels(left, use_rows=False).astype(np.int16)
-    lab_r = labels(right, use_rows=False).astype(np.int16)
     reason = np.asarray(coarse_reason, dtype=np.uint8).copy()
     todo = (reason == reasons.VALID) & np.isfinite(coarse_disp)
-    centre = np.where(todo, np.rint(np.nan_to_num(coarse_disp)), 0).astype(np.int32)
+    lo, hi = _candidate_span(left, right, coarse_disp, todo, k_max)
+    reason[todo & (lo > hi)] = reasons.NO_CODE     # the stripe is not beside the match
+    todo &= lo <= hi
+    target = np.arange(w, dtype=np.float32)[None, :] - np.nan_to_num(coarse_disp)  # coarse match
     best = np.full((h, w), np.inf, dtype=np.float32)
-    best_d = np.zeros((h, w), dtype=np.int32)
+    best_x = np.zeros((h, w), dtype=np.int32)
     # frames four to a pixel (4-channel images): one remap moves four frames
     packed_l, packed_r = _pack4(fl), _pack4(fr)
     exact = np.float32 if fl.dtype == np.uint8 else np.float64  # sums of squares stay exact
-    offsets = sorted(range(-k_max, k_max + 1), key=abs)  # nearest first wins ties
     for r0 in range(0, h, rows_per_chunk):
         r1 = min(h, r0 + rows_per_chunk)
         rs = slice(r0, r1)
+        if not todo[rs].any():
+            continue
         # nearest-neighbour lookup map (x, y) of the candidate right pixel, int16 pairs
         grid = np.empty((r1 - r0, w, 2), np.int16)
         grid[..., 1] = np.arange(r0, r1, dtype=np.int16)[:, None]
-        x_minus_c = np.arange(w, dtype=np.int32)[None, :] - centre[rs]
-        for k in offsets:
-            xr = x_minus_c - k
-            # outside the right image: the border value -1 is no label, 0 DN no frame
-            grid[..., 0] = np.clip(xr, -1, w).astype(np.int16)
-            lab = cv2.remap(lab_r, grid, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                            borderValue=-1)
-            same = todo[rs] & (lab == lab_l[rs])
-            if not same.any():
-                continue
+        n_cand = int((hi[rs] - lo[rs])[todo[rs]].max()) + 1
+        for j in range(n_cand):
+            xr = lo[rs] + j
+            use = todo[rs] & (xr <= hi[rs])
+            grid[..., 0] = np.where(use, xr, -1)      # -1: outside, the border's 0 DN
             acc = np.zeros((r1 - r0, w, 4), exact)
             for pl, pr in zip(packed_l, packed_r):
                 moved = cv2.remap(pr, grid, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
                 cv2.accumulateSquare(cv2.absdiff(pl[rs], moved), acc)
             ssd = acc.sum(axis=2, dtype=exact).astype(np.float32)
-            better = same & (ssd < best[rs])
+            # ties (a uniform stripe looks the same everywhere): the nearer to the coarse match
+            nearer = np.abs(xr - target[rs]) < np.abs(best_x[rs] - target[rs])
+            better = use & ((ssd < best[rs]) | ((ssd == best[rs]) & nearer))
             np.copyto(best[rs], ssd, where=better)
-            np.copyto(best_d[rs], centre[rs] + k, where=better)
+            np.copyto(best_x[rs], xr, where=better)
+    best_d = np.arange(w, dtype=np.int32)[None, :] - best_x
     found = np.isfinite(best)
     reason[todo & ~found] = reasons.NO_CODE
     out_range = found & ((best_d < min_disp) | (best_d > max_disp))

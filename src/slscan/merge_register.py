@@ -44,7 +44,7 @@ DEFAULTS = {
     "coarse_divisions": 40.0,   # coarse voxel = part diagonal / this ...
     "coarse_spacing": 4.0,      # ... but at least this many point spacings
     "fine_spacing": 1.5,        # finest ICP voxel = this many point spacings ...
-    "fine_points": 20000,       # ... or coarser, so that a pose has at most ~this many points
+    "fine_points": 15000,       # ... or coarser, so that a pose has at most ~this many points
     "fine_levels": 3,           # at most 2**fine_levels between the coarse and fine voxels
     "corr_factor": 2.0,         # ICP correspondence distance = this * level voxel
     "min_fitness": 0.2,         # minimum overlap fraction of an accepted edge / pose
@@ -52,9 +52,12 @@ DEFAULTS = {
     "feature_ratio": 0.9,       # Lowe ratio test on FPFH matches
     "ransac_samples": 20000,    # correspondence triplets drawn
     "global_candidates": 3,     # distinct RANSAC hypotheses refined by ICP
-    "icp_iterations": 30,       # per level
+    "icp_iterations": 15,       # per level (the final multi-view refinement has its own)
     "icp_tol": 1e-3,            # ICP stops when a step moves the points less than this * voxel
     "tukey_sigmas": 2.5,        # final Tukey kernel width, in robust noise sigmas
+    "normal_neighbours": 16,    # finest level: normals from this many measured points ...
+    "edge_ratio": 3.0,          # ... and points on edges (surface variation > this * median) dropped
+    "point_weight": 0.0,        # final refinement: weight of point-to-point vs point-to-plane
     "normal_max_deg": 45.0,     # final ICP: partners whose normals differ more are rejected
     "axis_tol_deg": 2.0,        # a pair agrees with the turntable when its axis and angle ...
     "step_tol_deg": 2.0,        # ... are within these of the consensus
@@ -144,6 +147,11 @@ def voxel_levels(clouds, voxel_mm=None, **params):
     n_median = float(np.median([len(c) for c in usable]))
     fine = max(p["fine_spacing"] * spacing, spacing * np.sqrt(n_median / p["fine_points"]),
                voxel_mm / 2 ** p["fine_levels"])
+    # Slanted views sample anisotropically (the median spacing is the short one): count
+    # what the median cloud keeps at that voxel and widen it to the wanted number.
+    median_cloud = usable[int(np.argsort([len(c) for c in usable])[len(usable) // 2])]
+    kept = len(np.unique(np.floor(np.asarray(median_cloud) / fine).astype(np.int64), axis=0))
+    fine = min(max(fine, fine * np.sqrt(kept / p["fine_points"])), voxel_mm)
     n = max(1, int(np.ceil(np.log2(voxel_mm / fine))) + 1) if fine < voxel_mm else 1
     return np.geomspace(voxel_mm, min(fine, voxel_mm), n), spacing
 
@@ -195,6 +203,39 @@ def _level_cloud(points, normals, voxel):
     # Camera at the origin: every measured surface faced it, so this orients consistently.
     pcd.orient_normals_towards_camera_location(np.zeros(3))
     return _Cloud(np.asarray(pcd.points), np.asarray(pcd.normals))
+
+
+def _local_planes(points, query, neighbours):
+    """Unit normals (M, 3) and surface variation (M,) (lambda_min / sum of lambdas) of the
+    ``neighbours`` nearest ``points`` around each ``query`` point (exact search, numpy
+    sums: deterministic)."""
+    index = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points))
+    index.knn_index()
+    idx = index.knn_search(o3d.core.Tensor(query), int(neighbours))[0].numpy()
+    nb = points[idx]
+    d = nb - np.einsum("mki->mi", nb)[:, None, :] / nb.shape[1]
+    ev, evec = np.linalg.eigh(np.einsum("mki,mkj->mij", d, d))
+    return evec[:, :, 0], ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-30)
+
+
+def _fine_cloud(points, voxel, neighbours, edge_ratio):
+    """The cloud the final refinement uses: one measured point per ``voxel`` cell (not the
+    cell's average, which sits inside the part at every edge and corner), normals from the
+    ``neighbours`` nearest measured points, facing the camera, and without the points on
+    edges (surface variation above ``edge_ratio`` times the cloud's median).
+
+    Why: on a plate the in-plane position is fixed by the edges and holes alone, and
+    averaged or edge-blended points there differ from view to view; they bias the pose
+    by tenths of a millimetre.
+    """
+    points = np.ascontiguousarray(points, np.float64)
+    cells = np.floor(points / voxel).astype(np.int64)
+    pick = np.sort(np.unique(cells, axis=0, return_index=True)[1])
+    nrm, variation = _local_planes(points, points[pick], neighbours)
+    flip = np.einsum("ij,ij->i", nrm, points[pick]) > 0  # towards the camera at the origin
+    nrm[flip] *= -1.0
+    keep = variation <= edge_ratio * np.median(variation)
+    return _Cloud(points[pick][keep], nrm[keep])
 
 
 def _fpfh(cloud, voxel):
@@ -412,7 +453,7 @@ def _robust_sigma(r):
     return 1.4826 * float(np.median(np.abs(r - np.median(r))))
 
 
-def _icp_step(src, tgt, nrm, kernel, kernel_floor):
+def _icp_step(src, tgt, nrm, kernel, kernel_floor, point_weight=0.0, point_kernel=None):
     """One Gauss-Newton step of weighted point-to-plane ICP: the 4x4 motion (target frame)
     that best moves ``src`` onto the tangent planes of its partners, how far it moves them
     (RMS, mm), and the Tukey width used; or None.
@@ -432,8 +473,22 @@ def _icp_step(src, tgt, nrm, kernel, kernel_floor):
     d = src - centre
     j = np.hstack([np.cross(d, nrm), nrm])
     jw = j * w[:, None]
-    x = np.linalg.lstsq(np.einsum("ni,nj->ij", jw, j), -np.einsum("ni,n->i", jw, r),
-                        rcond=1e-12)[0]
+    a, b = np.einsum("ni,nj->ij", jw, j), np.einsum("ni,n->i", jw, r)
+    if point_weight > 0:
+        # A weak point-to-point term: along a plane point-to-plane feels nothing, while
+        # the rims of faces and holes pull the points into place.
+        e = src - tgt
+        wp = point_weight * _tukey(np.sqrt(np.einsum("ij,ij->i", e, e)), point_kernel)
+        dd = np.einsum("n,ni,nj->ij", wp, d, d)
+        sk = np.einsum("n,ni->i", wp, d)
+        skew = np.array([[0, -sk[2], sk[1]], [sk[2], 0, -sk[0]], [-sk[1], sk[0], 0]])
+        a[:3, :3] += np.trace(dd) * np.eye(3) - dd
+        a[:3, 3:] += skew
+        a[3:, :3] -= skew
+        a[3:, 3:] += wp.sum() * np.eye(3)
+        b[:3] += np.einsum("n,ni->i", wp, np.cross(d, e))
+        b[3:] += np.einsum("n,ni->i", wp, e)
+    x = np.linalg.lstsq(a, -b, rcond=1e-12)[0]
     step = np.eye(4)
     step[:3, :3] = cv2.Rodrigues(x[:3])[0]
     step[:3, 3] = centre + x[3:] - step[:3, :3] @ centre
@@ -442,7 +497,7 @@ def _icp_step(src, tgt, nrm, kernel, kernel_floor):
 
 
 def icp_point_to_plane(source, target, init, dist, kernel, iterations=30, min_cos=None,
-                       tol=1e-6, noise_sigmas=None, shrink=0.7):
+                       tol=1e-6, noise_sigmas=None, shrink=0.7, point_weight=0.0):
     """Robust point-to-plane ICP of ``source`` onto ``target`` (both _Cloud), deterministic.
 
     Parameters
@@ -475,7 +530,8 @@ def icp_point_to_plane(source, target, init, dist, kernel, iterations=30, min_co
         if min_cos is not None:
             keep = np.einsum("ij,ij->i", src_nrm, nrm) >= min_cos
             src, tgt, nrm = src[keep], tgt[keep], nrm[keep]
-        res = _icp_step(src, tgt, nrm, width, noise_sigmas) if len(src) >= 6 else None
+        res = (_icp_step(src, tgt, nrm, width, noise_sigmas, point_weight, dist)
+               if len(src) >= 6 else None)
         if res is None:
             break
         t = res[0] @ t
@@ -522,7 +578,11 @@ class _Poses:
 
     def __init__(self, pts, nrm, levels, p):
         self.levels, self.p = levels, p
-        self.pcd = [[_level_cloud(pts[k], nrm[k], v) for v in levels] for k in range(len(pts))]
+        # The finest level is made of measured points (see _fine_cloud); the others of
+        # voxel averages (smooth, fewer points: what the global search needs).
+        self.pcd = [[_level_cloud(pts[k], nrm[k], v) for v in levels[:-1]]
+                    + [_fine_cloud(pts[k], levels[-1], p["normal_neighbours"], p["edge_ratio"])]
+                    for k in range(len(pts))]
         self.unusable = {}
         for k, lv in enumerate(self.pcd):
             # fewer coarse points than this cannot give FPFH features or ICP a chance
@@ -731,7 +791,8 @@ def _multiview_refine(poses, nodes, ref, data, p):
             poses[k] = icp_point_to_plane(data.fine(k), union, poses[k], data.d_fine,
                                           data.levels[-1], p["refine_iterations"], min_cos,
                                           tol=1e-5 * data.levels[-1],
-                                          noise_sigmas=p["tukey_sigmas"])
+                                          noise_sigmas=p["tukey_sigmas"],
+                                          point_weight=p["point_weight"])
     return poses
 
 
