@@ -2,12 +2,30 @@
 
 from __future__ import annotations
 
+import logging
 import os
 
 import dask
+from dask.callbacks import Callback
+
+log = logging.getLogger("slscan")
 
 
-def map_tasks(func, items, scheduler: str | None = None) -> list:
+class _PoseProgress(Callback):
+    """Logs 'k/N poses done' as tasks finish (the stage log, and slscan run's screen)."""
+
+    def __init__(self, n: int, what: str):
+        super().__init__()
+        self.n, self.what, self.done = n, what, 0
+
+    def _posttask(self, key, result, dsk, state, worker_id):
+        if isinstance(key, tuple) or str(key).startswith("_captured"):
+            self.done += 1
+            if self.n > 1:
+                log.info("progress: %d/%d %s done", self.done, self.n, self.what)
+
+
+def map_tasks(func, items, scheduler: str | None = None, what: str = "poses") -> list:
     """Apply ``func`` to every item as one dask task each; results in item order.
 
     Parameters
@@ -33,7 +51,8 @@ def map_tasks(func, items, scheduler: str | None = None) -> list:
         with Client(scheduler, set_as_default=False) as client:
             results = list(client.gather(client.compute(tasks)))
     else:
-        results = list(dask.compute(*tasks, scheduler=scheduler))
+        with _PoseProgress(len(tasks), what):
+            results = list(dask.compute(*tasks, scheduler=scheduler))
     for r in results:
         if isinstance(r, _Failed):
             raise r.error

@@ -57,6 +57,8 @@ def run_snakemake(cmd: list, archives, results: Path, verbose: bool = False) -> 
             in_error = None
         if line.startswith(("ERROR ", "WARNING ")) and not verbose:
             sys.stdout.write(line)
+        elif "progress: " in line and not verbose:
+            print(f"    {current[0] if current else ''}: {line.split('progress: ', 1)[1].strip()}", flush=True)
     rc = proc.wait()
     if rc != 0:
         shown = False
