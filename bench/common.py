@@ -30,10 +30,15 @@ def simulated(scene: str, **overrides) -> Path:
     return out
 
 
-def run_pipeline(archive: Path, results: Path, mode: str = "precise", cores: int = 2) -> Path:
-    """``slscan run`` on one archive, every stage rerun (the bench measures this code); returns results/NAME."""
+def run_pipeline(archive: Path, results: Path, mode: str = "precise", cores: int = 2,
+                 fresh: bool = True) -> Path:
+    """``slscan run`` on one archive; returns results/NAME.
+
+    ``fresh``: rerun every stage (the bench measures this code, not an older run's output);
+    False reuses what another bench just computed.
+    """
     cmd = [sys.executable, "-m", "slscan.cli", "run", str(archive), "--results", str(results),
-           "--mode", mode, "--cores", str(cores), "--forceall"]
+           "--mode", mode, "--cores", str(cores)] + (["--forceall"] if fresh else [])
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
         raise SystemExit(f"pipeline failed on {archive}:\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")

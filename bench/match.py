@@ -87,12 +87,13 @@ def main():
     ap.add_argument("--poses", type=int, default=2)
     ap.add_argument("--no-speed", action="store_true")
     ap.add_argument("--no-paper-speed", action="store_true")
+    ap.add_argument("--reuse", action="store_true", help="use the pipeline runs bench/accuracy.py just made")
     a = ap.parse_args()
     rows, out = [], {"accuracy": {}, "speed_s": {}}
     for scene in ("vessel", "bracket"):
         archive = simulated(scene, width=a.width, height=a.height, poses=a.poses, board_views=40)
         for mode in ("precise", "paper"):
-            res = run_pipeline(archive, WORK / f"results-{mode}", mode)
+            res = run_pipeline(archive, WORK / f"results-{mode}", mode, fresh=not a.reuse)
             f = disparity_figures(res, archive)
             out["accuracy"][f"{scene}/{mode}"] = f
             rows.append([scene, mode, f["rms_px"], f["coverage"], f["off_by_1px"], f["matches"]])

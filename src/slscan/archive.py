@@ -152,7 +152,8 @@ def check_packed(path) -> list:
         members.append((name, size, kind))
         if len(members) > MAX_ENTRIES:
             raise SlscanError(f"{path}: more than {MAX_ENTRIES} entries; refused")
-        _check_member_name(path, name)
+        if kind != "dir" and not [part for part in _check_member_name(path, name).parts if part != "."]:
+            raise SlscanError(f"{path}: entry {name!r} names no file; refused")
         if kind == "link":
             raise SlscanError(f"{path}: entry {name!r} is a link; links are refused")
         if kind == "other":
@@ -190,6 +191,10 @@ def safe_extract(path, dest) -> Path:
         else:
             with tarfile.open(path) as tf:
                 tf.extractall(tmp, filter="data")
+    except (OSError, tarfile.TarError, zipfile.BadZipFile) as e:
+        # e.g. a file and a folder of one name, or a damaged member
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise SlscanError(f"{path}: cannot extract: {e}") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -40,6 +40,8 @@ def check_page(html: Path, screenshot: Path | None = None, size=(1400, 1000)) ->
     from playwright.sync_api import sync_playwright
 
     html = Path(html).resolve()
+    if not html.is_file():
+        raise SlscanError(f"{html}: no report here (run the pipeline first)")
     errors, failed = [], []
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=exe, args=ARGS)

@@ -83,7 +83,7 @@ def views_around(points: np.ndarray, n: int = 3, elevation_deg: float = 20.0) ->
     ok = points[np.isfinite(points).all(axis=1)]
     centre = np.median(ok, axis=0)
     radius = float(np.percentile(np.linalg.norm(ok - centre, axis=1), 98))
-    dist = 3.2 * max(radius, 1.0)
+    dist = 4.5 * max(radius, 1.0)   # the cloud fills ~70 % of a 35 degree view
     # the left camera looks along +z from the origin: start behind the centre on -z
     out = []
     for k in range(n):

@@ -63,12 +63,18 @@ def calibration_of(ing, params: dict) -> dict:
     return calib
 
 
+# a few poses give self-calibration correspondences enough; all of a long scan would only
+# cost memory (5 maps x 2 cameras x 10 MP per pose at paper resolution)
+SELFCAL_POSES = 3
+
+
 def decoded_poses(dec) -> list:
-    """Per pose, (left maps, right maps) of the raw-grid decoded maps self-calibration reads."""
+    """(left maps, right maps) of up to SELFCAL_POSES working poses, spread over the scan."""
     keys = ("col_index", "row_index", "col_coord", "row_coord", "reason")
     failed = dec.attrs.get("failed_poses") or {}
-    return [tuple({k: dec[f"{c}/{k}"][i] for k in keys} for c in ("left", "right"))
-            for i, pose in enumerate(dec.attrs["poses"]) if pose not in failed]
+    ok = [i for i, pose in enumerate(dec.attrs["poses"]) if pose not in failed]
+    pick = [ok[j] for j in np.unique(np.linspace(0, len(ok) - 1, SELFCAL_POSES).round().astype(int))] if ok else []
+    return [tuple({k: dec[f"{c}/{k}"][i] for k in keys} for c in ("left", "right")) for i in pick]
 
 
 def run(inputs: dict, outputs: dict, params: dict) -> None:
