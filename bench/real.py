@@ -1,6 +1,6 @@
 """Real capture: the GSoC 2015 statue (OpenCV structured_light sample data), end to end.
 
-Reads /work/shared/real/statue_front/ (never copied into the repo): imports it into a scan
+Reads ../shared/real/statue_front/ beside the checkout (or $SLSCAN_REAL_DATA; never copied into the repo): imports it into a scan
 archive, decodes both cameras, checks and self-calibrates the calibration
 (:func:`slscan.selfcal.refine_if_needed`), rectifies, matches in precise mode and
 triangulates (library calls in pipeline order), then reports:
@@ -20,6 +20,7 @@ Usage: .venv/bin/python bench/real.py  (writes bench/out/real.json)
 from __future__ import annotations
 
 import json
+import os
 import sys
 import tempfile
 import time
@@ -38,7 +39,7 @@ from slscan.rectify import rectification, rectify_maps, remap_decoded
 from slscan.selfcal import refine_if_needed
 from slscan.triangulate import disparity_to_points
 
-REAL = Path("/work/shared/real/statue_front")
+REAL = Path(os.environ.get("SLSCAN_REAL_DATA", Path(__file__).resolve().parents[2] / "shared" / "real")) / "statue_front"
 OPENCV_POINTS = 892_922
 OPENCV_PLANE_NOISE_MM = 0.40
 Z_RANGE_MM = (500.0, 6000.0)     # generous working distance of the 1.4 m-baseline rig

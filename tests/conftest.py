@@ -8,6 +8,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+# the real captures live in the shared folder beside the checkout (never copied into it)
+REAL = Path(os.environ.get("SLSCAN_REAL_DATA", REPO.parent / "shared" / "real"))
 
 
 def slscan(*args, cwd=None, env=None, check=True, timeout=900):

@@ -13,7 +13,9 @@ from slscan.images import read_gray
 from slscan.importers.opencv import import_opencv, opencv_pattern_set
 from slscan.selfcal import refine_if_needed
 
-REAL = Path("/work/shared/real/statue_front")
+from conftest import REAL as _REAL
+
+REAL = _REAL / "statue_front"
 
 
 @pytest.fixture(scope="module")

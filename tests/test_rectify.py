@@ -12,7 +12,9 @@ from slscan.errors import SlscanError
 from slscan.rectify import (rectification, rectify_maps, remap_decoded, remap_stack,
                             truth_disparity)
 
-REAL = Path("/work/shared/real/statue_front/calibrationParameters.yml")
+from conftest import REAL as _REAL
+
+REAL = _REAL / "statue_front" / "calibrationParameters.yml"
 
 
 def _calib(w=320, h=240):
