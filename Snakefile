@@ -9,6 +9,12 @@ configfile: "config.yaml"
 
 
 include: "stages/common.smk"
+
+
+wildcard_constraints:
+    name=ARCHIVE_NAMES,
+
+
 include: "stages/rules.smk"
 
 

@@ -1,5 +1,4 @@
 # Helpers for the rules: config validation, the archive list, target lists.
-import os
 import re
 from pathlib import Path
 
@@ -12,12 +11,10 @@ validate(config, config_schema_path())
 
 RESULTS = config.get("results", "results")
 ARCHIVES = {archive_name(p): p for p in (config["archives"] or discover_archives("data"))}
-# the dask scheduler is how, not what: it must not change outputs, so it is no rule parameter
-os.environ["SLSCAN_DASK_SCHEDULER"] = config["dask"]["scheduler"]
-
-
-wildcard_constraints:
-    name="|".join(map(re.escape, ARCHIVES)) if ARCHIVES else "NONE",
+# the dask scheduler is how, not what: it must not change outputs, so it is a resource of
+# every rule (passed to the job, rerunning nothing), not a parameter
+DASK = {"dask_scheduler": config["dask"]["scheduler"]}
+ARCHIVE_NAMES = "|".join(map(re.escape, ARCHIVES)) if ARCHIVES else "NONE"
 
 
 def archive_path(wildcards):
@@ -37,7 +34,7 @@ def bench_of(stage):
 
 
 def section(name):
-    """A config section as a rule parameter, keys sorted: reordering config.yaml reruns nothing."""
+    """A config section with its keys sorted (reordering config.yaml then reruns nothing)."""
     return dict(sorted(config[name].items()))
 
 

@@ -8,6 +8,10 @@ rule ingest:
         archive=archive_path,
     output:
         store=directory(work("ingest")),
+    resources:
+        **DASK,
+    conda:
+        "envs/slscan.yaml"
     log:
         log_of("ingest"),
     benchmark:
@@ -25,6 +29,10 @@ rule calibrate:
         yml=f"{RESULTS}/{{name}}/calibration.yml",
     params:
         cfg=section("calibrate"),
+    resources:
+        **DASK,
+    conda:
+        "envs/slscan.yaml"
     log:
         log_of("calibrate"),
     benchmark:
@@ -40,6 +48,10 @@ rule decode:
         store=directory(work("decode")),
     params:
         cfg=section("decode"),
+    resources:
+        **DASK,
+    conda:
+        "envs/slscan.yaml"
     log:
         log_of("decode"),
     benchmark:
@@ -57,6 +69,10 @@ rule rectify:
         store=directory(work("rectify")),
     params:
         mode=config["mode"],
+    resources:
+        **DASK,
+    conda:
+        "envs/slscan.yaml"
     log:
         log_of("rectify"),
     benchmark:
@@ -73,6 +89,10 @@ rule match_coarse:
         store=directory(work("match_coarse")),
     params:
         cfg=section("match"),
+    resources:
+        **DASK,
+    conda:
+        "envs/slscan.yaml"
     log:
         log_of("match_coarse"),
     benchmark:
@@ -90,6 +110,10 @@ rule match_fine:
     params:
         cfg=section("match"),
         mode=config["mode"],
+    resources:
+        **DASK,
+    conda:
+        "envs/slscan.yaml"
     log:
         log_of("match_fine"),
     benchmark:
@@ -106,6 +130,10 @@ rule fill:
         store=directory(work("fill")),
     params:
         cfg=section("fill"),
+    resources:
+        **DASK,
+    conda:
+        "envs/slscan.yaml"
     log:
         log_of("fill"),
     benchmark:
@@ -125,6 +153,10 @@ rule triangulate:
         clouds=directory(f"{RESULTS}/{{name}}/clouds"),
     params:
         cfg=section("triangulate"),
+    resources:
+        **DASK,
+    conda:
+        "envs/slscan.yaml"
     log:
         log_of("triangulate"),
     benchmark:
@@ -144,6 +176,10 @@ rule merge:
         poses=f"{RESULTS}/{{name}}/poses.yaml",
     params:
         cfg=section("merge"),
+    resources:
+        **DASK,
+    conda:
+        "envs/slscan.yaml"
     log:
         log_of("merge"),
     benchmark:
@@ -166,6 +202,10 @@ rule report:
         html=f"{RESULTS}/{{name}}/report/index.html",
     params:
         archive=archive_path,
+    resources:
+        **DASK,
+    conda:
+        "envs/slscan.yaml"
     log:
         log_of("report"),
     script:

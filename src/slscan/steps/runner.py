@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -26,6 +27,9 @@ def _from_snakemake(smk, inputs, outputs):
         else:
             params[k] = v
     logfile = smk.log[0] if len(smk.log) else None
+    scheduler = getattr(smk.resources, "dask_scheduler", None)
+    if scheduler:
+        os.environ["SLSCAN_DASK_SCHEDULER"] = str(scheduler)
     return ins, outs, params, logfile
 
 
