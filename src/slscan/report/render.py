@@ -1,7 +1,8 @@
-"""Pictures of point clouds and meshes for the report.
+"""Pictures of point clouds for the report.
 
-open3d's offscreen renderer needs a GPU context (EGL or Vulkan) that a headless machine
-often lacks; then a plain z-buffered point splat (numpy) with Lambert shading is drawn.
+open3d's offscreen renderer is tried first; it needs a GPU context (EGL or Vulkan) that a
+headless machine often lacks, and then a plain z-buffered point splat (numpy) with
+headlight shading is drawn instead.
 """
 
 from __future__ import annotations
@@ -94,6 +95,34 @@ def views_around(points: np.ndarray, n: int = 3, elevation_deg: float = 20.0) ->
     return out
 
 
+_OPEN3D_OK = None   # None: not tried yet; False: no GPU context on this machine
+
+
+def _open3d_render(points, normals, eye, target, size) -> np.ndarray | None:
+    """open3d's offscreen renderer, or None where it cannot start (no EGL/Vulkan)."""
+    global _OPEN3D_OK
+    if _OPEN3D_OK is False:
+        return None
+    try:
+        import open3d as o3d
+        r = o3d.visualization.rendering.OffscreenRenderer(*size)
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+        if normals is not None:
+            pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
+        mat = o3d.visualization.rendering.MaterialRecord()
+        mat.shader = "defaultLit" if normals is not None else "defaultUnlit"
+        mat.point_size = 2.0
+        r.scene.set_background([1.0, 1.0, 1.0, 1.0])
+        r.scene.add_geometry("cloud", pcd, mat)
+        r.setup_camera(35.0, np.asarray(target, float), np.asarray(eye, float), [0.0, -1.0, 0.0])
+        img = np.asarray(r.render_to_image())
+        _OPEN3D_OK = True
+        return img[..., :3].mean(axis=2).astype(np.uint8)
+    except Exception:   # headless machines without a GPU context: use the plain splat
+        _OPEN3D_OK = False
+        return None
+
+
 def render_cloud_png(path, points, normals=None, n_views: int = 1, size=(640, 480)) -> list:
     """Write ``n_views`` renders of a cloud (PNG files ``path`` with _k suffixes); return names."""
     from pathlib import Path
@@ -104,7 +133,9 @@ def render_cloud_png(path, points, normals=None, n_views: int = 1, size=(640, 48
         points = points[idx]
         normals = normals[idx] if normals is not None else None
     for k, (eye, target) in enumerate(views_around(points, n_views)):
-        img = splat(points, normals, eye, target, size=size)
+        img = _open3d_render(points, normals, eye, target, size)
+        if img is None:
+            img = splat(points, normals, eye, target, size=size)
         p = path.with_name(f"{path.stem}_{k}.png") if n_views > 1 else path
         write_png(p, img)
         names.append(p.name)
