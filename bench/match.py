@@ -59,7 +59,7 @@ def disparity_figures(results, archive) -> dict:
 
 def speed(mode: str) -> float:
     """Seconds to match one paper-resolution pose from its rectified decoded maps."""
-    from slscan.match import disparity_range, match_coarse, match_fine
+    from slscan.match import match_coarse, match_fine
     from pipeline import make_archive      # the paper-size pose with the true calibration as a file
     archive = make_archive(simulated("vessel", width=3856, height=2764, poses=1, board_views=0), 1)
     res = run_pipeline(archive, WORK / "results-paperres", "precise")

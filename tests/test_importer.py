@@ -1,6 +1,5 @@
 """The OpenCV structured_light importer on the real GSoC statue capture, and self-calibration."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -3,7 +3,7 @@ import pytest
 
 from slscan.errors import SlscanError
 from slscan.patterns import (gray_decode, gray_encode, make_pattern_set, parse_name,
-                             pattern_set_problems, pattern_value, render_frames, stripe_edges)
+                             pattern_value, render_frames, stripe_edges)
 
 
 def test_gray_roundtrip_and_single_bit_steps():

@@ -1,6 +1,5 @@
 """Calibration files, rectification, remapping decoded maps onto the rectified grid."""
 
-from pathlib import Path
 
 import cv2
 import numpy as np

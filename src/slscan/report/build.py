@@ -79,7 +79,7 @@ def _counts(reason: np.ndarray, filled: np.ndarray, measured: np.ndarray) -> lis
 
 
 def _pose_section(i, pose, st, out: Path, truth, truth_dir, failed) -> tuple:
-    dec, rect, fine, fill, tri = st["decode"], st["rectify"], st["fine"], st["fill"], st["triangulate"]
+    dec, fine, fill, tri = st["decode"], st["fine"], st["fill"], st["triangulate"]
     p = f"pose_{pose}"
     parts = []
     if pose in failed:

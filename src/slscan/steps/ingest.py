@@ -6,7 +6,6 @@ import logging
 from functools import partial
 from pathlib import Path
 
-import numpy as np
 import zarr
 
 from ..archive import CAMERAS, archive_problems, open_archive
