@@ -231,31 +231,45 @@ class _Sampler:
         h, w = (int(v) for v in raw_shape)
         if h < 2 or w < 2:
             raise ValueError(f"raw grid {h} x {w} is too small to interpolate")
-        # inside: all four bilinear neighbours exist
-        self.inside = (np.isfinite(map_x) & np.isfinite(map_y) & (map_x >= 0) & (map_x <= w - 1)
-                       & (map_y >= 0) & (map_y <= h - 1))
-        x = np.where(self.inside, map_x, 0.0)
-        y = np.where(self.inside, map_y, 0.0)
-        self.x0 = np.clip(np.floor(x).astype(np.intp), 0, w - 2)
-        self.y0 = np.clip(np.floor(y).astype(np.intp), 0, h - 2)
-        self.fx = x - self.x0
-        self.fy = y - self.y0
-        self.xn = np.clip(np.rint(x).astype(np.intp), 0, w - 1)
-        self.yn = np.clip(np.rint(y).astype(np.intp), 0, h - 1)
+        # inside: all four bilinear neighbours exist (a NaN map entry compares False)
+        mx = np.asarray(map_x, np.float32)
+        my = np.asarray(map_y, np.float32)
+        self.inside = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
+        x = np.where(self.inside, mx, np.float32(0))
+        y = np.where(self.inside, my, np.float32(0))
+        x0 = np.minimum(np.floor(x), np.float32(w - 2))
+        y0 = np.minimum(np.floor(y), np.float32(h - 2))
+        fx, fy = x - x0, y - y0
+        # flat int32 indices (a camera has far fewer than 2**31 pixels) and weights, computed
+        # once and shared by every map of the camera
+        self.idx = (y0.astype(np.int32) * np.int32(w) + x0.astype(np.int32)).ravel()
+        self.weights = [((1 - fx) * (1 - fy)).ravel(), (fx * (1 - fy)).ravel(),
+                        ((1 - fx) * fy).ravel(), (fx * fy).ravel()]
+        self.offsets = (0, 1, w, w + 1)
+        self.shape = map_x.shape
+        self.nearest_idx = (np.rint(y).astype(np.int32) * np.int32(w) + np.rint(x).astype(np.int32)).ravel()
 
     def bilinear(self, img: np.ndarray) -> np.ndarray:
-        x0, y0, fx, fy = self.x0, self.y0, self.fx, self.fy
-        out = 0.0
-        for dy, wy in ((0, 1 - fy), (1, fy)):
-            for dx, wx in ((0, 1 - fx), (1, fx)):
-                w = wx * wy
-                # A NaN neighbour makes the result NaN (no valid/invalid blend); one that
-                # gets no weight (an exact pixel position) is not a neighbour at all.
-                out = out + np.where(w > 0, w * img[..., y0 + dy, x0 + dx], 0.0)
-        return np.where(self.inside, out, np.nan)
+        lead = img.shape[:-2]
+        flat = np.asarray(img, np.float32).reshape(lead + (-1,))
+        out = np.zeros(lead + (self.idx.size,), np.float32)
+        for off, wgt in zip(self.offsets, self.weights):
+            out += wgt * np.take(flat, self.idx + off, axis=-1)
+        # A NaN neighbour makes the result NaN (no valid/invalid blend); one that gets no
+        # weight (an exact pixel position) is not a neighbour at all: redo those few pixels.
+        redo = np.flatnonzero(np.isnan(out).reshape(-1, self.idx.size).any(axis=0))
+        if redo.size:
+            fixed = np.zeros(lead + (redo.size,), np.float32)
+            for off, wgt in zip(self.offsets, self.weights):
+                v = np.take(flat, self.idx[redo] + off, axis=-1)
+                fixed += np.where(wgt[redo] > 0, wgt[redo] * v, np.float32(0))
+            out[..., redo] = fixed
+        out = out.reshape(lead + self.shape)
+        return np.where(self.inside, out, np.float32(np.nan))
 
     def nearest(self, img: np.ndarray, fill) -> np.ndarray:
-        out = img[..., self.yn, self.xn]
+        lead = img.shape[:-2]
+        out = np.take(img.reshape(lead + (-1,)), self.nearest_idx, axis=-1).reshape(lead + self.shape)
         return np.where(self.inside, out, np.asarray(fill, img.dtype))
 
 
