@@ -237,6 +237,9 @@ def main(argv=None) -> int:
     except SlscanError as e:
         print(f"slscan {args.command}: error: {e}", file=sys.stderr)
         return 1
+    except OSError as e:   # e.g. an output folder that cannot be written
+        print(f"slscan {args.command}: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("slscan: interrupted", file=sys.stderr)
         return 130

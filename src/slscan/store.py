@@ -37,7 +37,7 @@ def jsonable(obj):
     if isinstance(obj, np.ndarray):
         return jsonable(obj.tolist())
     if isinstance(obj, np.generic):
-        return obj.item()
+        return jsonable(obj.item())
     if isinstance(obj, Path):
         return str(obj)
     if isinstance(obj, float) and not np.isfinite(obj):
@@ -191,7 +191,7 @@ def input_digest(p) -> str:
     if (p / "zarr.json").is_file():
         try:
             return store_digest(p)
-        except KeyError:
+        except SlscanError:   # a zarr folder that is no finished slscan store: hash its files
             pass
     return content_digest(p)
 

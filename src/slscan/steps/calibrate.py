@@ -11,6 +11,7 @@ import numpy as np
 from ..calibfile import read_calibration_file, write_calibration_file
 from ..calibrate import calibrate_stereo
 from ..errors import SlscanError
+from ..parallel import working_poses
 from ..patterns import from_rig
 from ..rectify import rectification, rectify_maps
 from ..selfcal import refine_if_needed
@@ -35,7 +36,7 @@ def _frame_size(ing) -> tuple:
     return int(w), int(h)
 
 
-def calibration_of(ing, params: dict) -> dict:
+def calibration_of(ing) -> dict:
     """The stereo calibration of an ingested archive: from its file, else from its board views."""
     size = _frame_size(ing)
     text = ing.attrs.get("calibration_file")
@@ -71,8 +72,7 @@ SELFCAL_POSES = 3
 def decoded_poses(dec) -> list:
     """(left maps, right maps) of up to SELFCAL_POSES working poses, spread over the scan."""
     keys = ("col_index", "row_index", "col_coord", "row_coord", "reason")
-    failed = dec.attrs.get("failed_poses") or {}
-    ok = [i for i, pose in enumerate(dec.attrs["poses"]) if pose not in failed]
+    ok = working_poses(dec.attrs["poses"], dec.attrs.get("failed_poses"))
     pick = [ok[j] for j in np.unique(np.linspace(0, len(ok) - 1, SELFCAL_POSES).round().astype(int))] if ok else []
     return [tuple({k: dec[f"{c}/{k}"][i] for k in keys} for c in ("left", "right")) for i in pick]
 
@@ -81,7 +81,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     """inputs: ``ingest``, ``decode``; outputs: ``store`` (calibrate.zarr), ``yml`` (calibration.yml)."""
     ing = open_store(inputs["ingest"], "ingest")
     dec = open_store(inputs["decode"], "decode")
-    calib = calibration_of(ing, params)
+    calib = calibration_of(ing)
     source = calib["source"]
     calib, selfcal = refine_if_needed(calib, decoded_poses(dec), from_rig(ing.attrs["rig"]),
                                       params.get("refine_extrinsics", "auto"))

@@ -13,6 +13,7 @@ from ..archive import CAMERAS
 from ..decode import decode
 from ..parallel import map_tasks
 from ..patterns import from_rig
+from ..errors import SlscanError
 from ..store import open_store, output_store
 
 log = logging.getLogger("slscan")
@@ -95,10 +96,9 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                 if s[cam]["failed"]:
                     failed.setdefault(s["pose"], []).append(f"{cam} camera: {s[cam]['why']}")
         w.set_attrs(failed_poses={p: "; ".join(v) for p, v in failed.items()})
-    for pose, why in failed.items():
-        log.warning("archive %s, pose %s failed: %s; the other poses go on",
-                    ing.attrs["archive"], pose, "; ".join(why))
-    if len(failed) == len(poses):
-        from ..errors import SlscanError
-        raise SlscanError(f"archive {ing.attrs['archive']}: every pose failed to decode "
-                          f"(e.g. pose {poses[0]}: {'; '.join(failed[poses[0]])})")
+        for pose, why in failed.items():
+            log.warning("archive %s, pose %s failed: %s; the other poses go on",
+                        ing.attrs["archive"], pose, "; ".join(why))
+        if len(failed) == len(poses):   # raised before the store is finished
+            raise SlscanError(f"archive {ing.attrs['archive']}: every pose failed to decode "
+                              f"(e.g. pose {poses[0]}: {'; '.join(failed[poses[0]])})")

@@ -10,7 +10,7 @@ import numpy as np
 import yaml
 
 from ..errors import SlscanError
-from ..merge import merge_clouds, mesh_from_cloud, register_poses, write_mesh_ply
+from ..merge import merge_clouds, mesh_from_cloud, register_poses, write_cloud_ply, write_mesh_ply
 from ..store import jsonable, open_store, output_store
 
 log = logging.getLogger("slscan")
@@ -37,18 +37,6 @@ def single_pose(points: np.ndarray, voxel_mm) -> dict:
     return {"transforms": np.eye(4)[None], "registered": [True], "fitness": [1.0],
             "inlier_rmse_mm": [0.0], "reasons": ["the only pose"], "edges": [],
             "voxel_mm": float(levels[0]), "spacing_mm": float(spacing)}
-
-
-def _write_cloud(path, points, normals) -> None:
-    """The merged cloud as binary PLY (x y z nx ny nz), atomically."""
-    import open3d as o3d
-    path = Path(path)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
-    pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
-    tmp = path.with_name(f"{path.stem}.tmp-{os.getpid()}.ply")   # open3d picks the format by suffix
-    if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
-        raise SlscanError(f"{path}: could not write the merged cloud")
-    os.replace(tmp, path)
 
 
 def _write_yaml(path: Path, data) -> None:
@@ -107,7 +95,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     with output_store(outputs["store"], STAGE, params, dict(inputs), attrs) as w:
         w.write("poses", transforms, ("pose", "row", "col"), "mm",
                 description="pose -> reference pose's left camera frame (4x4; NaN: not registered)")
-        _write_cloud(outputs["cloud"], pts, nrm)
+        write_cloud_ply(outputs["cloud"], pts, nrm)
         write_mesh_ply(outputs["mesh"], verts, tris)
         _write_yaml(Path(outputs["poses"]), {
             "frame": attrs["frame"], "voxel_mm": float(reg["voxel_mm"]),

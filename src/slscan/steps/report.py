@@ -6,6 +6,7 @@ import os
 import shutil
 from pathlib import Path
 
+from ..errors import SlscanError
 from ..report.build import build_report
 
 STAGE = "report"
@@ -13,6 +14,8 @@ STAGE = "report"
 
 def run(inputs: dict, outputs: dict, params: dict) -> None:
     """inputs: every stage store; outputs: ``html`` (results/NAME/report/index.html)."""
+    if not params.get("archive"):
+        raise SlscanError("the report needs the parameter 'archive' (the archive's path, for its ground truth)")
     html = Path(outputs["html"])
     final = html.parent
     tmp = final.with_name(final.name + f".tmp-{os.getpid()}")

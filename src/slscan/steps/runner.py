@@ -47,7 +47,12 @@ def _from_shell(name, doc, inputs, outputs, argv):
     params = {}
     if a.params:
         p = Path(a.params)
-        params = yaml.safe_load(p.read_text()) if p.is_file() else json.loads(a.params)
+        try:
+            params = yaml.safe_load(p.read_text()) if p.is_file() else json.loads(a.params)
+        except (yaml.YAMLError, json.JSONDecodeError, OSError) as e:
+            ap.error(f"--params {a.params!r}: neither a readable YAML/JSON file nor inline JSON ({e})")
+        if not isinstance(params, (dict, type(None))):
+            ap.error(f"--params {a.params!r}: expected a mapping of parameter names to values")
     return ({k: getattr(a, k) for k in inputs}, {k: getattr(a, k) for k in outputs},
             params or {}, a.log)
 
@@ -90,7 +95,6 @@ def stage_main(name: str, run, inputs, outputs, smk=None, doc: str = "", argv=No
         log.error("%s: %s", getattr(e, "filename", "") or "write failed", e.strerror or e)
         sys.exit(1)
     except Exception as e:   # a bug: the traceback goes to the log, one line to the user
-        log.debug("internal error", exc_info=True)
         for h in handlers[1:]:
             h.handle(logging.makeLogRecord({"name": "slscan", "levelno": logging.ERROR, "levelname": "ERROR",
                                             "msg": "internal error", "exc_info": sys.exc_info()}))

@@ -80,8 +80,9 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                                         poses=poses, include_filled=params.get("include_filled", True)),
                                 todo)
             w.set_attrs(clouds=summary)
-        shutil.rmtree(clouds, ignore_errors=True)
-        os.replace(tmp_clouds, clouds)
+            # the clouds go into place before the store does: a finished store means both are
+            shutil.rmtree(clouds, ignore_errors=True)
+            os.replace(tmp_clouds, clouds)
     finally:
         shutil.rmtree(tmp_clouds, ignore_errors=True)
     for pose, why in failed.items():
