@@ -50,7 +50,8 @@ def _from_shell(name, doc, inputs, outputs, argv):
         try:
             params = yaml.safe_load(p.read_text()) if p.is_file() else json.loads(a.params)
         except (yaml.YAMLError, json.JSONDecodeError, OSError) as e:
-            ap.error(f"--params {a.params!r}: neither a readable YAML/JSON file nor inline JSON ({e})")
+            ap.error(f"--params {a.params!r}: neither a readable YAML/JSON file nor inline JSON "
+                     f"({str(e).strip().splitlines()[0]})")
         if not isinstance(params, (dict, type(None))):
             ap.error(f"--params {a.params!r}: expected a mapping of parameter names to values")
     return ({k: getattr(a, k) for k in inputs}, {k: getattr(a, k) for k in outputs},
