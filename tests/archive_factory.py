@@ -1,5 +1,6 @@
 """Tiny scan archives for tests of the reader and validation (content is not a real scan)."""
 
+import hashlib
 from pathlib import Path
 
 import cv2
@@ -28,3 +29,14 @@ def make_archive(root, poses=("pose00",), size=(64, 48), pset=None, views=("v00"
             for i in range(len(pset.sequence)):
                 cv2.imwrite(str(d / f"{i:03d}.png"), rng.integers(0, 255, size[::-1], dtype=np.uint8))
     return root
+
+
+def tree_hash(root) -> str:
+    """sha256 over a file, or over a folder's entries (names, folders too) and file bytes."""
+    h = hashlib.sha256()
+    root = Path(root)
+    for p in sorted(root.rglob("*")) if root.is_dir() else [root]:
+        h.update(str(p.relative_to(root) if root.is_dir() else p.name).encode())
+        if p.is_file():
+            h.update(p.read_bytes())
+    return h.hexdigest()

@@ -1,4 +1,3 @@
-import hashlib
 import io
 import os
 import tarfile
@@ -8,19 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
-from archive_factory import make_archive
+from archive_factory import make_archive, tree_hash
 from slscan.archive import archive_problems, open_archive, safe_extract
 from slscan.errors import SlscanError
 from slscan.images import read_gray
-
-
-def tree_hash(root):
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        h.update(str(p.relative_to(root)).encode())
-        if p.is_file():
-            h.update(p.read_bytes())
-    return h.hexdigest()
 
 
 @pytest.fixture

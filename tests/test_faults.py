@@ -5,7 +5,6 @@ naming what is wrong, no Python traceback, the input unchanged (hashed before an
 and no output that looks complete when it is not. docs/FAULTS.md lists the same cases.
 """
 
-import hashlib
 import os
 import resource
 import shutil
@@ -21,18 +20,8 @@ import pytest
 import yaml
 import zarr
 
-from archive_factory import make_archive
+from archive_factory import make_archive, tree_hash
 from conftest import REPO, slscan
-
-
-def tree_hash(root: Path) -> str:
-    h = hashlib.sha256()
-    root = Path(root)
-    for p in sorted(root.rglob("*")) if root.is_dir() else [root]:
-        h.update(str(p.relative_to(root) if root.is_dir() else p.name).encode())
-        if p.is_file():
-            h.update(p.read_bytes())
-    return h.hexdigest()
 
 
 def run_fails(archive: Path, results: Path, *expect: str) -> str:

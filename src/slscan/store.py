@@ -185,6 +185,28 @@ def output_store(path, stage: str, params: dict | None = None, inputs: dict | No
         raise
 
 
+@contextmanager
+def output_folder(path):
+    """Fill a plain folder (PLY clouds, a report) under a temporary name; rename it into place
+    only when the block finishes cleanly.
+
+    Yields
+    ------
+    Path
+        The temporary folder to write into.
+    """
+    path = Path(path)
+    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        yield tmp
+        shutil.rmtree(path, ignore_errors=True)
+        os.replace(tmp, path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def input_digest(p) -> str:
     """Digest of an input: a finished store's recorded digest, else the file(s) content."""
     p = Path(p)

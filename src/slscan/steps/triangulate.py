@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import logging
-import os
-import shutil
 from functools import partial
 from pathlib import Path
 
@@ -13,7 +11,7 @@ import zarr
 
 from ..parallel import map_tasks, working_poses
 from ..ply import write_ply
-from ..store import open_store, output_store
+from ..store import open_store, output_folder, output_store
 from ..triangulate import disparity_to_points, point_normals
 
 log = logging.getLogger("slscan")
@@ -58,32 +56,23 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     poses = fl.attrs["poses"]
     failed = fl.attrs.get("failed_poses", {})
     shape = fl["disparity"].shape
-    clouds = Path(outputs["clouds"])
-    tmp_clouds = clouds.with_name(clouds.name + f".tmp-{os.getpid()}")
-    shutil.rmtree(tmp_clouds, ignore_errors=True)
-    tmp_clouds.mkdir(parents=True)
     attrs = {"poses": poses, "failed_poses": failed, "frame": "left camera, original (unrectified), mm"}
-    try:
-        with output_store(outputs["store"], STAGE, params, dict(inputs), attrs) as w:
-            w.create("points", shape + (3,), "float32", ("pose", "y", "x", "xyz"), "mm",
-                     description="3D point of each rectified left pixel, left camera frame")
-            w.create("normals", shape + (3,), "float32", ("pose", "y", "x", "xyz"), "1",
-                     description="unit normal, oriented towards the left camera")
-            w.create("depth", shape, "float32", ("pose", "y", "x"), "mm",
-                     description="Z of the point in the left camera frame (rectified left grid)")
-            w.create("filled", shape, "bool", ("pose", "y", "x"), "1",
-                     description="true: the point comes from a filled (interpolated) disparity")
-            todo = working_poses(poses, failed)
-            summary = map_tasks(partial(_triangulate_pose, fill=inputs["fill"], fine=inputs["fine"],
-                                        rectify=inputs["rectify"], Q=cal["Q"][...], R1=cal["R1"][...],
-                                        tmp_store=str(w.root.store.root), clouds_dir=str(tmp_clouds),
-                                        poses=poses, include_filled=params.get("include_filled", True)),
-                                todo)
-            w.set_attrs(clouds=summary)
-            # the clouds go into place before the store does: a finished store means both are
-            shutil.rmtree(clouds, ignore_errors=True)
-            os.replace(tmp_clouds, clouds)
-    finally:
-        shutil.rmtree(tmp_clouds, ignore_errors=True)
+    # the clouds go into place before the store does: a finished store means both are
+    with output_store(outputs["store"], STAGE, params, dict(inputs), attrs) as w, \
+            output_folder(outputs["clouds"]) as tmp_clouds:
+        w.create("points", shape + (3,), "float32", ("pose", "y", "x", "xyz"), "mm",
+                 description="3D point of each rectified left pixel, left camera frame")
+        w.create("normals", shape + (3,), "float32", ("pose", "y", "x", "xyz"), "1",
+                 description="unit normal, oriented towards the left camera")
+        w.create("depth", shape, "float32", ("pose", "y", "x"), "mm",
+                 description="Z of the point in the left camera frame (rectified left grid)")
+        w.create("filled", shape, "bool", ("pose", "y", "x"), "1",
+                 description="true: the point comes from a filled (interpolated) disparity")
+        summary = map_tasks(partial(_triangulate_pose, fill=inputs["fill"], fine=inputs["fine"],
+                                    rectify=inputs["rectify"], Q=cal["Q"][...], R1=cal["R1"][...],
+                                    tmp_store=str(w.root.store.root), clouds_dir=str(tmp_clouds),
+                                    poses=poses, include_filled=params.get("include_filled", True)),
+                            working_poses(poses, failed))
+        w.set_attrs(clouds=summary)
     for pose, why in failed.items():
         log.warning("pose %s has no cloud: %s", pose, why)
