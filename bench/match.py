@@ -9,24 +9,61 @@ through the pipeline's own rectification. Figures per mode:
   the rectified grid) that get a disparity (target >= 97 % precise);
 * share of matches off by more than 1 px (target <= 0.5 % precise).
 
+Each scene runs twice: with the calibration estimated from its 40 board views (end to end:
+the truth goes through that estimated calibration, so calibration error shows as disparity
+error) and with the true calibration given as calib/calibration.yml (matching alone).
+A second table decomposes the coverage: of the pixels that both cameras and the projector
+see, how many are lost first at which step (left / right decode: no stripe index or no
+continuous coordinate; rectify: the bilinear remap loses the coordinate; coarse; fine: no
+crossing on the right segment, left-right check, row check, disparity range).
+
 Speed: one paper-resolution pose (3856 x 2764) matched (coarse + fine, from its rectified
 decoded maps in memory) in precise mode (target <= 1 s on 2 cores) and in paper mode.
 
-Usage: python bench/match.py [--width 1280 --height 960] [--no-speed] [--no-paper-speed]
+Usage: python bench/match.py [--width 1280 --height 960] [--no-speed] [--no-paper-speed] [--reuse]
 Writes bench/out/match.json.
 """
 
 from __future__ import annotations
 
 import argparse
+import shutil
 import time
+from pathlib import Path
 
 import numpy as np
 import zarr
 
 from common import run_pipeline, simulated, table, write_json, WORK
+from slscan import reasons
 from slscan.rectify import remap_decoded, truth_disparity
 from slscan.steps.calibrate import load_calibration
+
+
+def truth_path(archive: Path) -> str:
+    return str(archive) + ".truth/truth.zarr"
+
+
+def with_true_calibration(base: Path) -> Path:
+    """A copy of ``base`` whose board views are replaced by its true calibration (made once)."""
+    from slscan.calibfile import write_calibration_file
+    out = base.with_name(base.name + "-givencal")
+    if (out / "rig.yaml").is_file():
+        return out
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "calib").mkdir(parents=True)
+    shutil.copy(base / "rig.yaml", tmp / "rig.yaml")
+    t = zarr.open_group(truth_path(base), mode="r").attrs
+    write_calibration_file(tmp / "calib" / "calibration.yml",
+                           {k: np.asarray(t[k], float) for k in ("K1", "D1", "K2", "D2", "R", "T")} |
+                           {"image_size": tuple(t["image_size"])})
+    shutil.copytree(base / "poses", tmp / "poses")
+    truth = Path(str(out) + ".truth")   # the same scene: the same truth
+    if not truth.exists():
+        truth.symlink_to(Path(str(base) + ".truth").resolve(), target_is_directory=True)
+    tmp.rename(out)
+    return out
 
 
 def truth_on_rect(results, archive):
@@ -34,7 +71,7 @@ def truth_on_rect(results, archive):
     calib = load_calibration(results / "work" / "calibrate.zarr")
     cal = zarr.open_group(str(results / "work" / "calibrate.zarr"), mode="r")
     mx, my = cal["left/map_x"][...], cal["left/map_y"][...]
-    truth = zarr.open_group(str(archive) + ".truth/truth.zarr", mode="r")
+    truth = zarr.open_group(truth_path(archive), mode="r")
     out = []
     for i in range(truth["depth"].shape[0]):
         seen = np.asarray(truth["left/lit"][i] & truth["left/seen_by_right"][i], bool)
@@ -55,6 +92,60 @@ def disparity_figures(results, archive) -> dict:
     return {"rms_px": float(np.sqrt(np.mean(e ** 2))), "p99_abs_px": float(np.percentile(np.abs(e), 99)),
             "coverage": cover / max(n_seen, 1), "off_by_1px": float(np.mean(np.abs(e) > 1.0)),
             "matches": int(e.size)}
+
+
+LOSS_STEPS = ["decode L: no index", "decode L: no coord", "rectify L", "decode R: no index",
+              "decode R: no coord", "rectify R", "coarse", "fine: no crossing", "fine: L-R check",
+              "fine: row check", "fine: range", "fine: other", "matched", "matched > 1 px"]
+
+
+def _camera_losses(dec_raw, rect, mx, my, y, x):
+    """Per step, bool over the (y, x) pixels of one camera's rectified grid: lost there."""
+    raw_coord = remap_decoded({"m": np.isfinite(dec_raw["col_coord"])}, mx, my)["m"][y, x]
+    index = (rect["reason"][y, x] == reasons.VALID) & (rect["col_index"][y, x] >= 0)
+    return [~index, index & ~raw_coord, index & raw_coord & ~np.isfinite(rect["col_coord"][y, x])]
+
+
+def coverage_losses(results, archive) -> dict:
+    """Of the pixels both cameras and the projector see: how many are lost first at each step.
+
+    The right camera's step is judged at the truth's partner pixel (nearest to
+    ``x - d_true`` on the same rectified row).
+    """
+    work = results / "work"
+    dec = zarr.open_group(str(work / "decode.zarr"), mode="r")
+    rect = zarr.open_group(str(work / "rectify.zarr"), mode="r")
+    cal = zarr.open_group(str(work / "calibrate.zarr"), mode="r")
+    co = zarr.open_group(str(work / "match_coarse.zarr"), mode="r")
+    fine = zarr.open_group(str(work / "match_fine.zarr"), mode="r")
+    keys = ("reason", "col_index", "col_coord")
+    count = dict.fromkeys(LOSS_STEPS, 0)
+    total = 0
+    for i, (gt, seen) in enumerate(truth_on_rect(results, archive)):
+        y, x = np.nonzero(seen & np.isfinite(gt))
+        w = gt.shape[1]
+        xr = np.rint(x - gt[y, x]).astype(np.int64)
+        inside = (xr >= 0) & (xr < w)
+        y, x, xr = y[inside], x[inside], xr[inside]
+        total += y.size
+        steps = []
+        for cam, xs in (("left", x), ("right", xr)):
+            steps += _camera_losses({k: dec[f"{cam}/{k}"][i] for k in keys},
+                                    {k: rect[f"{cam}/{k}"][i] for k in keys},
+                                    cal[f"{cam}/map_x"][...], cal[f"{cam}/map_y"][...], y, xs)
+        why = fine["reason"][i][y, x]
+        d = fine["disparity"][i][y, x]
+        off = np.abs(d - gt[y, x]) > 1.0
+        steps += [co["reason"][i][y, x] != reasons.VALID, why == reasons.NO_CODE,
+                  why == reasons.OCCLUDED, why == reasons.ROW_MISMATCH,
+                  why == reasons.DISPARITY_RANGE, why != reasons.VALID,
+                  (why == reasons.VALID) & ~off, (why == reasons.VALID) & off]
+        left = np.ones(y.size, bool)
+        for name, lost in zip(LOSS_STEPS, steps):
+            first = left & lost
+            count[name] += int(first.sum())
+            left &= ~first
+    return {"pixels": total, **{k: v / max(total, 1) for k, v in count.items()}}
 
 
 def speed(mode: str) -> float:
@@ -89,15 +180,28 @@ def main():
     ap.add_argument("--no-paper-speed", action="store_true")
     ap.add_argument("--reuse", action="store_true", help="use the pipeline runs bench/accuracy.py just made")
     a = ap.parse_args()
-    rows, out = [], {"accuracy": {}, "speed_s": {}}
+    rows, loss_rows, out = [], [], {"accuracy": {}, "coverage_losses": {}, "speed_s": {}}
     for scene in ("vessel", "bracket"):
-        archive = simulated(scene, width=a.width, height=a.height, poses=a.poses, board_views=40)
-        for mode in ("precise", "paper"):
-            res = run_pipeline(archive, WORK / f"results-{mode}", mode, fresh=not a.reuse)
-            f = disparity_figures(res, archive)
-            out["accuracy"][f"{scene}/{mode}"] = f
-            rows.append([scene, mode, f["rms_px"], f["coverage"], f["off_by_1px"], f["matches"]])
-    print(table(rows, ["scene", "mode", "RMS (px)", "coverage", "> 1 px", "matches"]))
+        board = simulated(scene, width=a.width, height=a.height, poses=a.poses, board_views=40)
+        for label, archive in (("end to end (board calibration)", board),
+                               ("matching alone (true calibration)", with_true_calibration(board))):
+            tag = "board" if archive is board else "truecal"
+            for mode in ("precise", "paper"):
+                res = run_pipeline(archive, WORK / f"results-{mode}", mode, fresh=not a.reuse)
+                f = disparity_figures(res, archive)
+                out["accuracy"][f"{scene}/{tag}/{mode}"] = f
+                rows.append([scene, label, mode, f["rms_px"], f["p99_abs_px"], f["coverage"],
+                             f["off_by_1px"], f["matches"]])
+                if mode == "precise":
+                    loss = coverage_losses(res, archive)
+                    out["coverage_losses"][f"{scene}/{tag}"] = loss
+                    loss_rows.append([f"{scene}/{tag}"] + [100 * loss[k] for k in LOSS_STEPS])
+    print(table(rows, ["scene", "error measured", "mode", "RMS (px)", "p99 |e| (px)", "coverage",
+                       "> 1 px", "matches"]))
+    print("\nwhere the pixels both cameras and the projector see are lost (precise, % of them, "
+          "first step that loses them):")
+    print(table([[step] + [r[1 + k] for r in loss_rows] for k, step in enumerate(LOSS_STEPS)],
+                ["lost at (%)"] + [r[0] for r in loss_rows]))
     if not a.no_speed:
         for mode in ("precise",) + (() if a.no_paper_speed else ("paper",)):
             out["speed_s"][mode] = speed(mode)

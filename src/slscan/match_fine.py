@@ -5,8 +5,9 @@ cut into *segments*, runs of valid pixels where it rises steadily (a jump of mor
 ``max_step`` projector px between neighbours is a depth edge, not a surface). Within a segment
 ``u_R`` is monotonic, so the right position where it equals a left pixel's ``u_L`` is one
 binary search and a linear interpolation between the two straddling pixels. All segments of
-the image are laid end to end in one sorted key array (``segment * span + u``), so a single
-``np.searchsorted`` serves every pixel of every row; the coarse disparity picks the segment
+a band of rows are laid end to end in one rising key array (``segment * span + u``), so a
+single ``np.interp`` of the pixel index over it (a C search that starts from the previous
+query's place) serves every pixel of every row; the coarse disparity picks the segment
 (the coarse block centre lies inside it). The same is done right to left, and a left pixel is
 kept only when the right disparity at its match agrees (``lr_tol_px``), which rejects pixels
 that only the left camera sees.
@@ -88,15 +89,6 @@ def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=
 
     # u must rise along the row for the segments; a mirrored projector makes it fall
     sign = _u_direction(left["col_coord"])
-    # one key span for all bands: segment * span + (u - u_min) sorts by segment, then u
-    with np.errstate(invalid="ignore"):
-        lim = [f(np.asarray(d["col_coord"])) for d in (left, right) for f in (np.nanmin, np.nanmax)]
-    if not np.isfinite(lim).all():
-        reason = np.asarray(coarse_reason, dtype=np.uint8).copy()
-        reason[reason == reasons.VALID] = reasons.NO_CODE
-        return np.full((h, w), np.nan, np.float32), np.full((h, w), np.nan, np.float32), reason
-    u_min = min(sign * lim[0], sign * lim[1], sign * lim[2], sign * lim[3])
-    span = max(lim) - min(lim) + 1.0
     disparity = np.full((h, w), np.nan, dtype=np.float32)
     cost = np.full((h, w), np.nan, dtype=np.float32)
     reason = np.asarray(coarse_reason, dtype=np.uint8).copy()
@@ -107,7 +99,7 @@ def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=
         disparity[rs], cost[rs], reason[rs] = _precise_rows(
             {k: left[k][rs] for k in keys}, {k: right[k][rs] for k in keys}, coarse_disp[rs],
             reason[rs], sign, min_disp, max_disp, lr_tol_px, row_tol if has_rows else None,
-            max_step, u_min, span)
+            max_step)
 
     starts = range(0, h, rows_per_band)
     if threads > 1:
@@ -120,7 +112,7 @@ def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=
 
 
 def _precise_rows(left, right, coarse_disp, coarse_reason, sign, min_disp, max_disp, lr_tol_px,
-                  row_tol, max_step, umin, span):
+                  row_tol, max_step):
     """:func:`match_precise` on a band of rows, its parameters settled."""
     h, w = coarse_disp.shape
     has_rows = row_tol is not None
@@ -131,6 +123,9 @@ def _precise_rows(left, right, coarse_disp, coarse_reason, sign, min_disp, max_d
     if not (okL.any() and okR.any()):
         return (np.full((h, w), np.nan, np.float32), np.full((h, w), np.nan, np.float32),
                 np.where(coarse_reason == reasons.VALID, reasons.NO_CODE, coarse_reason))
+    # one key span for both cameras: segment * span + (u - umin) sorts by segment, then u
+    umin = min(np.fmin.reduce(uL), np.fmin.reduce(uR))
+    span = max(np.fmax.reduce(uL), np.fmax.reduce(uR)) - umin + 1.0
     segL = _Segments(uL, okL, w, max_step, umin, span)
     segR = _Segments(uR, okR, w, max_step, umin, span)
 
@@ -140,10 +135,9 @@ def _precise_rows(left, right, coarse_disp, coarse_reason, sign, min_disp, max_d
     q = np.flatnonzero((reason == reasons.VALID) & np.isfinite(cd) & okL)
     x_q = q % w
     seed = q - x_q + np.clip(np.rint(x_q - cd[q]), 0, w - 1).astype(np.int64)
-    xr, a, t = segR.lookup(uL[q], q, seed)
-    found = np.isfinite(xr)
+    found, a, t = segR.lookup(uL[q], q, seed)
     reason[q[~found]] = reasons.NO_CODE
-    q, xr, a, t, x_q = q[found], xr[found], a[found], t[found], x_q[found]
+    q, a, t = q[found], a[found], t[found]
     b = a + 1
 
     # right -> left, for the consistency check: the two right pixels around each match are
@@ -152,11 +146,12 @@ def _precise_rows(left, right, coarse_disp, coarse_reason, sign, min_disp, max_d
     seedR[a] = q
     seedR[b] = q
     r = np.flatnonzero(seedR >= 0)
-    xl_of_r, _, _ = segL.lookup(uR[r], r, seedR[r])
+    back, a_l, t_l = segL.lookup(uR[r], r, seedR[r])
     dR = np.full(h * w, np.nan)
-    dR[r] = xl_of_r - r % w  # disparity x_L - x_R of each right pixel
+    # disparity x_L - x_R of each right pixel (flat indices: the crossing is on its row)
+    dR[r] = np.where(back, (a_l - r) + t_l, np.nan)
 
-    d = x_q - xr
+    d = (q - a) - t
     d_back = (1 - t) * dR[a] + t * dR[b]
     # a segment's end pixel may have no match back (its u lies just past the other
     # camera's segment): then the neighbour alone checks the match
@@ -206,10 +201,10 @@ def _u_direction(col_coord) -> float:
 class _Segments:
     """The monotonic segments of ``u`` along the rows of one camera, as one sorted key array.
 
-    ``seg`` (per pixel, -1 invalid) names each pixel's segment; the valid pixels, in raster
-    order, have ``pos`` (flat index), ``seg_c``, ``u_c`` and the key ``seg * span + u``,
-    which rises through the array (segments are numbered in raster order and u rises
-    within one), so that one ``searchsorted`` finds a crossing in any segment.
+    ``seg`` (per pixel, -1 invalid) names each pixel's segment; the key ``seg * span + u``
+    rises through the valid pixels in raster order (segments are numbered in raster order
+    and u rises within one), and an invalid pixel repeats the key before it, so that the
+    per-pixel key never falls and one search finds a crossing in any segment.
     """
 
     def __init__(self, u, ok, w, max_step, umin, span):
@@ -224,57 +219,71 @@ class _Segments:
         seg = np.cumsum(start, dtype=np.int32)
         seg -= 1
         np.copyto(seg, np.int32(-1), where=~ok)
-        self.seg, self.w = seg, w
-        self.pos = np.flatnonzero(ok)
-        self.seg_c = seg[self.pos]
-        self.u_c = u[self.pos]
+        self.seg, self.w, self.u = seg, w, u
         self.umin, self.span = umin, span
-        self.key = self.seg_c * span + (self.u_c - umin)  # sorted: segment, then u
+        key = seg * span
+        key += u
+        key -= umin
+        np.copyto(key, -1.0, where=~ok)  # below every valid key (those are >= 0)
+        self.key = np.maximum.accumulate(key)
+        self.pos_f = np.arange(n, dtype=np.float64)
 
     def lookup(self, uq, q, seed):
-        """Sub-pixel x where ``u`` equals ``uq`` on the segment at ``seed`` (or one beside it).
+        """Sub-pixel place where ``u`` equals ``uq`` on the segment at ``seed`` (or one beside it).
 
         Parameters
         ----------
         uq : (n,) float64
             Wanted ``u`` values; ``q`` their flat pixel indices (for the row); ``seed`` the
-            flat index of a pixel of the segment to search.
+            flat index of a pixel of the segment to search, on the row of ``q``.
 
         Returns
         -------
-        x : (n,) float64 (NaN not found), a : (n,) int64 flat index of the pixel before the
-        crossing, t : (n,) float64 fraction from ``a`` to ``a + 1``.
+        found : (n,) bool
+        a : (n,) int64
+            Flat index of the pixel before the crossing, on the row of ``q`` (where found).
+        t : (n,) float64
+            Fraction from ``a`` to ``a + 1`` (where found): the crossing is at flat ``a + t``.
         """
-        x = np.full(q.size, np.nan)
-        a_out = np.zeros(q.size, dtype=np.int64)
-        t_out = np.zeros(q.size)
-        n_key = self.key.size
-        if n_key < 2 or q.size == 0:
-            return x, a_out, t_out
+        if self.key.size < 2 or q.size == 0:
+            return np.zeros(q.size, bool), np.zeros(q.size, np.int64), np.zeros(q.size)
         seg0 = self.seg[seed]
-        pending = np.flatnonzero(seg0 >= 0)
+        found, a, t = self._crossing(uq, seg0)
+        found &= seg0 >= 0
         # a noisy dip can split one stripe's segment in two: try the neighbours too
-        for delta in (0, -1, 1):
+        pending = np.flatnonzero(~found & (seg0 >= 0))
+        for delta in (-1, 1):
             if pending.size == 0:
                 break
-            s = seg0[pending] + delta
-            uq_p = uq[pending]
-            j = np.searchsorted(self.key, s * self.span + (uq_p - self.umin), "right")
-            inside = (j >= 1) & (j < n_key)  # below the first / past the last key
-            np.clip(j, 1, n_key - 1, out=j)
-            ok = inside & (self.seg_c[j - 1] == s)
-            ok &= self.seg_c[j] == s
-            a = self.pos[j - 1]
-            if delta:  # a neighbour segment may start on the next row
-                ok &= a // self.w == q[pending] // self.w
+            ok, a_p, t_p = self._crossing(uq[pending], seg0[pending] + delta)
+            ok &= a_p // self.w == q[pending] // self.w  # a neighbour may lie on the next row
             hit = pending[ok]
-            j, a = j[ok], a[ok]
-            u0 = self.u_c[j - 1]
-            t = (uq_p[ok] - u0) / (self.u_c[j] - u0)
-            x[hit] = a % self.w + t
-            a_out[hit], t_out[hit] = a, t
+            found[hit], a[hit], t[hit] = True, a_p[ok], t_p[ok]
             pending = pending[~ok]
-        return x, a_out, t_out
+        return found, a, t
+
+    def _crossing(self, uq, s):
+        """Pixel ``a`` before ``uq`` and fraction ``t`` to ``a + 1``, both on segment ``s``."""
+        n_px = self.seg.size
+        # interpolating the pixel index over the sorted keys finds the pixel before the
+        # crossing in one pass (np.interp searches from the previous query's place, and the
+        # queries come nearly sorted); whether it and the next pixel lie on the segment, i.e.
+        # straddle uq, is checked after
+        p = np.interp(s * self.span + (uq - self.umin), self.key, self.pos_f, left=-1.0, right=-1.0)
+        a = p.astype(np.int64)
+        np.clip(a, 0, n_px - 2, out=a)
+        u0 = self.u[a]
+        back = u0 > uq  # p rounded up onto the next pixel: the crossing is a hair before it
+        if back.any():
+            a[back] -= 1
+            u0[back] = self.u[a[back]]
+        ok = p >= 0
+        ok &= self.seg[a] == s
+        ok &= self.seg[a + 1] == s
+        with np.errstate(divide="ignore", invalid="ignore"):  # off the segment: discarded
+            t = (uq - u0) / (self.u[a + 1] - u0)
+        ok &= t < 1.0  # uq at or past the band's last key
+        return ok, a, t
 
 
 # -- paper -----------------------------------------------------------------------------------
