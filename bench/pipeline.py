@@ -11,7 +11,20 @@ parameters and precise mode. Figures:
 * from ingested zarr to the per-pose PLY, seconds per pose (target <= 3 s on 2 cores);
 * from the archive's PNG files (ingest included), seconds per pose (target <= 8 s);
 * peak memory (max RSS of the process; target <= 6 GB);
-* time per pose for 1, 2, 4, 8 poses (target: within 15 % of each other).
+* time per pose for 1, 2, 4, 8 poses (target: within 15 % of each other);
+* CPU seconds per stage (all threads), since on a shared machine the wall clock also counts
+  other people's work.
+
+What the profiles of each stage showed (cProfile at paper resolution), and what was done:
+store writes/reads were zstd-3 + bitshuffle (now lz4 through blosc, byte shuffle for
+multi-byte values); every numpy temporary was a fresh kernel mapping (a third of the CPU time
+was the kernel's: glibc now reuses freed memory, slscan.parallel); rectify gathered with
+np.take (now cv2.remap fetches the four neighbours exactly, and one lookup per camera serves
+every pose); triangulate computed normals in float64 with np.delete/np.concatenate tangents
+(now float32 component planes) and reprojected through an (H, W, 3) float64 matmul (now one
+4 x 4 matrix, row + column terms); one pose ran one task (ingest, decode and rectify now run
+a task per pose and camera); every stage imported dask.distributed (~0.6 s) to look for a
+client (a named local scheduler is now passed as its function).
 
 Usage: python bench/pipeline.py [--poses 1 2 4 8] [--width 3856 --height 2764]
 Writes bench/out/pipeline.json.
@@ -21,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import shutil
 import subprocess
@@ -82,13 +96,17 @@ def worker(archive: Path, results: Path) -> dict:
                          "calibrate": s["calibrate"]}, {"store": s["triangulate"], "clouds": results / "clouds"},
                         cfg["triangulate"]),
     }
-    times = {}
+    from slscan.parallel import reuse_freed_memory
+    reuse_freed_memory()             # as stage_main does in each stage's own process
+    times, cpu = {}, {}
     for stage in STAGES:
         mod = importlib.import_module(f"slscan.steps.{stage}")
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         mod.run(*io[stage])
         times[stage] = time.perf_counter() - t
-    return {"seconds": times, "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
+        cpu[stage] = time.process_time() - c
+    return {"seconds": times, "cpu_seconds": cpu,
+            "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
 
 
 def main():
@@ -121,9 +139,16 @@ def main():
     print(f"\n{a.width} x {a.height}, seconds per pose by stage (threaded dask over poses, 2 cores)")
     print(table(rows, ["stage"] + [f"{n} pose(s)" for n in a.poses]))
     spread = (max(per_pose_zarr.values()) - min(per_pose_zarr.values())) / min(per_pose_zarr.values())
+    # CPU seconds (user + system, all threads): on a shared machine the wall clock also
+    # counts other people's work; CPU time says what this code costs
+    print("\nCPU seconds per pose by stage (all threads; wall / CPU near 0.5 = both cores busy)")
+    print(table([[st] + [runs[n]["cpu_seconds"][st] / n for n in a.poses] for st in STAGES],
+                ["stage"] + [f"{n} pose(s)" for n in a.poses]))
+    print(f"load average during the runs: {os.getloadavg()[0]:.1f} (1 min, {os.cpu_count()} cores)")
     print(f"scaling: per-pose time from zarr varies by {100 * spread:.0f} % over {a.poses} poses")
     write_json("pipeline", {"size": [a.width, a.height], "runs": runs, "per_pose_from_zarr_s": per_pose_zarr,
-                            "per_pose_from_png_s": per_pose_png, "scaling_spread": spread})
+                            "per_pose_from_png_s": per_pose_png, "scaling_spread": spread,
+                            "load_average_1min": os.getloadavg()[0]})
 
 
 if __name__ == "__main__":

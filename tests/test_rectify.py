@@ -247,3 +247,15 @@ def test_remap_stack():
     assert out.dtype == np.uint16 and out.shape == (3, 40, 50)
     np.testing.assert_array_equal(out, frames)
     assert (remap_stack(frames, x + 100, y) == 0).all()
+
+
+def test_remap_decoded_beyond_int16_positions():
+    """Images wider than 32767 px fetch with float maps instead of cv2's int16 ones."""
+    h, w = 3, 33000
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    dec = {"col_coord": (0.5 * x + y).astype(np.float32), "col_index": (x // 7).astype(np.int16)}
+    out = remap_decoded(dec, x + 0.5, y)
+    np.testing.assert_allclose(out["col_coord"][:, :-1], 0.5 * (x[:, :-1] + 0.5) + y[:, :-1], atol=1e-3)
+    assert np.isnan(out["col_coord"][:, -1]).all()       # reads beyond the last column
+    same = remap_decoded(dec, x, y)
+    np.testing.assert_array_equal(same["col_index"], dec["col_index"])

@@ -2,13 +2,42 @@
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
+import sys
 
 import dask
+from dask.base import named_schedulers
 from dask.callbacks import Callback
 
 log = logging.getLogger("slscan")
+
+
+def reuse_freed_memory() -> None:
+    """Let glibc keep and reuse freed memory instead of unmapping it.
+
+    A stage makes and drops hundreds of image-sized numpy temporaries (40-130 MB each at
+    paper resolution). By default glibc maps each one afresh and unmaps it on free, so every
+    temporary pays page faults and zeroing in the kernel: the paper-resolution bench spent a
+    third of its CPU time in the kernel. One arena grown with brk, never trimmed, serves
+    them from memory already mapped; the peak RSS stays that of the largest working set.
+    Without glibc (or on another OS) nothing changes. Process-wide, so only a stage's own
+    process calls it (``steps.runner.stage_main``), never a program that imports slscan.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD, M_ARENA_MAX = -1, -2, -3, -8
+    mallopt(M_ARENA_MAX, 1)                # threads share the one growable arena
+    mallopt(M_MMAP_THRESHOLD, 1 << 30)     # arrays up to 1 GB from the heap, not fresh maps
+    mallopt(M_TRIM_THRESHOLD, 1 << 31)     # keep freed memory for the next temporary
+    mallopt(M_TOP_PAD, 64 << 20)
+
 
 
 class _PoseProgress(Callback):
@@ -51,6 +80,9 @@ def map_tasks(func, items, scheduler: str | None = None, what: str = "poses") ->
         with Client(scheduler, set_as_default=False) as client:
             results = list(client.gather(client.compute(tasks)))
     else:
+        # a named local scheduler is passed as its function: given a name, dask imports
+        # distributed (~0.6 s, in every stage) only to look for a client nobody started
+        scheduler = named_schedulers.get(scheduler, scheduler)
         with _PoseProgress(len(tasks), what):
             results = list(dask.compute(*tasks, scheduler=scheduler))
     for r in results:

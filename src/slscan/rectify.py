@@ -7,9 +7,11 @@ points cx1 != cx2 instead (see :func:`rectification`): then Z = -P2[0, 3] / (dis
 (cx1 - cx2)), which ``Q`` encodes. The maps are rect -> raw lookups (for every rectified pixel, where
 to read the raw image), as ``cv2.remap`` wants them.
 
-Decoded maps are remapped with exact bilinear weights in float64 rather than ``cv2.remap``,
-whose fixed-point weights (1/32 px) would add a few thousandths of a pixel to the disparity,
-and so that an interpolated coordinate never blends a valid pixel with an invalid one.
+Decoded maps are remapped with exact float32 bilinear weights rather than ``cv2.remap``'s
+bilinear mode, whose fixed-point weights (1/32 px) would add a few thousandths of a pixel to
+the disparity, and so that an interpolated coordinate never blends a valid pixel with an
+invalid one; ``cv2.remap`` only fetches the four neighbours (nearest mode at integer
+positions, which is exact and multithreaded).
 """
 
 from __future__ import annotations
@@ -104,8 +106,24 @@ def rectify_maps(calib: dict) -> tuple:
     return tuple(maps)
 
 
+def rect_lookup(map_x: np.ndarray, map_y: np.ndarray, raw_shape) -> "_Sampler":
+    """The neighbours and weights of one camera's rect -> raw lookup, for :func:`remap_decoded`.
+
+    Building them costs about as much as remapping a camera's maps; a stage that remaps
+    many poses with one calibration builds them once per camera.
+
+    Parameters
+    ----------
+    map_x, map_y : (H, W) float32
+        Rect -> raw lookup from :func:`rectify_maps`.
+    raw_shape : (H_raw, W_raw)
+        The camera's raw grid.
+    """
+    return _Sampler(np.asarray(map_x, np.float32), np.asarray(map_y, np.float32), raw_shape)
+
+
 def remap_decoded(decoded: dict, map_x: np.ndarray, map_y: np.ndarray,
-                  nearest: tuple = ()) -> dict:
+                  nearest: tuple = (), lookup=None) -> dict:
     """Carry one camera's decoded maps from its raw grid onto the rectified grid.
 
     Parameters
@@ -126,6 +144,8 @@ def remap_decoded(decoded: dict, map_x: np.ndarray, map_y: np.ndarray,
         Rect -> raw lookup from :func:`rectify_maps`.
     nearest : tuple of str
         Names of further unsigned-integer arrays to resample nearest (labels, not images).
+    lookup : optional
+        :func:`rect_lookup` of these maps and this raw grid, when the caller keeps one.
 
     Returns
     -------
@@ -133,14 +153,17 @@ def remap_decoded(decoded: dict, map_x: np.ndarray, map_y: np.ndarray,
         The same names on the (H, W) rectified grid, same dtypes; a ``reason`` array is
         added (VALID / OUTSIDE_VIEW) when ``decoded`` has none.
     """
-    map_x = np.asarray(map_x, np.float64)
-    map_y = np.asarray(map_y, np.float64)
+    map_x = np.asarray(map_x, np.float32)    # cv2's map type; float64 would only be cast back
+    map_y = np.asarray(map_y, np.float32)
     if map_x.shape != map_y.shape or map_x.ndim != 2:
         raise ValueError(f"map_x {map_x.shape} and map_y {map_y.shape} must be one (H, W) shape")
     raw_shape = next((v.shape[-2:] for v in decoded.values() if isinstance(v, np.ndarray)), None)
     if raw_shape is None:
         raise ValueError("decoded holds no arrays to remap")
-    s = _Sampler(map_x, map_y, raw_shape)
+    if lookup is not None and (lookup.shape != map_x.shape or lookup.raw_shape != tuple(raw_shape)):
+        raise ValueError(f"lookup is for a {lookup.raw_shape} raw grid and {lookup.shape} maps, not "
+                         f"{tuple(raw_shape)} and {map_x.shape}")
+    s = lookup if lookup is not None else _Sampler(map_x, map_y, raw_shape)
     out = {}
     for name, value in decoded.items():
         if not isinstance(value, np.ndarray):
@@ -211,7 +234,7 @@ def truth_disparity(depth_raw: np.ndarray, calib: dict) -> np.ndarray:
     """
     rect = calib if all(k in calib for k in _RECT_KEYS) else {**calib, **rectification(calib)}
     lx, ly, _, _ = rectify_maps(rect)
-    z_raw = _Sampler(lx.astype(np.float64), ly.astype(np.float64), depth_raw.shape).bilinear(
+    z_raw = _Sampler(lx, ly, depth_raw.shape).bilinear(
         np.asarray(depth_raw, np.float64))
     P1, P2, R1 = _f64(rect["P1"]), _f64(rect["P2"]), _f64(rect["R1"])
     h, w = lx.shape
@@ -225,7 +248,15 @@ def truth_disparity(depth_raw: np.ndarray, calib: dict) -> np.ndarray:
 # -- resampling kernel -------------------------------------------------------------------------
 
 class _Sampler:
-    """Precomputed neighbours and weights of one rect -> raw lookup."""
+    """Precomputed neighbours and weights of one rect -> raw lookup.
+
+    The neighbours are fetched with ``cv2.remap`` at exact integer positions (nearest
+    neighbour, so no fixed-point weights; multithreaded, and far faster than numpy's gather,
+    which serves only images beyond cv2's 32767 px),
+    and blended with exact float32 weights here. A neighbour that gets no weight (an exact
+    pixel position, or the last row/column) is fetched from its weighted partner instead,
+    so a NaN there cannot poison the result.
+    """
 
     def __init__(self, map_x: np.ndarray, map_y: np.ndarray, raw_shape):
         h, w = (int(v) for v in raw_shape)
@@ -235,42 +266,70 @@ class _Sampler:
         mx = np.asarray(map_x, np.float32)
         my = np.asarray(map_y, np.float32)
         self.inside = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
+        outside = ~self.inside
         x = np.where(self.inside, mx, np.float32(0))
         y = np.where(self.inside, my, np.float32(0))
-        x0 = np.minimum(np.floor(x), np.float32(w - 2))
-        y0 = np.minimum(np.floor(y), np.float32(h - 2))
+        # cv2's integer maps (int16 pairs) where the image allows, else int32 positions
+        # for numpy's gather; x, y >= 0 here, so truncation is floor
+        itype = np.int16 if max(h, w) < 2 ** 15 else np.int32
+        x0 = np.minimum(x.astype(itype), itype(w - 2))
+        y0 = np.minimum(y.astype(itype), itype(h - 2))
         fx, fy = x - x0, y - y0
-        # flat int32 indices (a camera has far fewer than 2**31 pixels) and weights, computed
-        # once and shared by every map of the camera
-        self.idx = (y0.astype(np.int32) * np.int32(w) + x0.astype(np.int32)).ravel()
-        self.weights = [((1 - fx) * (1 - fy)).ravel(), (fx * (1 - fy)).ravel(),
-                        ((1 - fx) * fy).ravel(), (fx * fy).ravel()]
-        self.offsets = (0, 1, w, w + 1)
-        self.shape = map_x.shape
-        self.nearest_idx = (np.rint(y).astype(np.int32) * np.int32(w) + np.rint(x).astype(np.int32)).ravel()
+        gx, gy = 1 - fx, 1 - fy
+        self.weights = [gx * gy, fx * gy, gx * fy, fx * fy]
+        # fx == 1 only on the last column (x0 is clipped): the weighted neighbour is x0 + 1
+        lo_x, hi_x = x0 + (fx >= 1), x0 + (fx > 0)
+        lo_y, hi_y = y0 + (fy >= 1), y0 + (fy > 0)
+        del x0, y0, fx, fy, gx, gy
+        self.corners = [_xy_map(cx, cy, outside) for cx, cy in
+                        ((lo_x, lo_y), (hi_x, lo_y), (lo_x, hi_y), (hi_x, hi_y))]
+        self.nearest_map = _xy_map(np.rint(x).astype(itype), np.rint(y).astype(itype), outside)
+        self.shape = mx.shape
+        self.raw_shape = (h, w)
 
     def bilinear(self, img: np.ndarray) -> np.ndarray:
-        lead = img.shape[:-2]
-        flat = np.asarray(img, np.float32).reshape(lead + (-1,))
-        out = np.zeros(lead + (self.idx.size,), np.float32)
-        for off, wgt in zip(self.offsets, self.weights):
-            out += wgt * np.take(flat, self.idx + off, axis=-1)
-        # A NaN neighbour makes the result NaN (no valid/invalid blend); one that gets no
-        # weight (an exact pixel position) is not a neighbour at all: redo those few pixels.
-        redo = np.flatnonzero(np.isnan(out).reshape(-1, self.idx.size).any(axis=0))
-        if redo.size:
-            fixed = np.zeros(lead + (redo.size,), np.float32)
-            for off, wgt in zip(self.offsets, self.weights):
-                v = np.take(flat, self.idx[redo] + off, axis=-1)
-                fixed += np.where(wgt[redo] > 0, wgt[redo] * v, np.float32(0))
-            out[..., redo] = fixed
-        out = out.reshape(lead + self.shape)
-        return np.where(self.inside, out, np.float32(np.nan))
+        """float32 on the rect grid; NaN outside or where a weighted neighbour is NaN."""
+        return _per_plane(img, np.float32, self._bilinear2d)
 
     def nearest(self, img: np.ndarray, fill) -> np.ndarray:
-        lead = img.shape[:-2]
-        out = np.take(img.reshape(lead + (-1,)), self.nearest_idx, axis=-1).reshape(lead + self.shape)
-        return np.where(self.inside, out, np.asarray(fill, img.dtype))
+        """``img``'s dtype on the rect grid; ``fill`` outside."""
+        if img.dtype == bool:
+            return self.nearest(img.view(np.uint8), int(fill)).view(bool)
+        return _per_plane(img, img.dtype, lambda plane: _fetch(plane, self.nearest_map, fill))
+
+    def _bilinear2d(self, plane):
+        plane = np.asarray(plane, np.float32)
+        out = np.zeros(self.shape, np.float32)
+        for corner, wgt in zip(self.corners, self.weights):
+            out += wgt * _fetch(plane, corner, np.nan)
+        return out
+
+
+def _xy_map(x, y, outside) -> np.ndarray:
+    """(H, W, 2) map of integer positions for cv2.remap; -1 (the constant border) outside."""
+    xy = np.stack([x, y], axis=-1)
+    xy[outside] = -1
+    return xy
+
+
+def _fetch(plane, xy_map, fill) -> np.ndarray:
+    """Nearest-neighbour fetch at integer positions (exact), ``fill`` at -1."""
+    if xy_map.dtype == np.int16:
+        return cv2.remap(plane, xy_map, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                         borderValue=float(fill))
+    # cv2.remap stops at 32767 px: numpy's (slower) gather beyond
+    xs, ys = xy_map[..., 0], xy_map[..., 1]
+    out = plane[np.maximum(ys, 0), np.maximum(xs, 0)]
+    out[xs < 0] = fill
+    return out
+
+
+def _per_plane(img, dtype, func) -> np.ndarray:
+    """Apply a 2-D resampler to every (H_raw, W_raw) plane of ``img`` (..., H_raw, W_raw)."""
+    img = np.asarray(img)
+    planes = img.reshape((-1,) + img.shape[-2:])
+    out = [func(np.ascontiguousarray(pl)) for pl in planes]
+    return np.stack(out).astype(dtype, copy=False).reshape(img.shape[:-2] + out[0].shape)
 
 
 def _f64(a) -> np.ndarray:

@@ -25,7 +25,17 @@ from . import __version__
 from .errors import SlscanError
 
 STORE_FORMAT = "slscan-store/1"
-COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")
+# lz4 through blosc: a stage writes and reads ~1 GB of maps per pose at paper resolution, and
+# lz4 encodes ~4x faster than zstd level 3 for ~10-30 % more bytes (bench/pipeline.py).
+# Byte shuffle groups the bytes of multi-byte values (floats, int16) by significance; for
+# 1-byte values (frames, reasons) only the bit shuffle has anything to regroup.
+_COMPRESSORS = {wide: BloscCodec(cname="lz4", clevel=5, shuffle="shuffle" if wide else "bitshuffle")
+                for wide in (False, True)}
+
+
+def compressor_for(dtype) -> BloscCodec:
+    """The codec of an array of ``dtype`` (every store uses these, so reruns match byte for byte)."""
+    return _COMPRESSORS[np.dtype(dtype).itemsize > 1]
 
 
 def jsonable(obj):
@@ -95,7 +105,7 @@ class StoreWriter:
             chunks = default_chunks(shape, np.dtype(dtype))
         a = self.root.create_array(
             name, shape=shape, dtype=dtype, chunks=tuple(int(c) for c in chunks),
-            compressors=[COMPRESSOR], dimension_names=list(dims),
+            compressors=[compressor_for(dtype)], dimension_names=list(dims),
             fill_value=fill_value if fill_value is not None else _default_fill(dtype),
         )
         a.attrs.update(jsonable({

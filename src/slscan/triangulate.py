@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 
@@ -30,14 +29,34 @@ def disparity_to_points(disparity, Q, R1) -> np.ndarray:
         raise ValueError(f"disparity must be 2-D (H, W), got shape {d.shape}")
     if Q.shape != (4, 4) or R1.shape != (3, 3):
         raise ValueError(f"Q must be 4 x 4 and R1 3 x 3, got {Q.shape} and {R1.shape}")
-    missing = ~np.isfinite(d)
-    rect = cv2.reprojectImageTo3D(np.where(missing, 0, d).astype(np.float32), Q)
-    bad = missing | ~np.isfinite(rect).all(axis=-1)  # d = 0 can reproject to infinity
-    rect[bad] = 0
-    # p_rect = R1 p_orig, so p_orig = R1^T p_rect; row vectors: p_orig^T = p_rect^T R1
-    pts = (rect.reshape(-1, 3).astype(np.float64) @ R1).reshape(rect.shape).astype(np.float32)
-    pts[bad] = np.nan
+    h, w = d.shape
+    # Q [x y d 1] is the homogeneous point in the rectified frame, and p_orig = R1^T p_rect:
+    # one 4 x 4 matrix takes (x, y, d, 1) to the original frame. Its x and y terms are a row
+    # plus a column (computed in float64 on 1-D vectors), so a pixel costs a few float32
+    # multiply-adds, with no (H, W, 3) float64 temporaries.
+    M = np.vstack([R1.T @ Q[:3], Q[3:]])
+    x = np.arange(w, dtype=np.float64)
+    y = np.arange(h, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_w = 1.0 / _affine(M[3], x, y, d)
+        pts = np.empty((h, w, 3), np.float32)
+        for k in range(3):
+            np.multiply(_affine(M[k], x, y, d), inv_w, out=pts[..., k])
+    # d = 0 (or a NaN disparity) reprojects to infinity / NaN: no point. The sum of the
+    # components is finite exactly where all three are (a reduction over the short last axis
+    # would cost more than the whole reprojection).
+    pts[~np.isfinite(pts[..., 0] + pts[..., 1] + pts[..., 2])] = np.nan
     return pts
+
+
+def _affine(m, x, y, d) -> np.ndarray:
+    """m[0] x + m[1] y + m[2] d + m[3] on the (H, W) grid, float32."""
+    row = (m[0] * x + m[3]).astype(np.float32)
+    col = (m[1] * y).astype(np.float32)
+    out = d * np.float32(m[2])
+    out += row[None, :]
+    out += col[:, None]
+    return out
 
 
 def depth(points) -> np.ndarray:
@@ -50,7 +69,9 @@ def point_normals(points) -> np.ndarray:
 
     The tangents are central differences along x and y, falling back to a one-sided
     difference where a neighbour is missing; the normal is their cross product, oriented
-    towards the camera (``dot(n, p) < 0``).
+    towards the camera (``dot(n, p) < 0``). Computed in float32: neighbouring points are
+    ~0.1 mm apart at ~500 mm, so a difference keeps ~1e-3 relative precision, a normal
+    direction error of ~1e-3 rad at worst.
 
     Parameters
     ----------
@@ -62,27 +83,42 @@ def point_normals(points) -> np.ndarray:
     normals : (H, W, 3) float32
         NaN where the point or both neighbours along x or along y are missing.
     """
-    p = np.asarray(points, dtype=np.float64)
+    p = np.asarray(points, dtype=np.float32)
     if p.ndim != 3 or p.shape[-1] != 3:
         raise ValueError(f"points must be (H, W, 3), got shape {p.shape}")
-    tx = _tangent(p, axis=1)
-    ty = _tangent(p, axis=0)
-    n = np.cross(tx, ty)
+    # component planes: contiguous (H, W) arrays, so every step is a plain 2-D ufunc
+    c = [np.ascontiguousarray(p[..., k]) for k in range(3)]
+    tx = [_tangent(ck, axis=1) for ck in c]
+    ty = [_tangent(ck, axis=0) for ck in c]
+    n = [tx[(k + 1) % 3] * ty[(k + 2) % 3] - tx[(k + 2) % 3] * ty[(k + 1) % 3] for k in range(3)]
+    del tx, ty
     with np.errstate(invalid="ignore", divide="ignore"):
-        n /= np.linalg.norm(n, axis=-1, keepdims=True)
-        flip = np.einsum("ijk,ijk->ij", n, p) > 0
-    n[flip] *= -1
-    n[~np.isfinite(p).all(axis=-1)] = np.nan
-    return n.astype(np.float32)
+        inv_norm = 1.0 / np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+        # towards the camera: dot(n, p) < 0; the sign and the scale in one factor
+        dot = n[0] * c[0] + n[1] * c[1] + n[2] * c[2]
+        scale = np.where(dot > 0, -inv_norm, inv_norm)
+    out = np.empty_like(p)
+    for k in range(3):
+        np.multiply(n[k], scale, out=out[..., k])
+    # a missing point has no normal, even where its two neighbours give tangents
+    out[np.isnan(c[0] + c[1] + c[2])] = np.nan
+    return out
 
 
-def _tangent(p, axis):
-    """Central difference along ``axis``, one-sided where one neighbour is NaN."""
-    nan = np.full_like(np.take(p, [0], axis=axis), np.nan)
-    nxt = np.concatenate([np.delete(p, 0, axis=axis), nan], axis=axis)
-    prv = np.concatenate([nan, np.delete(p, -1, axis=axis)], axis=axis)
-    central = 0.5 * (nxt - prv)
-    forward = nxt - p
-    backward = p - prv
-    t = np.where(np.isfinite(central), central, np.where(np.isfinite(forward), forward, backward))
+def _tangent(c, axis):
+    """Central difference of an (H, W) plane along ``axis`` (0: y, 1: x), one-sided where
+    one neighbour is NaN; NaN where both are."""
+    def part(a, b):   # slice a:b along axis
+        return (slice(a, b), slice(None)) if axis == 0 else (slice(None), slice(a, b))
+
+    step = c[part(1, None)] - c[part(None, -1)]      # c[i + 1] - c[i], one shorter
+    t = np.empty_like(c)
+    t[part(None, 1)] = np.nan
+    t[part(-1, None)] = np.nan
+    np.subtract(c[part(2, None)], c[part(None, -2)], out=t[part(1, -1)])
+    t[part(1, -1)] *= np.float32(0.5)
+    # where the central difference is missing: forward (step at i), else backward (step at i - 1)
+    for dst in (part(None, -1), part(1, None)):
+        view = t[dst]
+        np.copyto(view, step, where=np.isnan(view))
     return t

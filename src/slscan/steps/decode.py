@@ -51,22 +51,19 @@ def pose_verdict(reason: np.ndarray, white: np.ndarray) -> tuple:
     return True, f"{100 * valid:.2f}% of pixels decoded ({hint})"
 
 
-def _decode_pose(index, ingest, tmp_store, params, poses):
+def _decode_camera(item, ingest, tmp_store, params):
+    """Decode one camera of one pose; one task (two per pose keep both cores busy)."""
+    index, cam = item
     ing = zarr.open_group(ingest, mode="r")
     out = zarr.open_group(tmp_store, mode="r+")
-    pset = from_rig(ing.attrs["rig"])
-    summary = {"pose": poses[index]}
-    for cam in CAMERAS:
-        res = decode(ing[f"{cam}/frames"][index], pset, **params)
-        for name in MAPS:
-            out[f"{cam}/{name}"][index] = res[name]
-        out[f"{cam}/white"][index] = res["white"]
-        failed, why = pose_verdict(res["reason"], res["white"])
-        counts = np.bincount(res["reason"].ravel(), minlength=32)
-        summary[cam] = {"failed": failed, "why": why, "quality": res.get("quality"),
-                        "reason_counts": {reasons.NAMES.get(i, str(i)): int(c)
-                                          for i, c in enumerate(counts) if c}}
-    return summary
+    res = decode(ing[f"{cam}/frames"][index], from_rig(ing.attrs["rig"]), **params)
+    for name in MAPS:
+        out[f"{cam}/{name}"][index] = res[name]
+    out[f"{cam}/white"][index] = res["white"]
+    failed, why = pose_verdict(res["reason"], res["white"])
+    counts = np.bincount(res["reason"].ravel(), minlength=32)
+    return {"failed": failed, "why": why, "quality": res.get("quality"),
+            "reason_counts": {reasons.NAMES.get(i, str(i)): int(c) for i, c in enumerate(counts) if c}}
 
 
 def run(inputs: dict, outputs: dict, params: dict) -> None:
@@ -86,9 +83,13 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                     a.attrs["legend"] = reasons.legend()
             w.create(f"{cam}/white", shape, frames.dtype, ("pose", "y", "x"), "DN",
                      description="white frame (gray level of the points)")
-        summaries = map_tasks(partial(_decode_pose, ingest=inputs["ingest"],
-                                      tmp_store=str(w.root.store.root), params=kernel_params,
-                                      poses=poses), range(len(poses)))
+        items = [(i, cam) for i in range(len(poses)) for cam in CAMERAS]
+        cameras = map_tasks(partial(_decode_camera, ingest=inputs["ingest"],
+                                    tmp_store=str(w.root.store.root), params=kernel_params),
+                            items, what="pose cameras")
+        summaries = [{"pose": p} for p in poses]
+        for (i, cam), s in zip(items, cameras):
+            summaries[i][cam] = s
         w.set_attrs(pose_summary=summaries)
         failed = {}
         for s in summaries:

@@ -25,8 +25,8 @@ def _fill_pose(index, fine, rectify, tmp_store, params):
         out["filled"][index] = np.zeros(disp.shape, bool)
         return 0
     # only where the projector lights the left view may a hole be part of the workpiece
-    region = rect["left/reason"][index] != reasons.SHADOW
-    region &= rect["left/reason"][index] != reasons.OUTSIDE_VIEW
+    reason = rect["left/reason"][index]
+    region = (reason != reasons.SHADOW) & (reason != reasons.OUTSIDE_VIEW)
     filled, mask = lanczos_fill(disp, max_hole_px=params.get("max_hole_px", 16),
                                 a=params.get("lanczos_a", 2), region=region)
     out["disparity"][index] = filled

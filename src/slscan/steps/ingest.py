@@ -18,24 +18,27 @@ log = logging.getLogger("slscan")
 STAGE = "ingest"
 
 
-def _load_pose(index, tmp_store, paths, poses):
-    """Read one pose's frames of both cameras into the (temporary) store; one task."""
-    root = zarr.open_group(tmp_store, mode="r+")
-    for cam in CAMERAS:
-        arr = root[f"{cam}/frames"]
-        where = f"pose {poses[index]}, {cam} camera"
-        for i, p in enumerate(paths[index][cam]):
-            try:
-                img = read_gray(p)
-            except SlscanError as e:
-                raise SlscanError(f"{e}; {where}") from None
-            if img.shape != arr.shape[2:]:
-                raise SlscanError(f"{p}: size {img.shape[1]} x {img.shape[0]} differs from the archive's "
-                                  f"{arr.shape[3]} x {arr.shape[2]}; {where}")
-            if img.dtype != arr.dtype:
-                raise SlscanError(f"{p}: {img.dtype.itemsize * 8}-bit frame in a {arr.dtype.itemsize * 8}-bit "
-                                  f"archive; {where}")
-            arr[index, i] = img
+def _load_camera(item, tmp_store, paths, poses):
+    """Read one camera's frames of one pose into the (temporary) store; one task.
+
+    A task per (pose, camera) keeps both cores busy on a one-pose archive: PNG decoding
+    (cv2.imdecode, which releases the GIL) is most of the stage.
+    """
+    index, cam = item
+    arr = zarr.open_group(tmp_store, mode="r+")[f"{cam}/frames"]
+    where = f"pose {poses[index]}, {cam} camera"
+    for i, p in enumerate(paths[index][cam]):
+        try:
+            img = read_gray(p)
+        except SlscanError as e:
+            raise SlscanError(f"{e}; {where}") from None
+        if img.shape != arr.shape[2:]:
+            raise SlscanError(f"{p}: size {img.shape[1]} x {img.shape[0]} differs from the archive's "
+                              f"{arr.shape[3]} x {arr.shape[2]}; {where}")
+        if img.dtype != arr.dtype:
+            raise SlscanError(f"{p}: {img.dtype.itemsize * 8}-bit frame in a {arr.dtype.itemsize * 8}-bit "
+                              f"archive; {where}")
+        arr[index, i] = img
     return index
 
 
@@ -73,7 +76,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                     raise SlscanError(f"{e}; calibration view {name}, {cam} camera") from None
                 w.write(f"calib/{cam}/{name}", view, ("y", "x"), "DN",
                         description=f"{cam} checkerboard view {name}")
-        map_tasks(partial(_load_pose, tmp_store=str(w.root.store.root), paths=paths, poses=arch.poses),
-                  range(len(arch.poses)))
+        map_tasks(partial(_load_camera, tmp_store=str(w.root.store.root), paths=paths, poses=arch.poses),
+                  [(i, cam) for i in range(len(arch.poses)) for cam in CAMERAS], what="pose cameras")
     log.info("archive %s: %d poses x %d frames x 2 cameras, %d + %d board views", arch.name,
              len(arch.poses), n_frames, len(arch.calib_views["left"]), len(arch.calib_views["right"]))

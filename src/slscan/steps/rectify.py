@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import threading
 from functools import partial
 
 import zarr
@@ -12,7 +13,7 @@ from ..archive import CAMERAS
 from ..epipolar import epipolar_check
 from ..errors import SlscanError
 from ..parallel import map_tasks
-from ..rectify import remap_decoded, remap_stack
+from ..rectify import rect_lookup, remap_decoded, remap_stack
 from ..store import open_store, output_store
 from .decode import MAPS
 
@@ -21,22 +22,49 @@ STAGE = "rectify"
 CARRIED = tuple(MAPS) + ("white",)
 
 
-def _rectify_pose(index, decode, calibrate, ingest, tmp_store, with_frames):
+# (calibrate store, its digest, camera) -> (map_x, map_y, rect_lookup): built once per camera
+# and process, shared by the pose tasks of a run (threads). Only one calibration's entries are
+# kept (a distributed worker serving many archives holds at most two), and run() drops them.
+_LOOKUPS: dict = {}
+_LOOKUPS_LOCK = threading.Lock()
+
+
+def _lookup(cal, calibrate: str, cam: str, raw_shape) -> tuple:
+    key = (calibrate, cal.attrs["content_digest"], cam)
+    with _LOOKUPS_LOCK:
+        if any(k[:2] != key[:2] for k in _LOOKUPS):
+            _LOOKUPS.clear()
+        entry = _LOOKUPS.setdefault(key, {"lock": threading.Lock()})
+    with entry["lock"]:   # one build per camera; the other camera builds beside it
+        if "value" not in entry:
+            mx, my = cal[f"{cam}/map_x"][...], cal[f"{cam}/map_y"][...]
+            entry["value"] = (mx, my, rect_lookup(mx, my, raw_shape))
+        return entry["value"]
+
+
+def _rectify_camera(item, decode, calibrate, ingest, tmp_store, with_frames):
+    """Remap one camera of one pose; one task (two per pose keep both cores busy)."""
+    index, cam = item
     dec = zarr.open_group(decode, mode="r")
     cal = zarr.open_group(calibrate, mode="r")
     out = zarr.open_group(tmp_store, mode="r+")
-    rectified = {}
-    for cam in CAMERAS:
-        mx, my = cal[f"{cam}/map_x"][...], cal[f"{cam}/map_y"][...]
-        maps = {name: dec[f"{cam}/{name}"][index] for name in CARRIED}
-        rect = rectified[cam] = remap_decoded(maps, mx, my)
-        for name in CARRIED:
-            out[f"{cam}/{name}"][index] = rect[name]
-        if with_frames:
-            ing = zarr.open_group(ingest, mode="r")
-            out[f"{cam}/frames"][index] = remap_stack(ing[f"{cam}/frames"][index], mx, my)
-    check = epipolar_check(rectified["left"], rectified["right"],
-                           {"P1": cal["P1"][...], "P2": cal["P2"][...]})
+    maps = {name: dec[f"{cam}/{name}"][index] for name in CARRIED}
+    mx, my, lookup = _lookup(cal, calibrate, cam, maps["reason"].shape)
+    rect = remap_decoded(maps, mx, my, lookup=lookup)
+    for name in CARRIED:
+        out[f"{cam}/{name}"][index] = rect[name]
+    if with_frames:
+        ing = zarr.open_group(ingest, mode="r")
+        out[f"{cam}/frames"][index] = remap_stack(ing[f"{cam}/frames"][index], mx, my)
+    return index
+
+
+def _check_pose(index, calibrate, tmp_store):
+    """The epipolar check of one rectified pose, from the labels just written."""
+    cal = zarr.open_group(calibrate, mode="r")
+    out = zarr.open_group(tmp_store, mode="r")
+    maps = [{k: out[f"{cam}/{k}"][index] for k in ("col_index", "row_index", "reason")} for cam in CAMERAS]
+    check = epipolar_check(*maps, {"P1": cal["P1"][...], "P2": cal["P2"][...]})
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in check.items()}
 
 
@@ -67,9 +95,16 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                 w.create(f"{cam}/frames", (len(poses), f.shape[1], h, wd), f.dtype,
                          ("pose", "frame", "y", "x"), "DN", chunks=(1, 1, h, wd),
                          description="frames on the rectified grid (paper mode's SSD)")
-        checks = map_tasks(partial(_rectify_pose, decode=inputs["decode"], calibrate=inputs["calibrate"],
-                          ingest=inputs["ingest"], tmp_store=str(w.root.store.root),
-                          with_frames=with_frames), range(len(poses)))
+        tmp = str(w.root.store.root)
+        try:
+            map_tasks(partial(_rectify_camera, decode=inputs["decode"], calibrate=inputs["calibrate"],
+                              ingest=inputs["ingest"], tmp_store=tmp, with_frames=with_frames),
+                      [(i, cam) for i in range(len(poses)) for cam in CAMERAS], what="pose cameras")
+        finally:
+            with _LOOKUPS_LOCK:
+                _LOOKUPS.clear()
+        checks = map_tasks(partial(_check_pose, calibrate=inputs["calibrate"], tmp_store=tmp),
+                           range(len(poses)), what="epipolar checks")
         w.set_attrs(epipolar=dict(zip(poses, checks)))
         _judge_epipolar(poses, checks, attrs["failed_poses"])
 

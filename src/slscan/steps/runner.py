@@ -12,6 +12,7 @@ from pathlib import Path
 import yaml
 
 from ..errors import SlscanError
+from ..parallel import reuse_freed_memory
 
 log = logging.getLogger("slscan")
 
@@ -83,6 +84,7 @@ def stage_main(name: str, run, inputs, outputs, smk=None, doc: str = "", argv=No
         handlers.append(logging.FileHandler(logfile, mode="w"))
     logging.basicConfig(level=logging.INFO, format=f"%(levelname)s {name}: %(message)s",
                         handlers=handlers, force=True)
+    reuse_freed_memory()
     try:
         run(ins, outs, params)
     except SlscanError as e:

@@ -38,7 +38,8 @@ def _triangulate_pose(index, fill, fine, rectify, Q, R1, tmp_store, clouds_dir, 
     out["normals"][index] = normals
     out["depth"][index] = points[..., 2]
     out["filled"][index] = filled
-    keep = np.isfinite(points).all(axis=-1) & np.isfinite(normals).all(axis=-1)
+    # a normal is NaN wherever its point is; a component sum is finite only where all are
+    keep = np.isfinite(normals[..., 0] + normals[..., 1] + normals[..., 2])
     if not include_filled:
         keep &= ~filled
     white = rect["left/white"][index]
