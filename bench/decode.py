@@ -8,7 +8,10 @@ Parts:
     lit) and that the decoder does not call saturated (a sensor limit: the fraction is
     reported), more than one camera px from a stripe boundary, the fraction with the true stripe index, the
     RMS and 99th percentile of the continuous coordinate error, and how often the shadow
-    mask agrees with the projector's true visibility (all pixels).
+    mask agrees with the projector's true visibility (all pixels). Of those with a valid
+    index: the fraction with a coordinate, the ones without counted per cause (the rule
+    whose relaxation gives them one), and the accuracy of the extrapolated coordinates
+    apart from the interpolated ones.
   * speed: one paper-resolution camera (3856 x 2764, 30 frames uint8, from memory): wall
     and CPU time of decode (indices, masks and both continuous coordinates) with 2 threads,
     and the peak memory it allocates (tracemalloc).
@@ -79,6 +82,51 @@ def score(dec, pset, true_u, true_v, seen, lit) -> dict:
     return row
 
 
+# Relaxing one rule at a time, in this order, tells which rule left a valid-index pixel
+# without a coordinate (a pixel that several relaxations recover counts for the first)
+CAUSES = [
+    ("mixed pixel (max_amplitude_step)", {"max_amplitude_step": None}),
+    ("crossing rejected (max_amplitude_change)", {"max_amplitude_change": None}),
+    ("one boundary (extrapolate=False; or beyond its limits)",
+     {"extrapolate": True, "max_extrapolation_px": 1e9, "max_extrapolation_curvature": 1e9}),
+]
+OTHER = "other (no two whole stripes beyond, stripe twice in a line, outside its stripe)"
+
+
+def coverage(frames, pset, dec, true_u, true_v, seen) -> dict:
+    """Why valid-index pixels (seen, far from boundaries) have no coordinate, counted per
+    cause; and the accuracy of the interpolated coordinates apart from those that the
+    limited extrapolation (``extrapolate=True``, off by default) would add."""
+    row = {}
+    plain = decode(frames, pset, extrapolate=False)
+    extra = decode(frames, pset, extrapolate=True)
+    relaxed = [decode(frames, pset, **kw) for _, kw in CAUSES]
+    for ax, true, name in (("x", true_u, "col"), ("y", true_v, "row")):
+        if (ax == "y" and not pset.bits_y) or true is None:
+            continue
+        far = seen & far_from_edges(true, pset, ax) & (dec[name + "_index"] >= 0)
+        coord = dec[name + "_coord"]
+        missing = far & np.isnan(coord)
+        causes = {}
+        for (label, _), d in zip(CAUSES, relaxed):
+            got = missing & np.isfinite(d[name + "_coord"])
+            causes[label] = int(got.sum())
+            missing &= ~got
+        causes[OTHER] = int(missing.sum())
+        row[f"{ax}_coord_fraction_of_valid_index"] = float(np.isfinite(coord)[far].mean())
+        row[f"{ax}_no_coord_by_cause"] = causes
+        interp = far & np.isfinite(plain[name + "_coord"])
+        extrap = far & np.isfinite(extra[name + "_coord"]) & ~interp
+        row[f"{ax}_coord_fraction_with_extrapolation"] = float(
+            np.isfinite(extra[name + "_coord"])[far].mean())
+        for label, sel, c in (("interpolated", interp, plain), ("extrapolated", extrap, extra)):
+            err = np.abs(c[name + "_coord"] - true)
+            row[f"{ax}_{label}_px"] = int(sel.sum())
+            row[f"{ax}_{label}_rms_px"] = float(np.sqrt(np.mean(err[sel] ** 2))) if sel.any() else None
+            row[f"{ax}_{label}_p99_px"] = float(np.percentile(err[sel], 99)) if sel.any() else None
+    return row
+
+
 def synthetic_part() -> list:
     cases = [
         ("paper, minified, noise 1.5", make_pattern_set(), {}),
@@ -130,7 +178,8 @@ def sim_part(size) -> list:
                            & np.asarray(truth[f"{cam}/visible"][i], bool))
                     seen = lit & (dec["reason"] != reasons.SATURATED)
                     rows.append({"case": f"sim {label} {size[0]}x{size[1]}: pose {pose} {cam}",
-                                 **score(dec, pset, tu, tv, seen, lit)})
+                                 **score(dec, pset, tu, tv, seen, lit),
+                                 **coverage(frames, pset, dec, tu, tv, seen)})
     return rows
 
 
@@ -178,6 +227,29 @@ def table(rows) -> str:
     return "\n".join(lines)
 
 
+def cause_table(rows) -> str:
+    """Per simulated view and axis: the coordinate fraction of valid-index pixels, the
+    missing ones per cause, and interpolated / extrapolated accuracy."""
+    short = ["step", "change", "1 bound", "other"]
+    lines = [f"{'case':44s} ax {'coord':>7s} " + " ".join(f"{k:>7s}" for k in short)
+             + f" {'interp rms/p99':>15s} | extrapolate=True: {'coord':>6s} {'new n':>6s} {'rms/p99':>13s}"]
+    for r in rows:
+        for ax in "xy":
+            causes = r.get(f"{ax}_no_coord_by_cause")
+            if causes is None:
+                continue
+            def f(v):
+                return "-" if v is None else f"{v:.3f}"
+            lines.append(
+                f"{r['case'][-44:]:44s} {ax}  {r[f'{ax}_coord_fraction_of_valid_index']:7.4f} "
+                + " ".join(f"{n:7d}" for n in causes.values())
+                + f" {f(r[f'{ax}_interpolated_rms_px']):>7s}/{f(r[f'{ax}_interpolated_p99_px']):<7s}"
+                + f" | {'':17s} {r[f'{ax}_coord_fraction_with_extrapolation']:6.4f}"
+                + f" {r[f'{ax}_extrapolated_px']:6d} {f(r[f'{ax}_extrapolated_rms_px']):>6s}/"
+                + f"{f(r[f'{ax}_extrapolated_p99_px']):<6s}")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--skip-sim", action="store_true")
@@ -188,6 +260,9 @@ def main() -> None:
     if not args.skip_sim:
         result["accuracy"] += sim_part(args.sim_size)
     print(table(result["accuracy"]))
+    if not args.skip_sim:
+        print("\nvalid-index pixels (seen, > 1 px from a boundary) without a coordinate, per cause:")
+        print(cause_table(result["accuracy"]))
     for r in result["accuracy"]:
         if "x_index_ok" not in r:
             print(r["case"])

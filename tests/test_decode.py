@@ -103,8 +103,15 @@ def test_reasons_in_shadow_and_saturated_patch(paper_view, paper_decoded):
     inside = r[y0 + 2:y1 - 2, x0 + 2:x1 - 2]
     # all rejected; the odd pixel whose noise passes the shadow test fails its bits instead
     assert np.all(inside != reasons.VALID) and np.mean(inside == reasons.SHADOW) >= 0.99
+    # the bright patch saturates the white and every lit pattern, but against its inverse
+    # each bit is still decided (the unlit one is not clipped): right stripes, no
+    # coordinate (its crossings are clipped)
     y0, y1, x0, x1 = BRIGHT
-    assert np.all(r[y0:y1, x0:x1] == reasons.SATURATED)
+    patch = (slice(y0, y1), slice(x0, x1))
+    assert np.mean(r[patch] == reasons.VALID) >= 0.99
+    true_s = stripe_index(np.floor(paper_view["u"][patch]), PAPER.stripe_px_x)
+    assert np.mean(paper_decoded["col_index"][patch] == true_s) >= 0.99
+    assert np.isnan(paper_decoded["col_coord"][y0 + 2:y1 - 2, x0 + 2:x1 - 2]).all()
     # the shadow mask agrees with the truth almost everywhere (penumbra pixels differ)
     assert ((r == reasons.SHADOW) == ~paper_view["lit"]).mean() >= 0.99
     assert np.count_nonzero(r == reasons.VALID) / r.size >= 0.93
@@ -194,10 +201,28 @@ def test_uint16_frames_match_uint8():
     assert d["white"].dtype == np.uint16
     assert d["quality"]["saturation_dn"] == 4095
     y0, y1, x0, x1 = BRIGHT
-    assert np.all(d["reason"][y0:y1, x0:x1] == reasons.SATURATED)
+    assert np.mean(d["reason"][y0:y1, x0:x1] == reasons.VALID) >= 0.99   # see above
     sc = _scores(view, d, PAPER)
     for ax in "xy":
         assert sc[ax]["index"] >= 0.995 and sc[ax]["rms"] <= 0.1, sc
+
+
+def test_saturated_only_where_a_bit_is_undecidable(paper_view):
+    """Both pattern and inverse of a bit clipped: undecidable, SATURATED; without inverses
+    a clipped white moves the mid-level reference: SATURATED too."""
+    frames = paper_view["frames"].copy()
+    y0, y1, x0, x1 = 100, 130, 40, 80
+    for name in ("x3", "x3i"):
+        frames[PAPER.index(name), y0:y1, x0:x1] = 255
+    d = decode(frames, PAPER)
+    assert np.all(d["reason"][y0:y1, x0:x1] == reasons.SATURATED)
+    assert np.all(d["col_index"][y0:y1, x0:x1] == -1)
+    assert np.mean(d["row_reason"][y0:y1, x0:x1] == reasons.VALID) >= 0.95   # rows: fine
+    pset = make_pattern_set(inverses=False)
+    view = _view(pset)
+    d = decode(view["frames"], pset)
+    y0, y1, x0, x1 = BRIGHT
+    assert np.all(d["reason"][y0:y1, x0:x1] == reasons.SATURATED)
 
 
 def test_bands_and_threads_do_not_change_the_result(paper_view, paper_decoded):
@@ -208,17 +233,30 @@ def test_bands_and_threads_do_not_change_the_result(paper_view, paper_decoded):
         assert np.array_equal(d[k], paper_decoded[k], equal_nan=True), k
 
 
-def test_extrapolation_covers_more_within_the_stripe(paper_view, paper_decoded):
-    d = decode(paper_view["frames"], PAPER, extrapolate=True)
-    n_with = np.isfinite(d["col_coord"]).sum()
-    n_without = np.isfinite(paper_decoded["col_coord"]).sum()
+def test_limited_extrapolation_covers_more_within_the_stripe(paper_view, paper_decoded):
+    plain = paper_decoded                     # the default: no extrapolation
+    ext = decode(paper_view["frames"], PAPER, extrapolate=True)
+    n_with = np.isfinite(ext["col_coord"]).sum()
+    n_without = np.isfinite(plain["col_coord"]).sum()
     assert n_with > n_without
-    assert paper_decoded["quality"]["x"]["extrapolated_fraction_of_valid"] == 0
-    assert d["quality"]["x"]["extrapolated_fraction_of_valid"] > 0
-    # the extra pixels border shadow and saturation: worse, but never beyond their stripe
-    extra = np.isfinite(d["col_coord"]) & np.isnan(paper_decoded["col_coord"])
-    err = np.abs(d["col_coord"] - paper_view["u"])[extra & paper_view["lit"]]
-    assert np.sqrt(np.mean(err ** 2)) < PAPER.stripe_px_x / 2
+    assert plain["quality"]["x"]["extrapolated_fraction_of_valid"] == 0
+    assert ext["quality"]["x"]["extrapolated_fraction_of_valid"] > 0
+    # the extra pixels border shadow and saturation, within 2 camera px of a located
+    # boundary: worse than the interpolated ones, but far within the stripe
+    extra = np.isfinite(ext["col_coord"]) & np.isnan(plain["col_coord"])
+    err = np.abs(ext["col_coord"] - paper_view["u"])[extra & paper_view["lit"]]
+    assert np.sqrt(np.mean(err ** 2)) < 0.25
+    # and never farther than max_extrapolation_px (2) from the boundary, which lies
+    # between two pixels: another stripe at most 3 px along the row
+    s = ext["col_index"].astype(np.int32)
+    near = np.zeros(s.shape, bool)
+    for k in (1, 2, 3):
+        step = (s[:, k:] != s[:, :-k]) & (np.minimum(s[:, k:], s[:, :-k]) >= 0)
+        near[:, :-k] |= step
+        near[:, k:] |= step
+    assert near[extra].all(), (~near[extra]).sum()
+    tight = decode(paper_view["frames"], PAPER, extrapolate=True, max_extrapolation_px=1.0)
+    assert np.isfinite(tight["col_coord"]).sum() < n_with
 
 
 @pytest.mark.parametrize("frames,match", [

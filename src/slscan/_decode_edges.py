@@ -7,7 +7,10 @@ arrays). Lines are independent, so any band of lines can be computed on its own 
 Per line: find adjacent pixels whose stripes differ by one (or a few, see ``max_jump``);
 locate the zero of each changing bit's signal between them; give every pixel of a stripe
 bounded by two located crossings ``u = A + B x`` through them (one map per line and stripe: a
-stripe seen twice in one line, at a fold or an occlusion, is ambiguous and gets none).
+stripe seen twice in one line, at a fold or an occlusion, is ambiguous and gets none). A
+stripe with one located crossing (cut by a silhouette, a shadow, a mixed pixel) gets, near
+that crossing only, the parabola through it and the two crossings beyond (``extrapolate``).
+A crossing whose signal is NaN (the caller's: e.g. clipped) is not located.
 
 Stripes narrower than a camera pixel (1-px projector stripes seen at ~1 projector px per
 camera px, or a surface seen obliquely) make neighbours differ by two stripes or more. The
@@ -20,6 +23,7 @@ coordinate (on a real 1-px capture, bands of an oblique surface lost ~half their
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 
@@ -39,7 +43,8 @@ def transition_bits(n_stripes: int) -> np.ndarray:
 
 def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal, *,
                 extrapolate: bool = False, linearize: bool = True, amplitude=None,
-                max_amplitude_change: float | None = 0.5, max_jump: int = 2):
+                max_amplitude_change: float | None = 0.5, max_jump: int = 2,
+                max_extrapolation_px: float = 2.0, max_extrapolation_curvature: float = 0.1):
     """Continuous projector coordinate of every pixel of a band of lines.
 
     Parameters
@@ -67,9 +72,13 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
         adjacent stripes; 2 also locates both boundaries of a stripe that falls between two
         pixels).
     extrapolate : bool
-        Give pixels of a stripe with only one located boundary a coordinate from that
-        boundary and the slope (projector px per camera px) of the adjacent stripe, clipped
-        to the pixel's own stripe. Otherwise they get NaN.
+        Give pixels of a stripe with only one located boundary (cut by a silhouette, a
+        shadow or a rejected crossing) a coordinate from the parabola through that boundary
+        and the two beyond it, within ``max_extrapolation_px`` camera px of the boundary and
+        where the parabola's curvature term is at most ``max_extrapolation_curvature``
+        projector px (see :func:`_extrapolate`). Otherwise they get NaN.
+    max_extrapolation_px, max_extrapolation_curvature : float
+        See ``extrapolate``.
 
     Returns
     -------
@@ -85,10 +94,7 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     if int(max_jump) < 1:
         raise ValueError(f"max_jump must be at least 1, got {max_jump}")
     a, b = s[:, :-1], s[:, 1:]
-    # int16 wrap-around cannot fake a small step: stripes are < 32767 and invalid is -1
-    step = np.abs(np.subtract(b, a, dtype=np.int32))
-    gap = (step >= 1) & (step <= int(max_jump)) & (np.minimum(a, b) >= 0)
-    li, pi = np.nonzero(gap)                         # sorted by line, then position
+    li, pi = _steps(s, int(max_jump))                # sorted by line, then position
     k_count = li.size
     counts = {"crossings": int(k_count), "crossings_rejected": 0, "interpolated": 0,
               "extrapolated": 0}
@@ -142,66 +148,106 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     seg_ok = same_next & (sr == sl[nxt]) & (ec != ec[nxt]) & (xc[nxt] > xc)
     with np.errstate(divide="ignore", invalid="ignore"):
         slope = np.where(seg_ok, (uc[nxt] - uc) / (xc[nxt] - xc), np.nan)
-    prev_ok = np.zeros(k_count, bool)              # segment k-1 -> k is a whole stripe
-    prev_ok[1:] = seg_ok[:-1]
-    prev_slope = np.concatenate([[np.nan], slope[:-1]])
 
-    # One linear map u = A + B x per (line, stripe): from the stripe's two crossings, or
-    # (extrapolate) from its one located crossing and the slope of the stripe beyond it.
-    # The same stripe twice in a line (fold, occlusion) is ambiguous: no map.
+    # One linear map u = A + B x per (line, stripe), from the stripe's two crossings. The
+    # same stripe twice in a line (fold, occlusion) is ambiguous: no map.
     width = edges.size                             # table columns: stripe s at s + 1, 0 = none
-    interp_key = li[seg_ok] * width + sr[seg_ok] + 1
-    cands = [(interp_key, uc[seg_ok] - xc[seg_ok] * slope[seg_ok], slope[seg_ok])]
-    if extrapolate:
-        right = ~seg_ok & prev_ok                  # stripe right of crossing k, slope of k-1 -> k
-        left = ~prev_ok & seg_ok                   # stripe left of crossing k, slope of k -> k+1
-        cands.append((li[right] * width + sr[right] + 1,
-                      uc[right] - xc[right] * prev_slope[right], prev_slope[right]))
-        cands.append((li[left] * width + sl[left] + 1,
-                      uc[left] - xc[left] * slope[left], slope[left]))
     size = n_lines * width
+    interp_key = li[seg_ok] * width + sr[seg_ok] + 1
     n_interp = np.bincount(interp_key, minlength=size)
+    ok = n_interp[interp_key] == 1
+    key = interp_key[ok]
     tab_a = np.full(size, np.nan, np.float32)
     tab_b = np.zeros(size, np.float32)
-    # the u range a map may give: its stripe (+- float slack), or for an extrapolated map up
-    # to one stripe beyond, to reach the stripe's far end (clipped back to the stripe below)
+    tab_a[key] = (uc[seg_ok] - xc[seg_ok] * slope[seg_ok])[ok]
+    tab_b[key] = slope[seg_ok][ok]
+    # the u range a map may give: its stripe, +- float slack
+    stripe_lo, stripe_hi = edges[:-1], edges[1:]
     tab_lo = np.full(size, np.nan, np.float32)
     tab_hi = np.full(size, np.nan, np.float32)
-    stripe_lo, stripe_hi = edges[:-1], edges[1:]
+    st = key % width - 1
+    tab_lo[key], tab_hi[key] = stripe_lo[st] - _ROUNDING, stripe_hi[st] + _ROUNDING
 
-    def put(key, a_, b_, beyond):
-        st = key % width - 1
-        tab_a[key], tab_b[key] = a_, b_
-        slack = _ROUNDING + beyond * (stripe_hi[st] - stripe_lo[st])
-        tab_lo[key], tab_hi[key] = stripe_lo[st] - slack, stripe_hi[st] + slack
-
-    ok = n_interp[interp_key] == 1
-    put(interp_key[ok], cands[0][1][ok], cands[0][2][ok], 0.0)
-    extrap_key = np.zeros(0, np.int64)
-    if extrapolate:
-        ekey = np.concatenate([c[0] for c in cands[1:]])
-        n_ext = np.bincount(ekey, minlength=size)
-        ok = (n_ext[ekey] == 1) & (n_interp[ekey] == 0)
-        extrap_key = ekey[ok]
-        put(extrap_key, np.concatenate([c[1] for c in cands[1:]])[ok],
-            np.concatenate([c[2] for c in cands[1:]])[ok], 1.0)
-
-    idx = np.add(s, (np.arange(n_lines, dtype=np.int32) * width + 1)[:, None], dtype=np.int32)
+    # intp indices: np.take converts any other index dtype to it on every call
+    idx = np.add(s, (np.arange(n_lines, dtype=np.intp) * width + 1)[:, None], dtype=np.intp)
     x = np.arange(n, dtype=np.float32)
     u = np.take(tab_a, idx) + x * np.take(tab_b, idx)
     inside = (u >= np.take(tab_lo, idx)) & (u <= np.take(tab_hi, idx))   # NaN: outside
     np.copyto(coord, u, where=inside)
-    n_done = int(np.count_nonzero(inside))
-    n_ext_px = 0
-    if extrap_key.size:
-        is_ext = np.zeros(size, bool)
-        is_ext[extrap_key] = True
-        ext = inside & np.take(is_ext, idx)
-        st = s[ext]
-        coord[ext] = np.clip(coord[ext], stripe_lo[st], stripe_hi[st])
-        n_ext_px = int(np.count_nonzero(ext))
-    counts.update(interpolated=n_done - n_ext_px, extrapolated=n_ext_px)
+    counts["interpolated"] = int(np.count_nonzero(inside))
+    if extrapolate:
+        counts["extrapolated"] = _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr,
+                                              seg_ok, width, max_extrapolation_px,
+                                              max_extrapolation_curvature)
     return coord, counts
+
+
+def _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr, seg_ok, width,
+                 max_px, max_curvature) -> int:
+    """Fill (in place) pixels of stripes with one located crossing; returns their count.
+
+    The map is the parabola through that crossing and the two crossings beyond it (two
+    whole stripes), evaluated within ``max_px`` camera px of the crossing, and only where
+    its curvature term ``|c (x - x0) (x - x1)|`` stays within ``max_curvature`` projector
+    px (where the straight and the curved extrapolations disagree by more, neither can be
+    trusted) and the result within the pixel's own stripe.
+    """
+    k_count = li.size
+    prev_ok = np.zeros(k_count, bool)
+    prev_ok[1:] = seg_ok[:-1]
+    # stripe right of crossing k unbounded, the two stripes left of it whole; or mirrored
+    right = ~seg_ok & prev_ok & np.concatenate([[False], prev_ok[:-1]])
+    left = ~prev_ok & seg_ok & np.concatenate([seg_ok[1:], [False]])
+    ekey = li * width + np.where(right, sr, sl) + 1
+    use = right | left
+    n_ext = np.bincount(ekey[use], minlength=n_interp.size)
+    use &= (n_ext[ekey] == 1) & (n_interp[ekey] == 0)
+    e = np.flatnonzero(use)
+    if e.size == 0:
+        return 0
+    step = np.where(right[e], -1, 1)
+    p1, p2 = e + step, e + 2 * step
+    x0, u0, x1 = xc[e], uc[e], xc[p1]
+    d01 = (uc[p1] - u0) / (x1 - x0)
+    c = ((uc[p2] - uc[p1]) / (xc[p2] - x1) - d01) / (xc[p2] - x0)
+    # the candidate pixels: from the crossing's nearer pixel on, ceil(max_px) + 2 towards the
+    # stripe (the stripe test below drops the first where it is the other stripe's); sparse:
+    # no pass over the band
+    n = s.shape[1]
+    reach = np.arange(int(min(np.ceil(max_px), n)) + 2)
+    first = np.where(right[e], np.floor(x0), np.ceil(x0)).astype(np.intp)
+    xx = first[:, None] - step[:, None] * reach[None, :]
+    dx = xx - x0[:, None]
+    near = (np.abs(dx) <= max_px) & (xx >= 0) & (xx < n)
+    which, _ = np.nonzero(near)
+    yy, xx, dx = li[e][which], xx[near], dx[near]
+    near = (s[yy, xx] == np.where(right, sr, sl)[e][which]) & np.isnan(coord[yy, xx])
+    which, yy, xx, dx = which[near], yy[near], xx[near], dx[near]
+    bend = c[which] * dx * (xx - x1[which])
+    u = u0[which] + dx * d01[which] + bend
+    st = s[yy, xx]
+    ok = ((np.abs(bend) <= max_curvature) & (u >= edges[st] - _ROUNDING)
+          & (u <= edges[st + 1] + _ROUNDING))
+    coord[yy[ok], xx[ok]] = np.clip(u[ok], edges[st[ok]], edges[st[ok] + 1])
+    return int(np.count_nonzero(ok))
+
+
+def _steps(s, max_jump: int):
+    """(line, pos) of the valid neighbours ``pos``, ``pos + 1`` whose stripes differ by 1 to
+    ``max_jump``, sorted by line, then position.
+
+    OpenCV kernels (4x faster than numpy here: this runs over every pixel twice); |b - a|
+    saturates at 32767 in int16, which only -1 (invalid, excluded) could reach.
+    """
+    gap = cv2.inRange(cv2.absdiff(s[:, 1:], s[:, :-1]), 1, max_jump)
+    valid = cv2.compare(s, 0, cv2.CMP_GE)
+    cv2.bitwise_and(gap, valid[:, :-1], dst=gap)
+    cv2.bitwise_and(gap, valid[:, 1:], dst=gap)
+    pts = cv2.findNonZero(gap)                   # (x, y) points in row-major order
+    if pts is None:
+        return np.zeros(0, np.intp), np.zeros(0, np.intp)
+    pts = pts.reshape(-1, 2)
+    return pts[:, 1].astype(np.intp), pts[:, 0].astype(np.intp)
 
 
 def _boundaries(li, pi, sa, sb):

@@ -18,9 +18,14 @@ Crossings where ``W - B`` changes by more than ``max_amplitude_change`` over the
 around them (shadow or depth edges) are not used, and pixels whose ``W - B`` differs by
 more than ``max_amplitude_step`` from a neighbour along the axis (mixed pixels at depth
 and shading edges) get no coordinate (their index stays). A stripe with only one located boundary
-(next to a shadow, a silhouette, a jump) gets no coordinate by default: on the simulated
-vessel, extrapolating with the neighbour stripe's slope (``extrapolate=True``, clipped to
-the stripe) had errors of 0.5-1 projector px at silhouettes, against ~0.03 px RMS inside.
+(cut by a silhouette, a shadow, a mixed pixel or a rejected crossing) gets no coordinate by
+default. With ``extrapolate=True`` it gets the parabola through that boundary and the two
+beyond it, only within ``max_extrapolation_px`` camera px of the boundary and where the
+parabola's bend (its difference from the straight extrapolation) is under
+``max_extrapolation_curvature`` projector px. Off by default: on the simulated vessel (these
+pixels lie at the grazing end caps) it adds 0.5-1 % of the valid pixels at ~0.09 px RMS
+(p99 ~0.3; the interpolated ones: ~0.03 / 0.12), but on the real statue capture 1 in 8 of
+the points it added lay > 5 mm off their local plane (depth edges): worse than no point.
 
 Validity, per pixel (codes of :mod:`slscan.reasons`):
 
@@ -29,8 +34,12 @@ Validity, per pixel (codes of :mod:`slscan.reasons`):
   the max / min of the n code frames); or, within 2 px of such a pixel, ``W - B`` below
   ``penumbra`` times the maximum of its 5 x 5 neighbourhood (the edge of a shadow, lit by
   light blurred in from its neighbours, whose code it would read).
-* SATURATED: the white frame (or, without one, the brightest pattern frame) at the sensor's
-  maximum.
+* SATURATED: some bit is undecidable by clipping: its pattern and its inverse both at the
+  sensor's maximum, or (a bit without inverse, read against (W + B) / 2) the white. A
+  saturated white alone is not: the lit one of P / I clips, the other does not, and
+  ``P > I`` still holds (on the simulated shiny bracket all 30 801 such pixels far from a
+  boundary had the right stripe; before, they were all rejected). Their crossings use
+  ``P + I - 2 B`` (= W - B) to normalise the signal, and none where P or I is clipped.
 * LOW_CONTRAST: a bit is *unsure* where ``|P - reference| < max(n_sigma * noise_d,
   min_modulation * amplitude)``, the amplitude being the pixel's own ``W - B`` (half of it
   against the (W + B) / 2 reference). A pixel next to a stripe boundary always has one
@@ -43,9 +52,9 @@ Validity, per pixel (codes of :mod:`slscan.reasons`):
 * INCONSISTENT: the stripe differs by more than ``neighbour_tol`` from the 3 x 3 median of
   the valid codes, or the pixel has fewer than two valid 8-neighbours.
 
-``reason`` holds the shared reasons and the column code's; the row code's own failures only
-invalidate ``row_index`` / ``row_coord`` (matching needs the columns; rows are a check), and
-are in the extra output ``row_reason``.
+``reason`` holds the shared reason (SHADOW) and the column code's; the row code's own
+failures only invalidate ``row_index`` / ``row_coord`` (matching needs the columns; rows are
+a check), and are in the extra output ``row_reason``.
 
 The noise (DN, one frame) is estimated from the data: pattern + inverse = W + B whatever
 the blur, so ``(P_a + I_a) - (P_b + I_b)`` over a subsample of rows is pure noise (robust
@@ -68,6 +77,7 @@ Bands run on ``threads`` threads (numpy and OpenCV release the GIL).
 
 from __future__ import annotations
 
+import functools
 import math
 from concurrent.futures import ThreadPoolExecutor
 
@@ -88,7 +98,10 @@ DEFAULTS = {
     "saturation": None,       # DN; None: 255 (uint8), else the smallest 2**n - 1 >= data max
     "noise": None,            # DN per frame; None: estimated from the frames
     "neighbour_tol": None,    # stripes; None: from the data (1 unless stripes < 2 px)
-    "extrapolate": False,     # coordinate also for stripes with one located boundary
+    "extrapolate": False,     # coordinate also for stripes with one located boundary ...
+    "max_extrapolation_px": 2.0,  # ... within this many camera px of it (farther: errors
+                                  # grew ~0.05 projector px per camera px on the vessel) ...
+    "max_extrapolation_curvature": 0.1,  # ... where the parabola bends less (projector px)
     "linearize_edges": True,  # locate crossings on atanh of the signal (blurred-step model)
     "max_amplitude_change": 0.5,  # skip crossings where W - B changes more (relative)
     "max_amplitude_step": 0.3,    # no coordinate where W - B steps more to a neighbour
@@ -122,15 +135,15 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
         Stripe index, -1 where invalid (row_index -1 everywhere without a row code).
     col_coord, row_coord : float32
         Continuous projector column u / row v in projector px (pixel i covers [i, i+1)),
-        NaN where invalid or where the two boundaries of the pixel's stripe along its row
-        (column) were not both located (see ``extrapolate``).
+        NaN where invalid or where the boundaries of the pixel's stripe along its row
+        (column) were not located (one is enough near it, see ``extrapolate``).
     contrast : float32
         ``white - black`` in DN.
     reason : uint8
         0 valid, else SHADOW, SATURATED, LOW_CONTRAST, OUT_OF_RANGE, INCONSISTENT (the column
         code's; see the module docstring).
     row_reason : uint8
-        The same for the row code (SHADOW/SATURATED shared).
+        The same for the row code (SHADOW shared; SATURATED per code, see above).
     white : frames' dtype
         The white frame, or the per-pixel maximum of the pattern frames without one.
 
@@ -331,6 +344,16 @@ def _mad_sigma(r: np.ndarray) -> float:
     return float(np.sqrt(np.mean(core * core))) / 0.997 if core.size else coarse
 
 
+def _sort_key(level: np.ndarray) -> np.ndarray:
+    """``level`` itself, or (same order, ties included) ``4 level`` as uint16 where that is
+    exact: the levels are means of 2 or 4 integer frames, and numpy's stable sort of 16-bit
+    integers is a radix sort, ~10x faster than sorting the floats."""
+    q = level * np.float32(4.0)
+    if q.size and float(q.max()) < 65536 and float(q.min()) >= 0 and np.array_equal(q, np.rint(q)):
+        return q.astype(np.uint16)
+    return level
+
+
 class NoiseModel:
     """Noise of one frame as a function of its level: ``sigma(m)**2 = a + b m`` (DN).
 
@@ -344,9 +367,14 @@ class NoiseModel:
 
     def sigma(self, level):
         """sigma (DN) at mean level(s) ``level`` (DN); float or float32 array."""
-        var = self.a + self.b * np.asarray(level, np.float32)
-        out = np.sqrt(np.maximum(var, np.float32(_QUANT_VAR)))
-        return float(out) if out.ndim == 0 else out
+        level = np.asarray(level, np.float32)
+        if level.ndim == 0:
+            return float(np.sqrt(max(np.float32(self.a + self.b * level), np.float32(_QUANT_VAR))))
+        # in place: one temporary for a band instead of four (same float32 operations)
+        var = np.multiply(level, np.float32(self.b))
+        var += np.float32(self.a)
+        np.maximum(var, np.float32(_QUANT_VAR), out=var)
+        return np.sqrt(var, out=var)
 
     def as_dict(self) -> dict:
         return {"a_dn2": self.a, "b_dn": self.b, "level_dn": self.level}
@@ -366,18 +394,25 @@ def _estimate_noise(frames: np.ndarray, plan: _Plan, sat: float) -> NoiseModel:
     sigma for all would hide the dark parts' codes.
     """
     rows = _sample_rows(frames.shape[1])
-    sub = frames[:, rows].astype(np.float32)
-    ok = np.all(sub < sat, axis=0)
-    sums = [sub[plan.pos[ax][k]] + sub[plan.inv[ax][k]]
-            for ax in plan.axes for k in range(len(plan.pos[ax])) if plan.inv[ax][k] >= 0]
-    if len(sums) >= 2:
+    raw = frames[:, rows]
+    ok = np.all(raw < sat, axis=0)           # on the integers: no float copy of every frame
+
+    def sub(i):
+        return raw[i].astype(np.float32)
+
+    pairs = [(plan.pos[ax][k], plan.inv[ax][k])
+             for ax in plan.axes for k in range(len(plan.pos[ax])) if plan.inv[ax][k] >= 0]
+    if len(pairs) >= 2:
         # the two coarsest pairs: their sums are least affected by sensor nonlinearity;
         # each sum holds two frames of mean level (sum / 2)
-        res, level, scale = (sums[-1] - sums[-2])[ok], ((sums[-1] + sums[-2]) / 4.0)[ok], 2.0
-    elif len(sums) == 1 and plan.i_white is not None and plan.i_black is not None:
-        wb = sub[plan.i_white] + sub[plan.i_black]
-        res, level, scale = (sums[0] - wb)[ok], ((sums[0] + wb) / 4.0)[ok], 2.0
+        s1, s2 = (sub(i) + sub(j) for i, j in pairs[-2:])
+        res, level, scale = (s2 - s1)[ok], ((s2 + s1) / 4.0)[ok], 2.0
+    elif len(pairs) == 1 and plan.i_white is not None and plan.i_black is not None:
+        s0 = sub(pairs[0][0]) + sub(pairs[0][1])
+        wb = sub(plan.i_white) + sub(plan.i_black)
+        res, level, scale = (s0 - wb)[ok], ((s0 + wb) / 4.0)[ok], 2.0
     else:
+        sub = raw.astype(np.float32)
         white = sub[plan.i_white] if plan.i_white is not None else sub[plan.code_frames].max(axis=0)
         black = sub[plan.i_black] if plan.i_black is not None else sub[plan.code_frames].min(axis=0)
         lit = ok & (white - black > 0.25 * np.percentile(white - black, 90))
@@ -391,16 +426,22 @@ def _fit_noise(res, level, scale, n_bins: int = 12) -> NoiseModel:
     """``sigma**2 = a + b level`` from residuals ``res`` (= ``scale`` x one frame's noise)."""
     if res.size == 0:
         return NoiseModel(_QUANT_VAR, 0.0, 0.0)
+    # bins of level: one stable sort makes each bin a slice, its members in their original
+    # order (so the sums below are the same as over a boolean selection)
+    order = np.argsort(_sort_key(level), kind="stable")
+    level, res = level[order], res[order]
     edges = np.unique(np.percentile(level, np.linspace(0, 100, n_bins + 1)))
-    which = np.clip(np.searchsorted(edges, level, "right") - 1, 0, max(edges.size - 2, 0))
+    n_k = max(edges.size - 1, 1)
+    # bin k: edges[k] <= level < edges[k + 1]; the last bin also takes level >= edges[-1]
+    bounds = np.searchsorted(level, edges[1:n_k], "left")
+    starts, ends = np.concatenate([[0], bounds]), np.concatenate([bounds, [level.size]])
     m, var, cnt = [], [], []
-    for k in range(max(edges.size - 1, 1)):
-        sel = which == k
-        if sel.sum() < 50:
+    for a, b in zip(starts, ends):
+        if b - a < 50:
             continue
-        m.append(float(np.median(level[sel])))
-        var.append((_mad_sigma(res[sel]) / scale) ** 2)
-        cnt.append(float(sel.sum()))
+        m.append(float(np.median(level[a:b])))
+        var.append((_mad_sigma(res[a:b]) / scale) ** 2)
+        cnt.append(float(b - a))
     median_level = float(np.median(level))
     if len(m) < 2:
         return NoiseModel(max((_mad_sigma(res) / scale) ** 2, _QUANT_VAR), 0.0, median_level)
@@ -468,11 +509,13 @@ def _amplitude_steps(amp, step, axis) -> np.ndarray:
     else:
         most[1:] = d
         np.maximum(most[:-1], d, out=most[:-1])
-    return cv2.compare(most, cv2.multiply(amp, step), cv2.CMP_GT)
+    return cv2.compare(most, _scale(amp, step), cv2.CMP_GT)
 
 
 def _edge_params(p) -> dict:
     return {"extrapolate": p["extrapolate"], "linearize": p["linearize_edges"],
+            "max_extrapolation_px": float(p["max_extrapolation_px"]),
+            "max_extrapolation_curvature": float(p["max_extrapolation_curvature"]),
             "max_amplitude_change": p["max_amplitude_change"], "max_jump": int(p["max_jump"])}
 
 
@@ -491,42 +534,58 @@ def _decode_rows(ctx: _Context, a0, a1):
     # (the data are integers: d < t  <=>  d < ceil(t))
     sigma = ctx.model.sigma(cv2.addWeighted(white, 0.5, black, 0.5, 0.0, dtype=cv2.CV_32F))
 
-    def dn(x):
-        return np.ceil(np.minimum(x, np.iinfo(amp.dtype).max)).astype(amp.dtype)
+    def dn(x):                                   # x: a float32 temporary, used in place
+        np.minimum(x, np.iinfo(amp.dtype).max, out=x)
+        return np.ceil(x, out=x).astype(amp.dtype)
 
-    shared = cv2.bitwise_and(cv2.compare(white, ctx.sat, cv2.CMP_GE), reasons.SATURATED)
+    shared = np.zeros(amp.shape, np.uint8)      # SHADOW; saturation is per bit (below)
     dark = cv2.compare(amp, dn(ctx.shadow_k * sigma), cv2.CMP_LT)
     if p["penumbra"]:
         # penumbra: much darker than the brightest pixel within 2 px AND within 2 px of a
         # shadow (a dark but lit surface, e.g. at grazing incidence, is not a penumbra)
         k5 = np.ones((5, 5), np.uint8)
         local_max = cv2.dilate(amp, k5, borderType=cv2.BORDER_REPLICATE)
-        penumbra = cv2.compare(amp, cv2.multiply(local_max, p["penumbra"]), cv2.CMP_LT)
+        penumbra = cv2.compare(amp, _scale(local_max, p["penumbra"]), cv2.CMP_LT)
         cv2.bitwise_and(penumbra, cv2.dilate(dark, k5, borderType=cv2.BORDER_REPLICATE), dst=penumbra)
         cv2.bitwise_or(dark, penumbra, dst=dark)
     np.copyto(shared, reasons.SHADOW, where=dark > 0)
     mid = None
     # unsure-bit thresholds: against the inverse the amplitude is white - black and the
     # difference has the noise of two frames; against the mid-level, half and sqrt(1.5)
-    thr_inv = cv2.max(cv2.multiply(amp, p["min_modulation"]), dn(p["n_sigma"] * math.sqrt(2.0) * sigma))
-    thr_mid = cv2.max(cv2.multiply(amp, 0.5 * p["min_modulation"]),
-                      dn(p["n_sigma"] * math.sqrt(1.5) * sigma))
+    thr_inv = cv2.max(_scale(amp, p["min_modulation"]), dn(p["n_sigma"] * math.sqrt(2.0) * sigma))
+    # Saturation, per bit: against its inverse a bit is still decided where one of P / I is
+    # clipped and the other not (a saturated white only means the lit one is clipped); it
+    # is undecidable where both are. Against (W + B) / 2, a clipped white moves the
+    # reference: undecidable. Frames with no clipped pixel in the band are skipped.
+    clipped_frame = [cv2.minMaxLoc(f[i])[1] >= ctx.sat for i in range(f.shape[0])]
+    white_clipped = cv2.compare(white, ctx.sat, cv2.CMP_GE)
     s_out, r_out = {}, {}
     for ax in plan.axes:
         wide = plan.lut[ax].dtype != np.uint8
         g = [np.zeros(amp.shape, np.uint8), np.zeros(amp.shape, np.uint8)]   # low, high byte
         weak = [np.zeros(amp.shape, np.uint8), np.zeros(amp.shape, np.uint8)]
+        clip = np.zeros(amp.shape, np.uint8)        # 255: some bit undecidable by saturation
         for k, (ip, ii) in enumerate(zip(plan.pos[ax], plan.inv[ax])):
             if ii >= 0:
                 ref, thr = f[ii], thr_inv
             else:
-                if mid is None:
+                if mid is None:               # only for bits without an inverse
                     mid = cv2.addWeighted(white, 0.5, black, 0.5, 0.0)
+                    thr_mid = cv2.max(_scale(amp, 0.5 * p["min_modulation"]),
+                                      dn(p["n_sigma"] * math.sqrt(1.5) * sigma))
                 ref, thr = mid, thr_mid
             bit = 1 << (k % 8)
             cv2.bitwise_or(g[k // 8], cv2.bitwise_and(cv2.compare(f[ip], ref, cv2.CMP_GT), bit),
                            dst=g[k // 8])
             unsure = cv2.compare(cv2.absdiff(f[ip], ref), thr, cv2.CMP_LT)
+            both = None
+            if ii < 0:
+                both = white_clipped
+            elif clipped_frame[ip] and clipped_frame[ii]:
+                both = cv2.bitwise_and(cv2.compare(f[ip], ctx.sat, cv2.CMP_GE),
+                                       cv2.compare(f[ii], ctx.sat, cv2.CMP_GE))
+            if both is not None:
+                cv2.bitwise_or(clip, both, dst=clip)
             cv2.bitwise_or(weak[k // 8], cv2.bitwise_and(unsure, bit), dst=weak[k // 8])
         lut = plan.lut[ax]
         if wide:
@@ -537,6 +596,9 @@ def _decode_rows(ctx: _Context, a0, a1):
             wk = weak[0]
             s = cv2.LUT(g[0], lut)
         r = shared.copy()
+        # a clipped bit is not "near the boundary": the pixel may lie anywhere its light
+        # clips both, so even a boundary bit clipped is SATURATED
+        np.copyto(r, reasons.SATURATED, where=(r == 0) & (clip > 0))
         np.copyto(r, reasons.LOW_CONTRAST, where=(r == 0) & _unsure_beyond_edges(
             s, wk, plan.edge_bits[ax], ctx.both_edges.get(ax, False)))
         np.copyto(r, reasons.OUT_OF_RANGE, where=(r == 0) & (s == np.iinfo(lut.dtype).max))
@@ -556,11 +618,28 @@ def _unsure_beyond_edges(s, weak, edge_bits, both: bool) -> np.ndarray:
     can be near both boundaries of its stripe and both their bits unsure; any other unsure
     bit means the code cannot be trusted.
     """
-    allowed = edge_bits[s]                       # s may be the sentinel: then no bit allowed
+    # s may be the sentinel: then no bit allowed
+    allowed = cv2.LUT(s, edge_bits) if s.dtype == np.uint8 else edge_bits[s]
     extra = (weak & ~allowed) != 0
     if not both:
         extra |= (weak & (weak - 1)) != 0        # more than one unsure bit
     return extra
+
+
+def _scale(a, k: float) -> np.ndarray:
+    """``cv2.multiply(a, k)``: ``a * k`` rounded and saturated to ``a``'s dtype.
+
+    For uint8, a 256-entry table of exactly that, applied with cv2.LUT: the scalar product
+    takes OpenCV's slow path (~2 ms per megapixel, against 0.3 for the table).
+    """
+    if a.dtype == np.uint8:
+        return cv2.LUT(a, _scale_table(float(k)))
+    return cv2.multiply(a, float(k))
+
+
+@functools.lru_cache(maxsize=16)
+def _scale_table(k: float) -> np.ndarray:
+    return cv2.multiply(np.arange(256, dtype=np.uint8), k).reshape(256)
 
 
 def _reduce(op, arrays):
@@ -582,7 +661,18 @@ def _signal(ctx: _Context, out, ax, y, x, bit):
     a = out["contrast"][y, x]
     has = inv >= 0
     if has.all():
-        return (fp - frames[inv, y, x]) / a
+        fi = frames[inv, y, x]
+        sig = (fp - fi) / a
+        white = out["white"][y, x]
+        hot = white >= ctx.sat
+        if hot.any():
+            # a clipped white understates W - B; P + I = W + B holds where neither is
+            # clipped (else the crossing moves: no signal, NaN)
+            h_p, h_i = fp[hot], fi[hot].astype(np.float32)
+            black = white[hot].astype(np.float32) - a[hot]
+            sig[hot] = np.where((h_p < ctx.sat) & (h_i < ctx.sat),
+                                (h_p - h_i) / (h_p + h_i - 2.0 * black), np.nan)
+        return sig
     ref = np.where(has, frames[np.where(has, inv, pos), y, x].astype(np.float32),
                    out["white"][y, x].astype(np.float32) - 0.5 * a)
     return (fp - ref) / np.where(has, a, 0.5 * a)
@@ -646,14 +736,15 @@ def _coords_y(ctx: _Context, out):
 
     def one(chunk):
         c0, c1 = chunk
-        s_t = np.ascontiguousarray(out["sy"][:, c0:c1].T)
+        # cv2.transpose: a blocked transpose, several times faster than numpy's copy of .T
+        s_t = cv2.transpose(out["sy"][:, c0:c1])
         if "step_y" in out:
-            s_t[out["step_y"][:, c0:c1].T > 0] = -1
+            np.copyto(s_t, -1, where=cv2.transpose(out["step_y"][:, c0:c1]) > 0)
         c_t, counts = line_coords(
             s_t, ctx.plan.edges["y"], ctx.plan.trans["y"],
             lambda li, pi, bit: _signal(ctx, out, "y", pi, li + c0, bit),
             amplitude=lambda li, pi: out["contrast"][pi, li + c0], **_edge_params(ctx.p))
-        coord[:, c0:c1] = c_t.T
+        coord[:, c0:c1] = cv2.transpose(c_t)
         return counts
 
     return coord, _run(one, chunks, ctx.p["threads"])

@@ -9,7 +9,7 @@ VALID = 0
 # decode, per camera
 SHADOW = 1          # white ~ black: the projector does not light this pixel
 LOW_CONTRAST = 2    # some bit's pattern/inverse difference is too small to trust
-SATURATED = 3       # white (or a pattern frame) at the sensor's maximum
+SATURATED = 3       # a bit undecidable: its pattern and inverse both clipped (the white, without inverses)
 OUT_OF_RANGE = 4    # decoded code outside the projector's stripes
 INCONSISTENT = 5    # code disagrees with its neighbours (isolated outlier)
 OUTSIDE_VIEW = 6    # rectified pixel maps outside the camera image
