@@ -27,3 +27,4 @@ merge:
   voxel_mm: null
   cloud_voxel_mm: null
   use_turntable_hint: true
+  motion: turntable   # turntable | free

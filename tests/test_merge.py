@@ -1,4 +1,4 @@
-"""Merge kernel on the simulated vessel turntable (6 poses x 60 deg, no hint).
+"""Merge kernel on the simulated vessel and bracket turntables (6 poses x 60 deg, no hint).
 
 Per-pose clouds come straight from the simulator's ground-truth depth (the points both
 cameras and the projector see) plus 0.05 mm noise, so these tests exercise registration
@@ -163,6 +163,30 @@ def test_merged_cloud_and_mesh(vessel, registered, tmp_path):
     assert not list(tmp_path.glob("*.tmp*"))
 
 
+@pytest.fixture(scope="module")
+def bracket(tmp_path_factory):
+    return truth_clouds(render_truth(tmp_path_factory.mktemp("merge"), "bracket", 6))
+
+
+def test_flat_part_on_the_turntable(bracket):
+    # A plate turned a full turn: the front views and the back views share only the thin
+    # end faces, and a plate's own plane constrains no in-plane slide. Free 6-dof poses
+    # slid by millimetres here; the turntable adjustment must hold every pose.
+    clouds, part_to_left, _ = bracket
+    res = register_poses(clouds)
+    assert res["registered"].all(), res["reasons"]
+    err = pose_errors(res["transforms"], part_to_left, clouds)
+    assert err[:, 0].max() < 0.1, err
+    assert err[:, 1].max() < 0.2, err
+    # the simulated table turns about +y (camera frame) by +60 deg per pose, so pose k
+    # maps into pose 0's frame by -60 k deg about +y (about -y: the other sign)
+    axis = np.array(res["turntable"]["axis"])
+    assert abs(abs(axis[1]) - 1.0) < 1e-4, axis
+    angles = np.sign(axis[1]) * np.array([res["turntable"]["angles_deg"][k] for k in range(6)])
+    truth = [(-60.0 * k + 180.0) % 360.0 - 180.0 for k in range(6)]
+    assert np.abs((angles - truth + 180.0) % 360.0 - 180.0).max() < 0.1, angles
+
+
 def test_bad_input():
     with pytest.raises(ValueError, match="at least 2"):
         register_poses([np.zeros((10, 3))])
@@ -172,3 +196,5 @@ def test_bad_input():
         register_poses([np.zeros((10, 3))] * 2, bogus=1)
     with pytest.raises(ValueError, match="step_deg"):
         register_poses([np.zeros((10, 3))] * 2, hint={"axis": "y"})
+    with pytest.raises(ValueError, match="motion"):
+        register_poses([np.zeros((10, 3))] * 2, motion="wobbly")

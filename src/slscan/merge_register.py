@@ -20,7 +20,13 @@ Every pose's cloud is in its own left camera frame. The steps:
    information matrices, so a pair that only constrains some directions (two views
    sharing only a flat strip) adds only those; weak turntable-prediction edges between
    consecutive poses fill in the rest.
-6. **Multi-view ICP**: each pose against the union of the others, a few sweeps.
+6. **Turntable adjustment** (``motion='turntable'``, the default): robust point-to-plane
+   ICP of every pose against every other at once, over the turntable's own parameters
+   (the axis line, one angle per pose; the steps need not be equal). A free pose slides
+   along what its overlaps leave unconstrained (a plate's plane; the thin strip a front
+   and a back view share): on the bracket that cost 0.2-0.3 mm, the turntable model
+   0.003 mm on the same clouds. ``motion='free'``: multi-view ICP instead, each pose
+   against the union of the others (for a part moved by hand, or a wobbling table).
 7. **Checks**: a pose is registered when it overlaps the union of the other registered
    poses well (fraction and RMS); the others are reported and left out, never forced in.
 
@@ -67,6 +73,8 @@ DEFAULTS = {
     "refine_iterations": 10,    # ... and ICP steps per pose and sweep
     "shared_motions": 3,        # best coarse motions of each neighbour pair tried on the others
     "max_surface_variation": 0.1,  # a pose whose points spread through a volume is unusable
+    "motion": "turntable",      # final adjustment: "turntable" (one axis, an angle per pose) or "free"
+    "turntable_iterations": 20,  # Gauss-Newton steps of the turntable adjustment
 }
 
 
@@ -796,6 +804,148 @@ def _multiview_refine(poses, nodes, ref, data, p):
     return poses
 
 
+# ----------------------------------------------------------------------------- turntable model
+
+def _perpendicular_basis(axis):
+    """Two unit vectors (3,) perpendicular to unit ``axis`` and to each other."""
+    helper = np.eye(3)[int(np.argmin(np.abs(axis)))]
+    u = np.cross(axis, helper)
+    u /= np.linalg.norm(u)
+    return u, np.cross(axis, u)
+
+
+def _turntable_poses(axis, point, angles):
+    """Pose -> reference transforms (K, 4, 4) of a turntable: rotations by ``angles`` (rad)
+    about the line through ``point`` (mm) along ``axis``."""
+    return [_screw(axis, point, np.degrees(a)) for a in angles]
+
+
+def _turntable_jacobians(axis, point, angles, centre, h=1e-6):
+    """d(twist of each pose about ``centre``)/d(parameters), (K, 6, 4 + K), by central
+    differences. Parameters: axis tilts (2, rad), axis shifts (2, mm) perpendicular to the
+    axis, then one angle (rad) per pose. A twist (w, v) moves a point X by w x (X - c) + v."""
+    u, v = _perpendicular_basis(axis)
+    k = len(angles)
+    base = [np.linalg.inv(t) for t in _turntable_poses(axis, point, angles)]
+    jac = np.zeros((k, 6, 4 + k))
+    for m in range(4 + k):
+        twists = []
+        for s in (h, -h):
+            a, p, ang = axis, point, np.array(angles, np.float64)
+            if m < 2:
+                a = axis + s * (u, v)[m]
+                a = a / np.linalg.norm(a)
+            elif m < 4:
+                p = point + s * (u, v)[m - 2]
+            else:
+                ang = ang.copy()
+                ang[m - 4] += s
+            moved = [t @ b for t, b in zip(_turntable_poses(a, p, ang), base)]
+            # the rotation vector of a near-identity R is vee((R - R^T) / 2); cv2.Rodrigues
+            # rounds rotations this small to zero
+            twists.append(np.array([np.concatenate([0.5 * (d[[2, 0, 1], [1, 2, 0]] - d[[1, 2, 0], [2, 0, 1]]),
+                                                    d[:3, :3] @ centre + d[:3, 3] - centre])
+                                    for d in moved]))
+        jac[:, :, m] = (twists[0] - twists[1]) / (2 * h)
+    return jac
+
+
+def _angles_about(axis, point, poses):
+    """Signed rotation angle (rad) about unit ``axis`` of each pose -> reference transform:
+    the angle by which it turns a vector perpendicular to the axis (``point`` unused: the
+    angle does not depend on where the line lies)."""
+    u, v = _perpendicular_basis(axis)
+    return np.array([np.arctan2(t[:3, :3] @ u @ v, t[:3, :3] @ u @ u) for t in poses])
+
+
+def _partners_among(clouds, poses, i, dist, min_cos):
+    """Every point of pose ``i`` and its nearest partner among all other poses, in the
+    reference frame: (points, partner points, partner normals, partner's pose index), only
+    the pairs within ``dist`` (mm) whose normals agree to ``min_cos``."""
+    x, xn = clouds[i].moved(poses[i])
+    best = np.full(len(x), np.inf)
+    owner = np.full(len(x), -1)
+    tgt, tnrm = np.zeros_like(x), np.zeros_like(x)
+    for j in range(len(clouds)):
+        if j == i:
+            continue
+        idx, d = clouds[j].nearest(_apply(np.linalg.inv(poses[j]), x))
+        better = d < best
+        best[better], owner[better] = d[better], j
+        tgt[better] = _apply(poses[j], clouds[j].pts[idx[better]])
+        tnrm[better] = _apply_rotation(poses[j], clouds[j].nrm[idx[better]])
+    keep = best <= dist
+    if min_cos is not None:
+        keep &= np.einsum("ij,ij->i", xn, tnrm) >= min_cos
+    return x[keep], tgt[keep], tnrm[keep], owner[keep]
+
+
+def turntable_adjust(clouds, axis, point, angles, dist, kernel, iterations=20, min_cos=None,
+                     noise_sigmas=2.5, shrink=0.7, fixed=0):
+    """All poses at once on one turntable: robust point-to-plane ICP of every pose against
+    every other, over the turntable's parameters only (axis line, one angle per pose).
+
+    Why: a free 6-dof pose can slide along what its overlaps do not constrain (a plate's
+    own plane, a thin strip shared by a front and a back view); a pose on a turntable
+    only turns about the one axis, which every pair measures together.
+
+    Parameters
+    ----------
+    clouds : list of K _Cloud, points and unit normals (mm) in each pose's own frame.
+    axis : (3,) unit vector; point : (3,) mm: the axis line in the reference frame.
+    angles : (K,) float, rad: rotation of each pose's frame into the reference frame.
+    dist : float, mm: partners farther apart are not partners.
+    kernel : float, mm: Tukey width at the start; it shrinks by ``shrink`` per step down
+        to ``noise_sigmas`` times the robust noise of the residuals.
+    min_cos : float, optional: partners whose normals differ more are rejected.
+    fixed : int: index of the pose whose angle stays (the reference frame's own pose).
+
+    Returns
+    -------
+    axis (3,), point (3,) mm, angles (K,) rad, and the (K, 4, 4) pose -> reference transforms.
+    """
+    axis = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    point, angles = np.asarray(point, np.float64), np.array(angles, np.float64)
+    k = len(clouds)
+    width = float(kernel)
+    radius = np.sqrt(np.mean([np.mean(np.sum((c.pts - c.pts.mean(axis=0)) ** 2, axis=1))
+                              for c in clouds]))
+    for _ in range(int(iterations)):
+        poses = _turntable_poses(axis, point, angles)
+        centre = np.mean([_apply(t, c.pts).mean(axis=0) for t, c in zip(poses, clouds)], axis=0)
+        jac = _turntable_jacobians(axis, point, angles, centre)
+        rows = [(i, *_partners_among(clouds, poses, i, dist, min_cos)) for i in range(k)]
+        r_all = np.concatenate([np.einsum("ij,ij->i", x - y, nn) for _, x, y, nn, _ in rows])
+        if len(r_all) < 6:
+            break
+        width_used = max(width, noise_sigmas * _robust_sigma(r_all)) if noise_sigmas else width
+        h = np.zeros((4 + k, 4 + k))
+        b = np.zeros(4 + k)
+        for i, x, y, nn, own in rows:
+            r = np.einsum("ij,ij->i", x - y, nn)
+            w = _tukey(r, width_used)
+            g = np.hstack([np.cross(x - centre, nn), nn])
+            for j in np.unique(own):
+                sel = own == j
+                gq = np.einsum("nk,kq->nq", g[sel], jac[i] - jac[j])  # einsum: fixed order of sums
+                h += np.einsum("n,ni,nj->ij", w[sel], gq, gq)
+                b += np.einsum("n,ni,n->i", w[sel], gq, r[sel])
+        free = [m for m in range(4 + k) if m != 4 + fixed]
+        step = np.zeros(4 + k)
+        step[free] = np.linalg.lstsq(h[np.ix_(free, free)], -b[free], rcond=1e-12)[0]
+        u, v = _perpendicular_basis(axis)
+        axis = axis + step[0] * u + step[1] * v
+        axis /= np.linalg.norm(axis)
+        point = point + step[2] * u + step[3] * v
+        angles = angles + step[4:]
+        # how far the step moves the points (mm): angles and tilts act at the part's radius
+        moved = (np.abs(step[:2]).max() + np.abs(step[4:]).max()) * radius + np.abs(step[2:4]).max()
+        if moved < 1e-4 * dist and width_used > width:
+            break
+        width *= shrink
+    return axis, point, angles, _turntable_poses(axis, point, angles)
+
+
 def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> dict:
     """Register turntable poses into the left camera frame of pose 0.
 
@@ -813,7 +963,8 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
         Turntable hint ``{'axis': 'x'|'y'|'z' or 3-vector (camera frame), 'step_deg': float}``.
         Only seeds extra initial guesses; registration does not need it.
     **params
-        Overrides of :data:`DEFAULTS`.
+        Overrides of :data:`DEFAULTS`; ``motion='free'`` replaces the final turntable
+        adjustment by free multi-view ICP (a part moved by hand, a wobbling table).
 
     Returns
     -------
@@ -826,7 +977,9 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
         pairwise_fitness, pairwise_rmse_mm, fitness, rmse_mm after the optimisation).
         ``turntable``: consensus ``axis`` (3,), ``point`` (3,) mm, ``step_deg``,
         ``loop_closure_deg`` (rotation left after chaining a full turn of neighbour pairs;
-        None unless the poses make a full turn), or None. ``voxel_mm`` coarse voxel,
+        None unless the poses make a full turn), ``angles_deg`` {pose index: rotation of
+        that pose into the reference frame about ``axis``, deg} after the turntable
+        adjustment (None with ``motion='free'``), or None. ``voxel_mm`` coarse voxel,
         ``levels_mm`` the ICP voxel levels, ``spacing_mm`` point spacing,
         ``correspondence_mm`` the finest correspondence distance, ``reference`` the pose
         whose frame is used (0 unless pose 0 itself failed).
@@ -835,6 +988,8 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
     unknown = set(params) - set(DEFAULTS)
     if unknown:
         raise ValueError(f"unknown register_poses parameters: {sorted(unknown)}")
+    if p["motion"] not in ("turntable", "free"):
+        raise ValueError(f"motion must be 'turntable' or 'free', got {p['motion']!r}")
     if hint is not None and "step_deg" not in hint:
         raise ValueError("hint needs 'step_deg' (and optionally 'axis'), e.g. {'axis': 'y', 'step_deg': 45}")
     pts, nrm = _check_clouds(clouds, normals)
@@ -925,8 +1080,19 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
         prior.append((nodes[-1], nodes[0],
                       _screw(tt["axis"], tt["point"], tt["step_deg"] * (nodes[0] + n - nodes[-1]))))
     poses = _optimise(nodes, accepted, init, prior, p["prior_weight"], ref)
-    # 6. multi-view ICP
-    poses = _multiview_refine(poses, nodes, ref, data, p)
+    # 6. all poses at once: on the turntable (axis line and one angle per pose), or free
+    if p["motion"] == "turntable":
+        angles = _angles_about(tt["axis"], tt["point"], [poses[k] for k in nodes])
+        axis, point, _, moved = turntable_adjust(
+            [data.fine(k) for k in nodes], tt["axis"], tt["point"], angles, data.d_fine,
+            levels[-1], p["turntable_iterations"], np.cos(np.deg2rad(p["normal_max_deg"])),
+            p["tukey_sigmas"], fixed=nodes.index(ref))
+        for k, t in zip(nodes, moved):
+            poses[k] = _quantise(t)
+        tt = {**tt, "axis": axis, "point": point, "angles_deg": {
+            k: float(np.degrees(a)) for k, a in zip(nodes, _angles_about(axis, point, moved))}}
+    else:
+        poses = _multiview_refine(poses, nodes, ref, data, p)
     poses = [poses[k] if k in nodes else None for k in range(n)]
     return _result(n, poses, edges, data, spacing, ref, tt, p, loop_deg)
 
@@ -974,7 +1140,7 @@ def _result(n, poses, edges, data, spacing, ref, tt, p, loop_deg=None):
         edge_out.append(out)
     turntable = None if tt is None else {
         "axis": tt["axis"].tolist(), "point": tt["point"].tolist(), "step_deg": tt["step_deg"],
-        "loop_closure_deg": loop_deg}
+        "loop_closure_deg": loop_deg, "angles_deg": tt.get("angles_deg")}
     return dict(transforms=transforms, registered=np.array(registered), fitness=fitness,
                 inlier_rmse_mm=rmse, reasons=reasons, edges=edge_out, turntable=turntable,
                 voxel_mm=float(data.levels[0]), levels_mm=[float(v) for v in data.levels],

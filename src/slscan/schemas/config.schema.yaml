@@ -134,3 +134,7 @@ properties:
         type: boolean
         default: true
         description: seed registration with rig.yaml's turntable hint when present
+      motion:
+        enum: [turntable, free]
+        default: turntable
+        description: "turntable: the poses differ by turns about one fixed axis (fitted, steps free); free: any rigid motion (a part moved by hand, a wobbling table)"

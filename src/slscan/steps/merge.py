@@ -59,8 +59,10 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     if len(usable) == 1:   # one pose: nothing to register, its own frame is the model's
         reg = single_pose(clouds[usable[0]], params.get("voxel_mm"))
     else:
+        # motion: "turntable" (one axis, an angle per pose) or "free" (a part moved by hand)
         reg = register_poses([clouds[i] for i in usable], [normals[i] for i in usable],
-                             voxel_mm=params.get("voxel_mm"), hint=hint)
+                             voxel_mm=params.get("voxel_mm"), hint=hint,
+                             motion=params.get("motion", "turntable"))
     if not any(reg["registered"]):
         # the first usable pose is the model's frame by definition, whatever its neighbours do
         reg["transforms"][0] = np.eye(4)
@@ -90,7 +92,12 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     pts, nrm = merge_clouds([clouds[i] for i in idx], transforms[idx], cloud_voxel,
                             normals=[normals[i] for i in idx])
     verts, tris = mesh_from_cloud(pts, nrm)
+    turntable = reg.get("turntable")
+    if turntable is not None:  # angles keyed by pose id (register_poses counts usable poses)
+        turntable = {**turntable, "angles_deg": {
+            poses[usable[k]]: a for k, a in (turntable.get("angles_deg") or {}).items()}}
     attrs = {"poses": poses, "per_pose": per_pose, "voxel_mm": reg["voxel_mm"], "cloud_voxel_mm": cloud_voxel,
+             "turntable": turntable,
              "edges": reg.get("edges", []), "frame": "left camera of the first registered pose, mm"}
     with output_store(outputs["store"], STAGE, params, dict(inputs), attrs) as w:
         w.write("poses", transforms, ("pose", "row", "col"), "mm",
@@ -98,7 +105,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         write_cloud_ply(outputs["cloud"], pts, nrm)
         write_mesh_ply(outputs["mesh"], verts, tris)
         _write_yaml(Path(outputs["poses"]), {
-            "frame": attrs["frame"], "voxel_mm": float(reg["voxel_mm"]),
+            "frame": attrs["frame"], "voxel_mm": float(reg["voxel_mm"]), "turntable": turntable,
             "poses": [{**r, "transform": None if not r["registered"] else
                        np.round(transforms[i], 6).tolist()} for i, r in enumerate(per_pose)]})
     log.info("merged %d of %d poses: %d points, %d triangles", len(idx), n, len(pts), len(tris))
