@@ -216,16 +216,43 @@ def test_remap_decoded_interpolates_and_propagates_nan():
     expect = 3.0 * mx + 0.5 * my
     finite = np.isfinite(c)
     np.testing.assert_allclose(c[finite], expect[finite], atol=1e-4)
-    # NaN exactly where one of the four neighbours is the NaN pixel (10, 20), or outside
+    # NaN exactly where the nearest raw pixel is the NaN pixel (10, 20), or outside; the
+    # other samples next to it come from their nearest pixel's gradient (exact: a linear map)
     nan_expected = np.zeros((40, 50), bool)
-    nan_expected[9:11, 19:21] = True
+    nan_expected[9:11, 20] = True                   # y + 0.5 rounds to 10 from rows 9 and 10
     nan_expected[-1, :] = nan_expected[:, -1] = True  # reads beyond the last row / column
     np.testing.assert_array_equal(~finite, nan_expected)
+    assert np.isfinite(c[9:11, 19]).all()
     assert out["reason"][-1, 5] == reasons.OUTSIDE_VIEW and out["reason"][5, 5] == reasons.VALID
     assert out["col_index"][-1, 5] == -1 and out["col_index"].dtype == np.int16
     assert out["col_index"][5, 13] == dec["col_index"][6, 13]      # nearest: 5.5 rounds to 6
     assert out["white"].dtype == np.uint8 and out["white"][5, 10] == 51   # 5 * 10.25, rounded
     assert out["lit"].dtype == bool and not out["lit"][-1, 3]
+
+
+def test_remap_decoded_keeps_a_regions_edge_to_first_order():
+    # a region that ends at raw column 30 (a silhouette): samples up to half a pixel past its
+    # last column keep a coordinate, extrapolated with the backward slope; beyond, NaN
+    h, w = 20, 40
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    coord = (0.8 * x + 0.1 * y).astype(np.float32)
+    coord[:, 31:] = np.nan
+    coord[5, 10] = np.nan                           # a single rejected pixel inside
+    for shift in (0.3, 0.45, 0.6):
+        out = remap_decoded({"col_coord": coord}, x + shift, y + 0.2)["col_coord"]
+        expect = 0.8 * (x + shift) + 0.1 * (y + 0.2)
+        edge_col = 30 if shift < 0.5 else 29       # the last rect column whose sample rounds to 30
+        assert np.isfinite(out[:h - 1, edge_col]).all() and np.isnan(out[:, edge_col + 1]).all()
+        finite = np.isfinite(out)
+        np.testing.assert_allclose(out[finite], expect[finite], atol=1e-4)
+        # next to the rejected pixel only the samples that round to it are lost
+        assert np.isnan(out[5, 10 if shift < 0.5 else 9]) and np.isfinite(out[5, 11 if shift < 0.5 else 10])
+    # a one-pixel sliver has no slope across it: no value off its centre line
+    sliver = np.full((h, w), np.nan, np.float32)
+    sliver[:, 12] = 1.0
+    out = remap_decoded({"col_coord": sliver}, x + 0.25, y)["col_coord"]
+    assert np.isnan(out).all()
+    np.testing.assert_array_equal(remap_decoded({"col_coord": sliver}, x, y)["col_coord"][:, 12], 1.0)
 
 
 def test_remap_decoded_identity_and_outside():

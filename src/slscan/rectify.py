@@ -132,8 +132,11 @@ def remap_decoded(decoded: dict, map_x: np.ndarray, map_y: np.ndarray,
         Decoded maps (see :mod:`slscan.decode`). How each is resampled follows its dtype
         and name:
 
-        * float: bilinear; NaN where any of the 4 raw neighbours with a non-zero weight is
-          NaN (never a blend of a valid and an invalid pixel); NaN outside the raw image.
+        * float: bilinear (never a blend of a valid and an invalid pixel). Where one of the
+          4 raw neighbours with a non-zero weight is NaN, the nearest raw pixel's value plus
+          its gradient (to its valid neighbours) times the sample's offset, at most 0.5 px:
+          first order, like bilinear, so a region's edge pixels keep their coordinates. NaN
+          where the nearest raw pixel is NaN, and outside the raw image.
         * ``reason`` (or a name ending in ``_reason``): nearest; ``OUTSIDE_VIEW`` outside.
         * signed integers (stripe indices, labels): nearest; -1 outside.
         * bool: nearest; False outside.
@@ -284,6 +287,7 @@ class _Sampler:
         self.corners = [_xy_map(cx, cy, outside) for cx, cy in
                         ((lo_x, lo_y), (hi_x, lo_y), (lo_x, hi_y), (hi_x, hi_y))]
         self.nearest_map = _xy_map(np.rint(x).astype(itype), np.rint(y).astype(itype), outside)
+        self.map_x, self.map_y = x, y                  # for the samples at a region's edge
         self.shape = mx.shape
         self.raw_shape = (h, w)
 
@@ -302,7 +306,44 @@ class _Sampler:
         out = np.zeros(self.shape, np.float32)
         for corner, wgt in zip(self.corners, self.weights):
             out += wgt * _fetch(plane, corner, np.nan)
+        gap = np.isnan(out) & self.inside
+        if gap.any():
+            out[gap] = self._first_order(plane, gap)
         return out
+
+    def _first_order(self, plane, gap):
+        """Values at the ``gap`` samples, from their nearest raw pixel and its gradient.
+
+        At the edge of a decoded region (a silhouette, a shadow, a rejected pixel) one of the
+        four bilinear neighbours is NaN although the sample lies within the footprint of a
+        valid raw pixel (at most 0.5 px from its centre). There the value is that pixel's plus
+        its gradient times the offset: exact for a locally linear map, as bilinear is. Each
+        axis's derivative is the difference to the valid neighbour on the sample's side, else
+        on the other side; a sample whose nearest pixel is NaN, or that has a valid neighbour
+        on neither side along an axis (a 1-px sliver), stays NaN.
+        """
+        h, w = self.raw_shape
+        ny, nx = (self.nearest_map[..., k][gap].astype(np.intp) for k in (1, 0))
+        dx, dy = self.map_x[gap] - nx, self.map_y[gap] - ny
+        value = plane[ny, nx]
+
+        def derivative(along_x, offset):
+            step = np.where(offset >= 0, 1, -1)
+            if along_x:
+                fwd = plane[ny, np.clip(nx + step, 0, w - 1)]
+                bwd = plane[ny, np.clip(nx - step, 0, w - 1)]
+                ok_f, ok_b = (nx + step >= 0) & (nx + step < w), (nx - step >= 0) & (nx - step < w)
+            else:
+                fwd = plane[np.clip(ny + step, 0, h - 1), nx]
+                bwd = plane[np.clip(ny - step, 0, h - 1), nx]
+                ok_f, ok_b = (ny + step >= 0) & (ny + step < h), (ny - step >= 0) & (ny - step < h)
+            fwd = np.where(ok_f, fwd, np.nan)
+            bwd = np.where(ok_b, bwd, np.nan)
+            slope = step * np.where(np.isfinite(fwd), fwd - value, value - bwd)
+            return np.where(offset == 0, np.float32(0), slope)   # on the pixel: no slope needed
+
+        with np.errstate(invalid="ignore"):
+            return value + derivative(True, dx) * dx + derivative(False, dy) * dy
 
 
 def _xy_map(x, y, outside) -> np.ndarray:
