@@ -250,6 +250,12 @@ def truth_disparity(depth_raw: np.ndarray, calib: dict) -> np.ndarray:
 
 # -- resampling kernel -------------------------------------------------------------------------
 
+# Successive one-sided slopes at a region's edge may differ by this share of the larger one for
+# the slope to be carried half a pixel on: the extrapolation then errs by at most ~0.1 of a
+# pixel's step of the map (0.375 * 0.25), against noise-driven slope differences of ~10-25 %.
+_EDGE_LINEARITY = 0.25
+
+
 class _Sampler:
     """Precomputed neighbours and weights of one rect -> raw lookup.
 
@@ -319,8 +325,9 @@ class _Sampler:
         valid raw pixel (at most 0.5 px from its centre). There the value is that pixel's plus
         its gradient times the offset: exact for a locally linear map, as bilinear is. Each
         axis's derivative is the difference to the valid neighbour on the sample's side, else
-        on the other side; a sample whose nearest pixel is NaN, or that has a valid neighbour
-        on neither side along an axis (a 1-px sliver), stays NaN.
+        the slope from the other side where the two pixels behind agree on it (locally
+        linear); a sample whose nearest pixel is NaN, or without such a slope along an axis
+        (a 1- or 2-px sliver, a mixed pixel, a bend), stays NaN.
         """
         h, w = self.raw_shape
         ny, nx = (self.nearest_map[..., k][gap].astype(np.intp) for k in (1, 0))
@@ -329,17 +336,19 @@ class _Sampler:
 
         def derivative(along_x, offset):
             step = np.where(offset >= 0, 1, -1)
-            if along_x:
-                fwd = plane[ny, np.clip(nx + step, 0, w - 1)]
-                bwd = plane[ny, np.clip(nx - step, 0, w - 1)]
-                ok_f, ok_b = (nx + step >= 0) & (nx + step < w), (nx - step >= 0) & (nx - step < w)
-            else:
-                fwd = plane[np.clip(ny + step, 0, h - 1), nx]
-                bwd = plane[np.clip(ny - step, 0, h - 1), nx]
-                ok_f, ok_b = (ny + step >= 0) & (ny + step < h), (ny - step >= 0) & (ny - step < h)
-            fwd = np.where(ok_f, fwd, np.nan)
-            bwd = np.where(ok_b, bwd, np.nan)
-            slope = step * np.where(np.isfinite(fwd), fwd - value, value - bwd)
+
+            def at(k):                               # the value k steps towards the sample
+                yy, xx = (ny, nx + k * step) if along_x else (ny + k * step, nx)
+                ok = (xx >= 0) & (xx < w) & (yy >= 0) & (yy < h)
+                return np.where(ok, plane[np.clip(yy, 0, h - 1), np.clip(xx, 0, w - 1)], np.nan)
+
+            fwd, bwd, bwd2 = at(1), at(-1), at(-2)
+            inward, beyond = value - bwd, bwd - bwd2
+            # Towards the sample there is no valid pixel: carry the slope from behind only where
+            # the map is locally linear (two successive slopes within _EDGE_LINEARITY of each
+            # other). A mixed pixel at a depth edge, or a bend, breaks that and stays NaN.
+            linear = np.abs(inward - beyond) <= _EDGE_LINEARITY * np.maximum(np.abs(inward), np.abs(beyond))
+            slope = step * np.where(np.isfinite(fwd), fwd - value, np.where(linear, inward, np.nan))
             return np.where(offset == 0, np.float32(0), slope)   # on the pixel: no slope needed
 
         with np.errstate(invalid="ignore"):
