@@ -16,6 +16,7 @@ match:
   z_min_mm: null
   z_max_mm: null
   lr_tolerance_px: 0.5
+  continuity_tolerance_px: null   # null: lr_tolerance_px
 fill:
   enabled: true
   max_hole_px: 16

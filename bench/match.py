@@ -15,12 +15,14 @@ error) and with the true calibration given as calib/calibration.yml (matching al
 A second table decomposes the coverage: of the pixels that both cameras and the projector
 see, how many are lost first at which step (left / right decode: no stripe index or no
 continuous coordinate; rectify: the bilinear remap loses the coordinate; coarse; fine: no
-crossing on the right segment, left-right check, row check, disparity range).
+crossing on the right segment, left-right check (OCCLUDED), row-continuity check (BREAKS_ROW),
+row check, disparity range).
 
 Speed: one paper-resolution pose (3856 x 2764) matched (coarse + fine, from its rectified
 decoded maps in memory) in precise mode (target <= 1 s on 2 cores) and in paper mode.
 
 Usage: python bench/match.py [--width 1280 --height 960] [--no-speed] [--no-paper-speed] [--reuse]
+                             [--results NAME]
 Writes bench/out/match.json.
 """
 
@@ -95,8 +97,9 @@ def disparity_figures(results, archive) -> dict:
 
 
 LOSS_STEPS = ["decode L: no index", "decode L: no coord", "rectify L", "decode R: no index",
-              "decode R: no coord", "rectify R", "coarse", "fine: no crossing", "fine: L-R check",
-              "fine: row check", "fine: range", "fine: other", "matched", "matched > 1 px"]
+              "decode R: no coord", "rectify R", "coarse", "fine: no crossing",
+              "fine: L-R check", "fine: continuity", "fine: row check", "fine: range", "fine: other", "matched",
+              "matched > 1 px"]
 
 
 def _camera_losses(dec_raw, rect, mx, my, y, x):
@@ -137,7 +140,7 @@ def coverage_losses(results, archive) -> dict:
         d = fine["disparity"][i][y, x]
         off = np.abs(d - gt[y, x]) > 1.0
         steps += [co["reason"][i][y, x] != reasons.VALID, why == reasons.NO_CODE,
-                  why == reasons.OCCLUDED, why == reasons.ROW_MISMATCH,
+                  why == reasons.OCCLUDED, why == reasons.BREAKS_ROW, why == reasons.ROW_MISMATCH,
                   why == reasons.DISPARITY_RANGE, why != reasons.VALID,
                   (why == reasons.VALID) & ~off, (why == reasons.VALID) & off]
         left = np.ones(y.size, bool)
@@ -179,6 +182,8 @@ def main():
     ap.add_argument("--no-speed", action="store_true")
     ap.add_argument("--no-paper-speed", action="store_true")
     ap.add_argument("--reuse", action="store_true", help="use the pipeline runs bench/accuracy.py just made")
+    ap.add_argument("--results", default="results",
+                    help="runs go to WORK/NAME-<mode> (another name keeps them apart from other benches')")
     a = ap.parse_args()
     rows, loss_rows, out = [], [], {"accuracy": {}, "coverage_losses": {}, "speed_s": {}}
     for scene in ("vessel", "bracket"):
@@ -187,7 +192,7 @@ def main():
                                ("matching alone (true calibration)", with_true_calibration(board))):
             tag = "board" if archive is board else "truecal"
             for mode in ("precise", "paper"):
-                res = run_pipeline(archive, WORK / f"results-{mode}", mode, fresh=not a.reuse)
+                res = run_pipeline(archive, WORK / f"{a.results}-{mode}", mode, fresh=not a.reuse)
                 f = disparity_figures(res, archive)
                 out["accuracy"][f"{scene}/{tag}/{mode}"] = f
                 rows.append([scene, label, mode, f["rms_px"], f["p99_abs_px"], f["coverage"],

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from slscan import match, reasons
+from slscan import match, match_fine, reasons
 from match_scene import matchable, scene
 
 RANGE = (60.0, 160.0)  # the scene's disparities are 84-120 px
@@ -126,9 +126,12 @@ def test_precise_accuracy_coverage_and_occlusion(kw):
     assert np.mean(np.abs(err) > 1.0) <= 0.005
     occ = _occluded(s)
     assert occ.sum() > 1000
-    assert np.mean(why[occ] != reasons.VALID) >= 0.999
-    # the few accepted are pixels on the visibility edge, still measured right
+    assert np.mean(why[occ] != reasons.VALID) >= 0.99
+    # the few accepted lie on the visibility edge, beside a pixel the right camera sees (a
+    # crossing may lie a little past a right segment's end), and are measured right
     accepted = occ & (why == reasons.VALID)
+    beside_seen = cv2.dilate(s["seen_by_right"].astype(np.uint8), np.ones((1, 3), np.uint8)) > 0
+    assert np.all(beside_seen[accepted])
     assert np.all(np.abs(disp - s["disparity"])[accepted] < 1.0)
     assert np.all(np.isfinite(disp) == (why == reasons.VALID))
     assert np.all(cost[ok] >= 0) and np.isnan(cost[why != reasons.VALID]).all()
@@ -215,3 +218,87 @@ def test_coarse_falls_back_to_the_neighbour_stripe(sc):
     ok = m & (fine_why == reasons.VALID)
     assert ok.sum() > 0.97 * m.sum()
     assert np.sqrt(np.mean((fine - sc["disparity"])[ok] ** 2)) <= 0.1
+
+
+def _edge_rows(h=24, noise=0.02, seed=1):
+    """Rectified maps of a plate's edge in front of a plane, as a real decode gives them.
+
+    Along every row: the plate (disparity 20 px) up to left x 80, the plane behind it
+    (disparity 3.6 px) from x 84 on, the projector column rising 0.6 projector px per px on
+    both. The left camera sees the plate's end face edge-on: its pixels 80-83 blend the two
+    surfaces (a straight ramp of the column between them). The right camera sees the end face
+    over 18 px, its column rising slowly (0.35 per px) from the plate's to the plane's.
+    Returns left, right maps and the true disparity of the clean left pixels (NaN blended).
+    """
+    w = 160
+    rng = np.random.default_rng(seed)
+    x = np.arange(w, dtype=np.float64)
+    plate = lambda xl: 100.0 + 0.6 * xl             # noqa: E731 (u of a left pixel on the plate)
+    xr_face0 = 80 - 20.0                              # where the right sees the end face begin
+    u_face_end = plate(80) + 0.35 * 18                # and end
+    plane = lambda xl: u_face_end + 0.6 * (xl - 3.6 - (xr_face0 + 18))  # noqa: E731
+    u_l = np.where(x < 80, plate(x), plane(x))
+    u_l[80:84] = np.linspace(u_l[79], u_l[84], 6)[1:-1]   # blended pixels
+    truth = np.where(x < 80, 20.0, 3.6)
+    truth[80:84] = np.nan
+    xr = x
+    u_r = np.where(xr < xr_face0, plate(xr + 20.0),
+                   np.where(xr < xr_face0 + 18, plate(80) + 0.35 * (xr - xr_face0),
+                            plane(xr + 3.6)))
+
+    def maps(u):
+        u = np.repeat(u[None, :], h, axis=0) + rng.normal(0, noise, (h, w))
+        v = np.repeat(np.arange(h, dtype=np.float64)[:, None] * 0.6 + 50, w, axis=1)
+        return {"col_index": np.floor(u / (854 / 128)).astype(np.int16),
+                "row_index": np.floor(v / 3.75).astype(np.int16),
+                "col_coord": u.astype(np.float32), "row_coord": v.astype(np.float32),
+                "reason": np.zeros((h, w), np.uint8)}
+    return maps(u_l), maps(u_r), np.repeat(truth[None, :], h, axis=0)
+
+
+def test_precise_drops_blended_pixels_at_depth_edges():
+    """A left pixel that blends the plate and the plane behind it crosses the right's view of
+    the end face: a match of neither surface, which passes the left-right check. It breaks
+    from its row's disparity (a ramp steeper than any surface both cameras see) and is dropped;
+    the clean pixels beside it are kept."""
+    left, right, truth = _edge_rows()
+    blended = np.isnan(truth)
+    c = match.match_coarse(left, right, -10.0, 40.0)
+    disp, _, why = match.match_fine(left, right, c)
+    # without the continuity check the blended pixels are kept, wrong by pixels
+    loose, _, _ = match.match_fine(left, right, c, continuity_tol_px=np.inf)
+    off = np.minimum(np.abs(loose - 20.0), np.abs(loose - 3.6)) > 1.0
+    assert np.sum(blended & off) > 0.5 * blended.sum()
+    assert np.all(why[blended] != reasons.VALID)
+    assert np.mean(why[blended & off] == reasons.BREAKS_ROW) > 0.5   # named for what they are
+    assert np.isnan(disp[blended]).all()
+    clean = ~blended & ~np.isnan(truth)
+    clean[:, 76:88] = False    # the pixels beside the edge may go either way
+    clean[:, :22] = clean[:, -2:] = False   # left x < 20: the partner is off the right image
+    assert np.mean(why[clean] == reasons.VALID) > 0.99
+    assert np.nanmax(np.abs(disp - truth)[clean]) < 0.2
+
+
+def test_precise_reaches_a_little_past_a_segment_end(sc, coarse):
+    """Right pixels 200-209 have no coordinate: a left pixel whose partner lies within
+    _PAST_END_PX of 199 or 210 is matched to first order (the end pair's slope), further ones not."""
+    reach_px = match_fine._PAST_END_PX
+    right = dict(sc["right"])
+    hole = slice(200, 210)
+    right["col_coord"] = right["col_coord"].copy()
+    right["col_coord"][:, hole] = np.nan
+    right["reason"] = right["reason"].copy()
+    right["reason"][:, hole] = reasons.SHADOW
+    disp, _, why = match.match_fine(sc["left"], right, coarse)
+    m = matchable(sc, *RANGE)
+    x_true = np.arange(disp.shape[1])[None, :] - sc["disparity"]
+    margin = 0.05                                       # the decoded coordinates' noise
+    reach = m & (((x_true > 199 + margin) & (x_true < 199 + reach_px - margin))
+                 | ((x_true > 210 - reach_px + margin) & (x_true < 210 - margin)))
+    beyond = m & (x_true > 199 + reach_px + 0.3) & (x_true < 210 - reach_px - 0.3)
+    assert reach.sum() > 50 and beyond.sum() > 1000
+    got = reach & (why == reasons.VALID)
+    assert got.sum() >= 0.9 * reach.sum()
+    err = (disp - sc["disparity"])[got]
+    assert np.sqrt(np.mean(err ** 2)) <= 0.1
+    assert np.all(why[beyond] != reasons.VALID)

@@ -12,7 +12,8 @@ Disparity is ``x_left - x_right`` in rectified px, for every LEFT pixel, NaN whe
   same label on the same row; block-level disparity, centre to centre. Then the column
   stripe alone, then the stripes beside it (where the right camera skips the stripe).
 * :func:`match_fine` -- ``'precise'``: sub-pixel, where the right row's continuous projector
-  column equals the left pixel's, with a left-right check; ``'paper'``: the paper's SSD of
+  column equals the left pixel's, with a left-right check and a check that the disparity
+  continues its row (mixed pixels at depth edges fail it); ``'paper'``: the paper's SSD of
   intensities over the frame stack, pixel by pixel inside the matched block.
 """
 
@@ -376,7 +377,7 @@ def match_fine(left: dict, right: dict, coarse, mode: str = "precise", **params)
         Output of :func:`match_coarse`.
     mode : {'precise', 'paper'}
         ``'precise'``: sub-pixel disparity from the continuous projector column with a
-        left-right check (:func:`slscan.match_fine.match_precise`, whose keyword
+        left-right and a row-continuity check (:func:`slscan.match_fine.match_precise`, whose keyword
         parameters ``params`` passes on). ``'paper'``: integer disparity of least SSD of the
         frame stacks inside the block (:func:`slscan.match_fine.match_paper`).
 
@@ -388,7 +389,7 @@ def match_fine(left: dict, right: dict, coarse, mode: str = "precise", **params)
         precise: left-right residual in projector px; paper: SSD over the frames (DN²).
     reason : (H, W) uint8
         0 valid, else the coarse/decode reason or ``NO_CODE``, ``ROW_MISMATCH``,
-        ``OCCLUDED``, ``DISPARITY_RANGE``.
+        ``OCCLUDED`` (left-right check), ``BREAKS_ROW`` (continuity check), ``DISPARITY_RANGE``.
     """
     from . import match_fine as fine
 

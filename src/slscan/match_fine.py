@@ -8,9 +8,14 @@ binary search and a linear interpolation between the two straddling pixels. All 
 a band of rows are laid end to end in one rising key array (``segment * span + u``), so a
 single ``np.interp`` of the pixel index over it (a C search that starts from the previous
 query's place) serves every pixel of every row; the coarse disparity picks the segment
-(the coarse block centre lies inside it). The same is done right to left, and a left pixel is
-kept only when the right disparity at its match agrees (``lr_tol_px``), which rejects pixels
-that only the left camera sees.
+(the pixel's coarse match lies inside it, or beside it across a hole). A crossing may
+lie up to a quarter pixel past a segment's end pixel (first order, with the segment's end
+slope; ``_PAST_END_PX``): within that pixel's own footprint. The same is done right to left, and a left pixel
+is kept only when the right disparity at its match agrees (``lr_tol_px``), which rejects pixels
+that only the left camera sees. Last, a disparity must continue its row: it must agree with the
+straight-line continuation of two matched neighbours on one side or the other
+(``continuity_tol_px``); a mixed pixel at a depth edge, whose decoded column blends two
+surfaces, breaks from both sides (or has no such neighbours) and is dropped.
 """
 
 from __future__ import annotations
@@ -24,11 +29,19 @@ import numpy as np
 from . import reasons
 from .match import _Runs, labels, projector_stripe_px, stripe_size, valid_mask
 
+# How far (px) a crossing may lie past a segment's first or last pixel. A valid pixel's
+# footprint reaches half a pixel beyond its centre, but rectify already carries a decoded
+# region's edge half a pixel on (first order), and decode's coordinates are biased near
+# bends: on the simulated bracket half a pixel here put 2 % of the matches it added > 1 px
+# off, a quarter 0.1 % (of half as many).
+_PAST_END_PX = 0.25
+
 
 # -- precise ---------------------------------------------------------------------------------
 def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=None,
                   max_disp=None, lr_tol_px: float = 0.5, row_tol=None, max_step=None,
-                  rows_per_band: int = 32, threads: int = 2, row_err_px: float = 1.0) -> tuple:
+                  rows_per_band: int = 32, threads: int = 2, row_err_px: float = 1.0,
+                  continuity_tol_px=None) -> tuple:
     """Sub-pixel disparity where the continuous projector columns are equal.
 
     Parameters
@@ -58,6 +71,11 @@ def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=
     row_err_px : float
         How far (camera px) the two cameras' rectified rows may disagree (calibration);
         sets the default ``row_tol`` where row stripes are narrow.
+    continuity_tol_px : float, optional
+        Largest gap (px) between a pixel's disparity and the linear continuation of its two
+        nearest matched neighbours along the row, on at least one side. Default
+        ``lr_tol_px``: the continuation is one more estimate of the same disparity, held to
+        the same agreement as the right-to-left one. ``np.inf``: no such check.
 
     Returns
     -------
@@ -79,6 +97,7 @@ def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=
         step = max(_median_step(left["col_coord"]), _median_step(right["col_coord"]))
         max_step = max(0.5 * stripe_u, 4.0 * step)
     max_step = float(max_step)
+    continuity_tol_px = float(lr_tol_px if continuity_tol_px is None else continuity_tol_px)
     has_rows = bool((np.asarray(left["row_index"]) >= 0).any()
                     and (np.asarray(right["row_index"]) >= 0).any())
     if row_tol is None and has_rows:
@@ -99,7 +118,7 @@ def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=
         disparity[rs], cost[rs], reason[rs] = _precise_rows(
             {k: left[k][rs] for k in keys}, {k: right[k][rs] for k in keys}, coarse_disp[rs],
             reason[rs], sign, min_disp, max_disp, lr_tol_px, row_tol if has_rows else None,
-            max_step)
+            max_step, continuity_tol_px)
 
     starts = range(0, h, rows_per_band)
     if threads > 1:
@@ -112,7 +131,7 @@ def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=
 
 
 def _precise_rows(left, right, coarse_disp, coarse_reason, sign, min_disp, max_disp, lr_tol_px,
-                  row_tol, max_step):
+                  row_tol, max_step, continuity_tol_px):
     """:func:`match_precise` on a band of rows, its parameters settled."""
     h, w = coarse_disp.shape
     has_rows = row_tol is not None
@@ -174,7 +193,42 @@ def _precise_rows(left, right, coarse_disp, coarse_reason, sign, min_disp, max_d
     keep = why == reasons.VALID
     disparity[q[keep]] = d[keep]
     cost[q[keep]] = cost_q[keep]
-    return disparity.reshape(h, w), cost.reshape(h, w), reason.reshape(h, w)
+    disparity, cost, reason = disparity.reshape(h, w), cost.reshape(h, w), reason.reshape(h, w)
+    if not np.isfinite(continuity_tol_px):   # the check is off
+        return disparity, cost, reason
+    broken = ~(_continuity_gap(disparity) <= continuity_tol_px) & (disparity == disparity)
+    # a mixed pixel at a depth edge: its code blends two surfaces, so it finds a crossing
+    # that none of them has
+    reason[broken] = reasons.BREAKS_ROW
+    disparity[broken] = np.nan
+    cost[broken] = np.nan
+    return disparity, cost, reason
+
+
+def _continuity_gap(disparity):
+    """Per pixel, the smaller over the two sides along the row of ``|d - (2 d1 - d2)|``, the gap
+    to the straight line through its two nearest neighbours on that side (px); NaN where
+    neither side has two matched neighbours within the disparity gradient limit. (H, W) float32.
+
+    On a surface, smooth or creased, the disparity continues at least one side's line to
+    within its noise; a pixel whose decoded column blends two surfaces at a depth edge lands
+    between them and continues neither. A blend spread over several pixels is a steep but
+    straight ramp of disparity: the gradient limit (the classical one of stereo vision,
+    ``|step| <= 1`` times the mean step of the two cameras, i.e. neither view foreshortens
+    the surface more than 3 times the other: a step from -2 to 2/3 px per px) keeps such
+    ramps from vouching for each other.
+    """
+    h, w = disparity.shape
+    pad = np.full((h, w + 4), np.nan, dtype=np.float32)
+    pad[:, 2:-2] = disparity
+    step = np.diff(pad, axis=1)           # step[:, i] = pad[:, i + 1] - pad[:, i]
+    ok = (step >= -2.0) & (step <= 2.0 / 3.0)
+    # left side: steps d2->d1 (pad cols 0->1) and d1->d (1->2); right side: d->d1, d1->d2
+    left_ok = ok[:, :-3] & ok[:, 1:-2]
+    right_ok = ok[:, 2:-1] & ok[:, 3:]
+    gap_left = np.where(left_ok, np.abs(disparity - 2 * pad[:, 1:-3] + pad[:, :-4]), np.nan)
+    gap_right = np.where(right_ok, np.abs(disparity - 2 * pad[:, 3:-1] + pad[:, 4:]), np.nan)
+    return np.fmin(gap_left, gap_right)
 
 
 def _median_step(coord, axis: int = 1) -> float:
@@ -219,6 +273,12 @@ class _Segments:
         seg = np.cumsum(start, dtype=np.int32)
         seg -= 1
         np.copyto(seg, np.int32(-1), where=~ok)
+        # first and last pixel of each segment (a segment is a run of valid pixels)
+        self.first = np.flatnonzero(start)
+        end = ok.copy()
+        end[:-1] &= ~cont[1:]
+        self.last = np.flatnonzero(end)
+        self.seg_before = np.maximum.accumulate(seg)   # the pixel's segment, or the last before it
         self.seg, self.w, self.u = seg, w, u
         self.umin, self.span = umin, span
         key = seg * span
@@ -235,7 +295,8 @@ class _Segments:
         ----------
         uq : (n,) float64
             Wanted ``u`` values; ``q`` their flat pixel indices (for the row); ``seed`` the
-            flat index of a pixel of the segment to search, on the row of ``q``.
+            flat index of a pixel of the segment to search, on the row of ``q`` (or of a
+            hole beside it: then the segments on either side are searched).
 
         Returns
         -------
@@ -243,24 +304,55 @@ class _Segments:
         a : (n,) int64
             Flat index of the pixel before the crossing, on the row of ``q`` (where found).
         t : (n,) float64
-            Fraction from ``a`` to ``a + 1`` (where found): the crossing is at flat ``a + t``.
+            Fraction from ``a`` to ``a + 1`` (where found): the crossing is at flat ``a + t``;
+            in [-0.5, 0) or (1, 1.5] where it lies past a segment's first or last pixel.
         """
-        if self.key.size < 2 or q.size == 0:
-            return np.zeros(q.size, bool), np.zeros(q.size, np.int64), np.zeros(q.size)
-        seg0 = self.seg[seed]
+        n = q.size
+        if self.key.size < 2 or n == 0:
+            return np.zeros(n, bool), np.zeros(n, np.int64), np.zeros(n)
+        # the seed's segment (for a seed without a coordinate, the last one before its hole,
+        # if that is on the row)
+        seg0 = self.seg_before[seed]
         found, a, t = self._crossing(uq, seg0)
         found &= seg0 >= 0
-        # a noisy dip can split one stripe's segment in two: try the neighbours too
-        pending = np.flatnonzero(~found & (seg0 >= 0))
-        for delta in (-1, 1):
+        found[found] = self.first[seg0[found]] // self.w == q[found] // self.w
+        # then, for the few left, the segments beside it (a noisy dip can split one stripe's
+        # segment in two; the seed can lie in a hole beside the segment of the crossing, when
+        # the right block is narrower than the left one): exact crossings first, then the half
+        # pixel past a segment's end
+        pending = np.flatnonzero(~found)
+        candidates = [seg0 - 1, seg0 + 1]
+        tries = [(self._crossing, s) for s in candidates]
+        tries += [(self._past_end, s) for s in [seg0] + candidates]
+        for find, s in tries:
             if pending.size == 0:
                 break
-            ok, a_p, t_p = self._crossing(uq[pending], seg0[pending] + delta)
-            ok &= a_p // self.w == q[pending] // self.w  # a neighbour may lie on the next row
-            hit = pending[ok]
-            found[hit], a[hit], t[hit] = True, a_p[ok], t_p[ok]
-            pending = pending[~ok]
+            s_p = s[pending]
+            ok = (s_p >= 0) & (s_p < self.first.size)
+            # a segment beside may lie on the next row
+            ok[ok] = self.first[s_p[ok]] // self.w == q[pending[ok]] // self.w
+            try_ = pending[ok]
+            hit_ok, a_t, t_t = find(uq[try_], s_p[ok])
+            hit = try_[hit_ok]
+            found[hit], a[hit], t[hit] = True, a_t[hit_ok], t_t[hit_ok]
+            pending = pending[~found[pending]]
         return found, a, t
+
+    def _past_end(self, uq, s):
+        """Crossings within ``_PAST_END_PX`` before the first or past the last pixel of segment
+        ``s``, to first order (the end pair's slope): ``ok``, ``a``, ``t`` as :meth:`_crossing`."""
+        first, last = self.first[s], self.last[s]
+        ok = last > first  # a slope needs two pixels
+        lo, hi = np.where(ok, first, 0), np.where(ok, last, 1)
+        u = self.u
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_before = (uq - u[lo]) / (u[lo + 1] - u[lo])      # < 0 before the first pixel
+            t_after = (uq - u[hi - 1]) / (u[hi] - u[hi - 1])   # > 1 past the last pixel
+        before = ok & (t_before >= -_PAST_END_PX) & (t_before < 0)
+        after = ok & (t_after > 1) & (t_after <= 1 + _PAST_END_PX)
+        a = np.where(before, lo, hi - 1)
+        t = np.where(before, t_before, t_after)
+        return before | after, a, t
 
     def _crossing(self, uq, s):
         """Pixel ``a`` before ``uq`` and fraction ``t`` to ``a + 1``, both on segment ``s``."""

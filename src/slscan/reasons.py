@@ -18,6 +18,7 @@ NO_CODE = 10        # left pixel decoded, but nothing with its code on the right
 OCCLUDED = 11       # left-right check failed: seen by the left camera only
 ROW_MISMATCH = 12   # projector row codes disagree between the cameras
 DISPARITY_RANGE = 13  # match outside the allowed disparity range
+BREAKS_ROW = 14     # disparity off the line of its row neighbours: a mixed pixel at a depth edge
 # later stages
 POSE_FAILED = 20    # the whole pose failed (e.g. projector off); see the stage log
 
@@ -33,6 +34,7 @@ NAMES = {
     OCCLUDED: "occluded (left-right check)",
     ROW_MISMATCH: "row code mismatch",
     DISPARITY_RANGE: "disparity out of range",
+    BREAKS_ROW: "breaks from its row (mixed pixel)",
     POSE_FAILED: "pose failed",
 }
 

@@ -84,6 +84,11 @@ properties:
         exclusiveMinimum: 0
         default: 0.5
         description: left-right check tolerance (rectified px)
+      continuity_tolerance_px:
+        type: [number, "null"]
+        exclusiveMinimum: 0
+        default: null
+        description: how far (rectified px) a disparity may lie off the line of its two matched row neighbours on one side (mixed pixels at depth edges fail); null = lr_tolerance_px
   fill:
     type: object
     default: {}

@@ -14,7 +14,7 @@ from .match_coarse import read_maps
 
 STAGE = "match_fine"
 # config.yaml's match keys -> match_fine's keyword arguments
-_FINE_PARAMS = {"lr_tolerance_px": "lr_tol_px"}
+_FINE_PARAMS = {"lr_tolerance_px": "lr_tol_px", "continuity_tolerance_px": "continuity_tol_px"}
 
 
 def _match_pose(index, rectify, coarse, tmp_store, mode, kw):
