@@ -59,3 +59,27 @@ def table(rows: list, header: list) -> str:
     lines = ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in cells]
     lines.insert(1, "  ".join("-" * w for w in widths))
     return "\n".join(lines)
+
+
+def with_true_calibration(base: Path, out: Path, copy_poses) -> Path:
+    """``out``: the archive ``base`` with its true calibration as a file instead of board views
+    (made once; written to a temporary folder and renamed). ``copy_poses(tmp)`` fills
+    ``tmp/poses``."""
+    import shutil
+
+    import numpy as np
+    import zarr
+    from slscan.calibfile import write_calibration_file
+    if (out / "rig.yaml").is_file():
+        return out
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "calib").mkdir(parents=True)
+    shutil.copy(base / "rig.yaml", tmp / "rig.yaml")
+    t = zarr.open_group(str(base) + ".truth/truth.zarr", mode="r").attrs
+    write_calibration_file(tmp / "calib" / "calibration.yml",
+                           {k: np.asarray(t[k], float) for k in ("K1", "D1", "K2", "D2", "R", "T")} |
+                           {"image_size": tuple(t["image_size"])})
+    copy_poses(tmp)
+    tmp.rename(out)
+    return out

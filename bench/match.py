@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 
+import common
 from common import run_pipeline, simulated, table, write_json, WORK
 from slscan import reasons
 from slscan.rectify import remap_decoded, truth_disparity
@@ -48,24 +49,14 @@ def truth_path(archive: Path) -> str:
 
 def with_true_calibration(base: Path) -> Path:
     """A copy of ``base`` whose board views are replaced by its true calibration (made once)."""
-    from slscan.calibfile import write_calibration_file
     out = base.with_name(base.name + "-givencal")
-    if (out / "rig.yaml").is_file():
-        return out
-    tmp = out.with_name(out.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    (tmp / "calib").mkdir(parents=True)
-    shutil.copy(base / "rig.yaml", tmp / "rig.yaml")
-    t = zarr.open_group(truth_path(base), mode="r").attrs
-    write_calibration_file(tmp / "calib" / "calibration.yml",
-                           {k: np.asarray(t[k], float) for k in ("K1", "D1", "K2", "D2", "R", "T")} |
-                           {"image_size": tuple(t["image_size"])})
-    shutil.copytree(base / "poses", tmp / "poses")
-    truth = Path(str(out) + ".truth")   # the same scene: the same truth
-    if not truth.exists():
-        truth.symlink_to(Path(str(base) + ".truth").resolve(), target_is_directory=True)
-    tmp.rename(out)
-    return out
+
+    def copy_poses(tmp):
+        shutil.copytree(base / "poses", tmp / "poses")
+        truth = Path(str(out) + ".truth")   # the same scene: the same truth
+        if not truth.exists():
+            truth.symlink_to(Path(str(base) + ".truth").resolve(), target_is_directory=True)
+    return common.with_true_calibration(base, out, copy_poses)
 
 
 def truth_on_rect(results, archive):

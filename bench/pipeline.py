@@ -42,33 +42,18 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-import zarr
 
-from common import WORK, simulated, table, write_json
+from common import WORK, simulated, table, with_true_calibration, write_json
 
 STAGES = ["ingest", "decode", "calibrate", "rectify", "match_coarse", "match_fine", "fill", "triangulate"]
 
 
 def make_archive(base: Path, n: int) -> Path:
     """``n`` copies of the base archive's pose, with the true calibration as a file."""
-    from slscan.calibfile import write_calibration_file
-    out = base.parent / f"{base.name}-x{n}"
-    if (out / "rig.yaml").is_file():
-        return out
-    tmp = out.with_name(out.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    (tmp / "calib").mkdir(parents=True)
-    shutil.copy(base / "rig.yaml", tmp / "rig.yaml")
-    t = zarr.open_group(str(base) + ".truth/truth.zarr", mode="r").attrs
-    write_calibration_file(tmp / "calib" / "calibration.yml",
-                           {k: np.asarray(t[k], float) for k in ("K1", "D1", "K2", "D2", "R", "T")} |
-                           {"image_size": tuple(t["image_size"])})
-    src = base / "poses" / "pose00"
-    for i in range(n):
-        shutil.copytree(src, tmp / "poses" / f"pose{i:02d}")
-    tmp.rename(out)
-    return out
+    def copy_poses(tmp):
+        for i in range(n):
+            shutil.copytree(base / "poses" / "pose00", tmp / "poses" / f"pose{i:02d}")
+    return with_true_calibration(base, base.parent / f"{base.name}-x{n}", copy_poses)
 
 
 def worker(archive: Path, results: Path) -> dict:
