@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 
@@ -29,34 +30,16 @@ def disparity_to_points(disparity, Q, R1) -> np.ndarray:
         raise ValueError(f"disparity must be 2-D (H, W), got shape {d.shape}")
     if Q.shape != (4, 4) or R1.shape != (3, 3):
         raise ValueError(f"Q must be 4 x 4 and R1 3 x 3, got {Q.shape} and {R1.shape}")
-    h, w = d.shape
-    # Q [x y d 1] is the homogeneous point in the rectified frame, and p_orig = R1^T p_rect:
-    # one 4 x 4 matrix takes (x, y, d, 1) to the original frame. Its x and y terms are a row
-    # plus a column (computed in float64 on 1-D vectors), so a pixel costs a few float32
-    # multiply-adds, with no (H, W, 3) float64 temporaries.
-    M = np.vstack([R1.T @ Q[:3], Q[3:]])
-    x = np.arange(w, dtype=np.float64)
-    y = np.arange(h, dtype=np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv_w = 1.0 / _affine(M[3], x, y, d)
-        pts = np.empty((h, w, 3), np.float32)
-        for k in range(3):
-            np.multiply(_affine(M[k], x, y, d), inv_w, out=pts[..., k])
-    # d = 0 (or a NaN disparity) reprojects to infinity / NaN: no point. The sum of the
-    # components is finite exactly where all three are (a reduction over the short last axis
-    # would cost more than the whole reprojection).
-    pts[~np.isfinite(pts[..., 0] + pts[..., 1] + pts[..., 2])] = np.nan
+    # Q [x y d 1] is the homogeneous point in the rectified frame and p_orig = R1^T p_rect,
+    # so one 4 x 4 matrix takes (x, y, d, 1) straight to the original frame: OpenCV's
+    # reprojection with it needs no (H, W, 3) rotation afterwards
+    to_original = np.vstack([R1.T @ Q[:3], Q[3:]])
+    missing = ~np.isfinite(d)
+    pts = cv2.reprojectImageTo3D(np.where(missing, np.float32(0), d), to_original)
+    # d = 0 can reproject to infinity. The sum of the components is finite exactly where all
+    # three are (a reduction over the short last axis would cost more than the reprojection).
+    pts[missing | ~np.isfinite(pts[..., 0] + pts[..., 1] + pts[..., 2])] = np.nan
     return pts
-
-
-def _affine(m, x, y, d) -> np.ndarray:
-    """m[0] x + m[1] y + m[2] d + m[3] on the (H, W) grid, float32."""
-    row = (m[0] * x + m[3]).astype(np.float32)
-    col = (m[1] * y).astype(np.float32)
-    out = d * np.float32(m[2])
-    out += row[None, :]
-    out += col[:, None]
-    return out
 
 
 def depth(points) -> np.ndarray:
