@@ -198,3 +198,27 @@ def test_bad_input():
         register_poses([np.zeros((10, 3))] * 2, hint={"axis": "y"})
     with pytest.raises(ValueError, match="motion"):
         register_poses([np.zeros((10, 3))] * 2, motion="wobbly")
+
+
+def test_turntable_consensus_from_multi_step_edges():
+    # One single step that is 3 deg off (a plate slid in its own plane) and three good
+    # edges spanning 2, -2 and 4 steps: the consensus must follow the many, not the one,
+    # and the 4-step edge (240 deg, seen as -120 deg) must be read as four steps. Even step
+    # counts alone cannot tell 60 from -120 deg per step: the earlier guess decides.
+    from slscan.merge_register import _screw, turntable_consensus
+    axis = np.array([0.02, 0.9996, -0.01])
+    axis /= np.linalg.norm(axis)
+    point = np.array([3.0, -20.0, 500.0])
+    wrong = _screw(axis, point, 63.0)
+    edges = [wrong, _screw(axis, point, 120.0), _screw(axis, point, -120.0), _screw(axis, point, 240.0)]
+    tt = turntable_consensus(edges, [1, 2, -2, 4], guess={"axis": axis, "step_deg": 63.0})
+    assert tt["inliers"] == [1, 2, 3], tt
+    step = tt["step_deg"] * np.sign(tt["axis"] @ axis)
+    assert abs(step - 60.0) < 1e-6, tt
+    assert abs(abs(tt["axis"] @ axis) - 1.0) < 1e-9, tt
+    # the point is any point of the axis line
+    off = tt["point"] - point
+    assert np.linalg.norm(off - (off @ axis) * axis) < 1e-6, tt
+    # single steps only (the default) still work, the outlier left out
+    tt1 = turntable_consensus([_screw(axis, point, 60.0), wrong, _screw(axis, point, 60.0)])
+    assert tt1["inliers"] == [0, 2] and abs(abs(tt1["step_deg"]) - 60.0) < 1e-6, tt1

@@ -699,16 +699,24 @@ def _neighbour_search(data, pairs, hint, centre):
 
 # ----------------------------------------------------------------------------- turntable
 
-def turntable_consensus(relative, axis_tol_deg=2.0, step_tol_deg=2.0):
-    """The rotation axis (line) and step most single-step relative motions agree with.
+def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0, guess=None):
+    """The rotation axis (line) and step most relative motions agree with.
 
     Parameters
     ----------
     relative : list of (4, 4) float arrays
-        Motions of pose k's frame into pose k+1's (one turntable step each), mm.
+        Motions of one pose's frame into another's, mm.
+    steps : list of int, optional
+        Turntable steps each motion spans (signed: -2 for two steps back); all 1 when None.
+        A motion of ``s`` steps predicts a rotation of ``s`` times the step about the axis.
     axis_tol_deg, step_tol_deg : float
-        A motion supports a candidate when its rotation axis is within ``axis_tol_deg`` and
-        its angle within ``step_tol_deg`` of the candidate's.
+        A motion supports a candidate when its rotation axis is within ``axis_tol_deg`` of
+        the candidate's (not checked for motions under 20 deg, whose axis is poorly defined)
+        and its rotation within ``step_tol_deg`` of the candidate's prediction for it.
+    guess : dict, optional
+        An earlier consensus (``axis``, ``step_deg``). Steps that differ by 180 deg predict
+        the same rotation for every even step count; among candidates of equal support the
+        one whose step rotation is nearest the guess's wins.
 
     Returns
     -------
@@ -719,19 +727,44 @@ def turntable_consensus(relative, axis_tol_deg=2.0, step_tol_deg=2.0):
     """
     if not relative:
         return None
+    steps = np.ones(len(relative), int) if steps is None else np.asarray(steps, int)
     rv = np.array([_rotvec(t[:3, :3]) for t in relative])
     ang = np.linalg.norm(rv, axis=1)
     axes = rv / np.maximum(ang, 1e-12)[:, None]
-    cos_tol = np.cos(np.deg2rad(axis_tol_deg))
-    # A rotation's axis-angle is (a, theta) or (-a, -theta): compare |cos| and signed angles.
-    dots = axes @ axes.T
-    support = (np.abs(dots) >= cos_tol) & (np.abs(np.sign(dots) * ang[None, :] - ang[:, None])
-                                            <= np.deg2rad(step_tol_deg))
-    best = int(np.argmax(support.sum(axis=1)))
-    inl = np.flatnonzero(support[best])
-    sign = np.sign(axes[inl] @ axes[best])
-    axis = (axes[inl] * sign[:, None]).mean(axis=0)
+    # Candidates: every per-step angle a motion allows, s * phi = +-theta (mod 2 pi), |phi| <= pi.
+    cands = [(axes[k], (sign * ang[k] + 2 * np.pi * m) / steps[k])
+             for k in range(len(relative)) for sign in (1, -1)
+             for m in range(-abs(steps[k]), abs(steps[k]) + 1)
+             if abs(sign * ang[k] + 2 * np.pi * m) <= np.pi * abs(steps[k]) + 1e-9]
+
+    def support(axis, phi):
+        rot = np.array([_rotation_deg(cv2.Rodrigues(axis * phi * s)[0].T @ t[:3, :3])
+                        for s, t in zip(steps, relative)])
+        tilt = np.degrees(np.arccos(np.clip(np.abs(axes @ axis), -1.0, 1.0)))
+        return (rot <= step_tol_deg) & ((tilt <= axis_tol_deg) | (ang < np.deg2rad(20.0)))
+
+    # The most support wins; among equals, the one nearest the guess, else the one whose
+    # supporters span the most steps.
+    def near(axis, phi):
+        if guess is None:
+            return 0.0
+        r = cv2.Rodrigues(np.asarray(guess["axis"], np.float64) * np.deg2rad(guess["step_deg"]))[0]
+        return -_rotation_deg(cv2.Rodrigues(axis * phi)[0].T @ r)
+
+    scored = [(support(a, phi), a, phi) for a, phi in cands]
+    best = max(scored, key=lambda c: (c[0].sum(), near(c[1], c[2]), np.abs(steps[c[0]]).sum()))
+    inl = np.flatnonzero(best[0])
+    # Axis: the inliers' axes, sign-aligned and weighted by how well each angle defines it.
+    sign = np.sign(axes[inl] @ best[1])
+    w = np.sin(np.minimum(ang[inl], np.pi - 1e-6) / 2.0)
+    axis = ((axes[inl] * sign[:, None]) * w[:, None]).sum(axis=0)
     axis /= np.linalg.norm(axis)
+    # Step: least squares over the inliers' angles about that axis, each unwrapped to its
+    # prediction (a motion of s steps weighs s times more: its angle is s steps' worth).
+    theta = (rv[inl] @ axis)
+    pred = best[2] * steps[inl]
+    theta += 2 * np.pi * np.round((pred - theta) / (2 * np.pi))
+    step = float(np.degrees((steps[inl] * theta).sum() / (steps[inl] ** 2).sum()))
     # Point on the axis: (I - R) p = t - (a.t) a for every inlier, least squares.
     rows, rhs = [], []
     for k in inl:
@@ -739,7 +772,6 @@ def turntable_consensus(relative, axis_tol_deg=2.0, step_tol_deg=2.0):
         rows.append(np.eye(3) - r)
         rhs.append(t - axis * (axis @ t))
     point = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
-    step = float(np.degrees(np.median(ang[inl] * sign)))
     return {"axis": axis, "point": point, "step_deg": step, "inliers": inl.tolist()}
 
 
@@ -1023,7 +1055,7 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
     # The last-to-first pair is one step too on a full turn (otherwise it just disagrees).
     single = [(k, edges[(k, (k + 1) % n)]["transform"]) for k in range(n if n > 2 else 1)
               if edges[(k, (k + 1) % n)]["accepted"]]
-    tt = turntable_consensus([t for _, t in single], p["axis_tol_deg"], p["step_tol_deg"])
+    tt = turntable_consensus([t for _, t in single], None, p["axis_tol_deg"], p["step_tol_deg"])
     if tt is None:  # no single step registered: nothing to chain the poses with
         return _result(n, [None] * n, edges, data, spacing, 0, None, p)
     inliers = {single[m][0] for m in tt["inliers"]} if single else set()
@@ -1053,11 +1085,20 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
                     < p["min_fitness"]:
                 continue
             add(i, j, "neighbour" if j == i + 1 else "loop", *data.refine(i, j, pred))
-    # 4b. loop consistency: every edge must agree with the turntable motion between its
+    # 4b. The consensus again, from every accepted edge: a lone single step can be off by a
+    # degree or more (a plate slides in its own plane), and the multi-step edges fix that.
+    def steps_of(i, j):
+        return j - i if j > i or not full_turn else j + n - i
+
+    found = [(pair, e["transform"]) for pair, e in edges.items() if e["accepted"]]
+    again = turntable_consensus([t for _, t in found], [steps_of(*pair) for pair, _ in found],
+                                p["axis_tol_deg"], p["step_tol_deg"], guess=tt)
+    if again is not None and len(again["inliers"]) > len(tt["inliers"]):
+        tt = again
+    # 4c. loop consistency: every edge must agree with the turntable motion between its
     # poses (a prediction that, unlike a chain of pairs, does not accumulate their errors)
     for (i, j), e in edges.items():
-        steps = j - i if j > i or not full_turn else j + n - i
-        pred = _screw(tt["axis"], tt["point"], tt["step_deg"] * steps)
+        pred = _screw(tt["axis"], tt["point"], tt["step_deg"] * steps_of(i, j))
         if not e["accepted"]:
             continue
         rot_deg, move_mm = _discrepancy(e["transform"], pred, centre)
