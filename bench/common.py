@@ -61,6 +61,21 @@ def table(rows: list, header: list) -> str:
     return "\n".join(lines)
 
 
+def given_calibration_copy(base: Path) -> Path:
+    """A copy of ``base`` whose board views are replaced by its true calibration (made once),
+    ``base``-givencal, with the same truth beside it: what a stage measures when the
+    calibration is exact."""
+    import shutil
+    out = base.with_name(base.name + "-givencal")
+
+    def copy_poses(tmp):
+        shutil.copytree(base / "poses", tmp / "poses")
+        truth = Path(str(out) + ".truth")   # the same scene: the same truth
+        if not truth.exists():
+            truth.symlink_to(Path(str(base) + ".truth").resolve(), target_is_directory=True)
+    return with_true_calibration(base, out, copy_poses)
+
+
 def with_true_calibration(base: Path, out: Path, copy_poses) -> Path:
     """``out``: the archive ``base`` with its true calibration as a file instead of board views
     (made once; written to a temporary folder and renamed). ``copy_poses(tmp)`` fills

@@ -1,17 +1,20 @@
 """Bench of the merge kernel: pose errors, merged-cloud accuracy and coverage, mesh error.
 
-From the pipeline (default):  python bench/merge.py vessel bracket [--size 640x480] [--poses 6]
+From the pipeline (default):  python bench/merge.py vessel bracket [--size 1280x960] [--poses 6]
   simulates a full turn of each workpiece (data/scenes/NAME.yaml with board views, cached
   under bench/out/work), runs ``slscan run --mode precise`` on it (reused when already
   there; --fresh reruns every stage) and merges results/NAME/clouds/*.ply (measured points:
-  filled == 0, with their normals, as the merge stage does).
+  filled == 0, with their normals, as the merge stage does). --true-calibration: the same
+  archive with its true calibration as a file instead of the board views, so that the
+  measured camera frame is the true one and pose errors are registration's alone.
 From the ground truth:  python bench/merge.py --from-truth vessel bracket
   takes the per-pose clouds from the GT depth (+ 0.05 mm noise), as tests/test_merge.py does.
 Each case runs three ways: with the turntable hint, without it, and with one pose made
 unusable (random points). Translation error = displacement of the pose's cloud centroid,
 |(T_est - T_gt) c|. ``floor rms``: RMS distance to the GT mesh of the poses' clouds placed
 by the GT poses (what the clouds themselves allow). Rows "frame": the same in the true camera
-frame (see frame_alignment). Prints a table, writes bench/out/merge.json (pipeline) or
+frame (see frame_alignment). Prints a table, writes bench/out/merge.json (pipeline),
+bench/out/merge_true_calibration.json (--true-calibration) or
 bench/out/merge_truth.json (--from-truth).
 """
 
@@ -30,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from common import WORK, run_pipeline, simulated, table, write_json  # noqa: E402
+from common import WORK, given_calibration_copy, run_pipeline, simulated, table, write_json  # noqa: E402
 from slscan.evaluate import distances_to_mesh, nearest_distances  # noqa: E402
 from slscan.merge import merge_clouds, mesh_from_cloud, register_poses  # noqa: E402
 from test_merge import pose_errors, render_truth, spoil, truth_clouds  # noqa: E402
@@ -163,6 +166,8 @@ def case(name, args, tmp):
     else:
         archive = simulated(name, width=size[0], height=size[1], poses=args.poses,
                             step_deg=step, start_deg=0.0)
+        if args.true_calibration:
+            archive = given_calibration_copy(archive)
         t = time.perf_counter()
         results = run_pipeline(archive, WORK / "results-merge", "precise", fresh=args.fresh)
         print(f"{name}: pipeline {time.perf_counter() - t:.0f} s ({results})", flush=True)
@@ -181,9 +186,12 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("names", nargs="+", help="workpieces (vessel, bracket)")
     ap.add_argument("--from-truth", action="store_true", help="clouds from the GT depth maps")
-    ap.add_argument("--size", default="640x480", help="image size WxH")
+    ap.add_argument("--size", default="1280x960", help="image size WxH (the scenes' own; 640x480 is quicker)")
     ap.add_argument("--poses", type=int, default=6, help="poses in a full turn")
     ap.add_argument("--fresh", action="store_true", help="pipeline: rerun every stage")
+    ap.add_argument("--true-calibration", action="store_true",
+                    help="pipeline: the archive with its true calibration instead of board views "
+                         "(what registration costs when the measured frame is the true one)")
     ap.add_argument("--runs", default="hint,no_hint,bad_pose", help="which of hint,no_hint,bad_pose")
     args = ap.parse_args(argv)
     report, rows, per_pose = {}, [], []
@@ -218,7 +226,8 @@ def main(argv=None):
     print(table(rows, ["case", "run", "frame", "reg", "ok", "max rot deg", "max cen mm", "cloud rms",
                        "floor rms", "cover", "mesh rms", "mesh p95", "reg s"]))
     print("\n".join(per_pose))
-    write_json("merge_truth" if args.from_truth else "merge", report)
+    write_json("merge_truth" if args.from_truth else
+               "merge_true_calibration" if args.true_calibration else "merge", report)
 
 
 if __name__ == "__main__":
