@@ -10,8 +10,10 @@ Parts:
     RMS and 99th percentile of the continuous coordinate error, and how often the shadow
     mask agrees with the projector's true visibility (all pixels). Of those with a valid
     index: the fraction with a coordinate, the ones without counted per cause (the rule
-    whose relaxation gives them one), and the accuracy of the extrapolated coordinates
-    apart from the interpolated ones.
+    whose relaxation gives them one), the accuracy of the extrapolated coordinates
+    apart from the interpolated ones, and, for the pixels whose stripe has one located
+    boundary along its row, what cuts the stripe's run on the other side (a mixed pixel
+    of the amplitude-step test, a shadow, low contrast, another stripe, the border).
   * speed: one paper-resolution camera (3856 x 2764, 30 frames uint8, from memory): wall
     and CPU time of decode (indices, masks and both continuous coordinates) with 2 threads,
     and the peak memory it allocates (tracemalloc).
@@ -88,15 +90,71 @@ CAUSES = [
     ("mixed pixel (max_amplitude_step)", {"max_amplitude_step": None}),
     ("crossing rejected (max_amplitude_change)", {"max_amplitude_change": None}),
     ("one boundary (extrapolate=False; or beyond its limits)",
-     {"extrapolate": True, "max_extrapolation_px": 1e9, "max_extrapolation_curvature": 1e9}),
+     {"extrapolate": True, "max_extrapolation_px": None, "max_extrapolation_curvature": 1e9,
+      "max_extrapolation_reach": None, "min_extrapolation_stripe_px": 0.0}),
 ]
 OTHER = "other (no two whole stripes beyond, stripe twice in a line, outside its stripe)"
 
 
+def _run_ends(s):
+    """Per pixel of ``s`` (lines along rows): x of the first and last pixel of its run of
+    equal values."""
+    h, w = s.shape
+    x = np.broadcast_to(np.arange(w), (h, w))
+    starts = np.ones((h, w), bool)
+    starts[:, 1:] = s[:, 1:] != s[:, :-1]
+    ends = np.ones((h, w), bool)
+    ends[:, :-1] = s[:, :-1] != s[:, 1:]
+    first = np.maximum.accumulate(np.where(starts, x, 0), axis=1)
+    last = np.minimum.accumulate(np.where(ends, x, w - 1)[:, ::-1], axis=1)[:, ::-1]
+    return first, last
+
+
+def cut_by(dec, missing) -> dict:
+    """What ends the run of the stripe of each ``missing`` pixel (no column coordinate) on the
+    side with no located boundary: counts per cause (both sides unbounded: 'both sides';
+    the pixel itself masked by the amplitude-step test: counted apart)."""
+    from slscan.decode import DEFAULTS, _amplitude_steps
+    s = dec["col_index"].astype(np.int32)
+    amp = dec["contrast"].astype(dec["white"].dtype)      # W - B as decode had it (integer DN)
+    step = _amplitude_steps(amp, DEFAULTS["max_amplitude_step"], 1) > 0
+    s = np.where(step, -1, s)                    # as the coordinate pass sees the line
+    first, last = _run_ends(s)
+    y, x = np.nonzero(missing & (s >= 0))
+    w = s.shape[1]
+    own = s[y, x]
+    labels = np.full(y.size, "", object)
+    sides = []
+    for nx, inside in ((first[y, x] - 1, first[y, x] > 0), (last[y, x] + 1, last[y, x] < w - 1)):
+        nx = np.clip(nx, 0, w - 1)
+        nb = s[y, nx]
+        located = inside & (nb >= 0) & (np.abs(nb - own) >= 1) & (np.abs(nb - own) <= DEFAULTS["max_jump"])
+        why = np.full(y.size, "another stripe (jump > max_jump)", object)
+        why[nb == own] = "?"
+        why[~inside] = "image border"
+        inv = inside & (nb < 0)
+        r = dec["reason"][y, nx]
+        why[inv & step[y, nx] & (r == reasons.VALID)] = "mixed pixel (amplitude step)"
+        for code, name in reasons.NAMES.items():
+            if code != reasons.VALID:
+                why[inv & (r == code)] = name
+        sides.append((located, why))
+    (la, wa), (lb, wb) = sides
+    labels[la & ~lb] = wb[la & ~lb]
+    labels[lb & ~la] = wa[lb & ~la]
+    labels[~la & ~lb] = "both sides"
+    labels[la & lb] = "both located (crossing rejected, stripe twice in the line, range)"
+    keys, n = np.unique(labels.astype(str), return_counts=True)
+    out = {"the pixel itself mixed (amplitude step)": int((missing & (s < 0) & (dec["col_index"] >= 0)).sum()),
+           **{str(k): int(c) for k, c in zip(keys, n)}}
+    return dict(sorted(out.items(), key=lambda t: -t[1]))
+
+
 def coverage(frames, pset, dec, true_u, true_v, seen) -> dict:
     """Why valid-index pixels (seen, far from boundaries) have no coordinate, counted per
-    cause; and the accuracy of the interpolated coordinates apart from those that the
-    limited extrapolation (``extrapolate=True``, off by default) would add."""
+    cause (and, along x, what cuts the stripes of those without it); and the accuracy of
+    the interpolated coordinates apart from those that the limited extrapolation
+    (``extrapolate``, on by default) adds."""
     row = {}
     plain = decode(frames, pset, extrapolate=False)
     extra = decode(frames, pset, extrapolate=True)
@@ -113,6 +171,8 @@ def coverage(frames, pset, dec, true_u, true_v, seen) -> dict:
             causes[label] = int(got.sum())
             missing &= ~got
         causes[OTHER] = int(missing.sum())
+        if ax == "x":
+            row["x_no_coord_stripe_cut_by"] = cut_by(dec, far & np.isnan(coord))
         row[f"{ax}_coord_fraction_of_valid_index"] = float(np.isfinite(coord)[far].mean())
         row[f"{ax}_no_coord_by_cause"] = causes
         interp = far & np.isfinite(plain[name + "_coord"])
@@ -263,6 +323,11 @@ def main() -> None:
     if not args.skip_sim:
         print("\nvalid-index pixels (seen, > 1 px from a boundary) without a coordinate, per cause:")
         print(cause_table(result["accuracy"]))
+        print("\nalong x, what cuts the stripes of valid-index pixels without a coordinate:")
+        for r in result["accuracy"]:
+            if "x_no_coord_stripe_cut_by" in r:
+                print(f"{r['case'][-44:]:44s} " + ", ".join(
+                    f"{k}: {v}" for k, v in r["x_no_coord_stripe_cut_by"].items()))
     for r in result["accuracy"]:
         if "x_index_ok" not in r:
             print(r["case"])

@@ -22,14 +22,13 @@ Speed: one paper-resolution pose (3856 x 2764) matched (coarse + fine, from its 
 decoded maps in memory) in precise mode (target <= 1 s on 2 cores) and in paper mode.
 
 Usage: python bench/match.py [--width 1280 --height 960] [--no-speed] [--no-paper-speed] [--reuse]
-                             [--results NAME]
+                             [--results NAME] [--modes precise paper]
 Writes bench/out/match.json.
 """
 
 from __future__ import annotations
 
 import argparse
-import shutil
 import time
 from pathlib import Path
 
@@ -45,18 +44,6 @@ from slscan.steps.calibrate import load_calibration
 
 def truth_path(archive: Path) -> str:
     return str(archive) + ".truth/truth.zarr"
-
-
-def with_true_calibration(base: Path) -> Path:
-    """A copy of ``base`` whose board views are replaced by its true calibration (made once)."""
-    out = base.with_name(base.name + "-givencal")
-
-    def copy_poses(tmp):
-        shutil.copytree(base / "poses", tmp / "poses")
-        truth = Path(str(out) + ".truth")   # the same scene: the same truth
-        if not truth.exists():
-            truth.symlink_to(Path(str(base) + ".truth").resolve(), target_is_directory=True)
-    return common.with_true_calibration(base, out, copy_poses)
 
 
 def truth_on_rect(results, archive):
@@ -173,6 +160,8 @@ def main():
     ap.add_argument("--no-speed", action="store_true")
     ap.add_argument("--no-paper-speed", action="store_true")
     ap.add_argument("--reuse", action="store_true", help="use the pipeline runs bench/accuracy.py just made")
+    ap.add_argument("--modes", nargs="+", choices=("precise", "paper"), default=("precise", "paper"),
+                    help="matching modes to run (precise alone: half the time)")
     ap.add_argument("--results", default="results",
                     help="runs go to WORK/NAME-<mode> (another name keeps them apart from other benches')")
     a = ap.parse_args()
@@ -180,9 +169,9 @@ def main():
     for scene in ("vessel", "bracket"):
         board = simulated(scene, width=a.width, height=a.height, poses=a.poses, board_views=40)
         for label, archive in (("end to end (board calibration)", board),
-                               ("matching alone (true calibration)", with_true_calibration(board))):
+                               ("matching alone (true calibration)", common.given_calibration_copy(board))):
             tag = "board" if archive is board else "truecal"
-            for mode in ("precise", "paper"):
+            for mode in a.modes:
                 res = run_pipeline(archive, WORK / f"{a.results}-{mode}", mode, fresh=not a.reuse)
                 f = disparity_figures(res, archive)
                 out["accuracy"][f"{scene}/{tag}/{mode}"] = f

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from slscan import reasons
-from slscan._decode_edges import transition_bits
+from slscan._decode_edges import line_coords, transition_bits
 from slscan._decode_synth import render_views
 from slscan.decode import MODE_INVERSE, MODE_NONE, MODE_THRESHOLD, decode
 from slscan.patterns import gray_encode, make_pattern_set, paper_sequence, stripe_edges, stripe_index
@@ -233,9 +233,14 @@ def test_bands_and_threads_do_not_change_the_result(paper_view, paper_decoded):
         assert np.array_equal(d[k], paper_decoded[k], equal_nan=True), k
 
 
-def test_limited_extrapolation_covers_more_within_the_stripe(paper_view, paper_decoded):
-    plain = paper_decoded                     # the default: no extrapolation
-    ext = decode(paper_view["frames"], PAPER, extrapolate=True)
+# extrapolation limited by a fixed distance only (the defaults bound it by the stripes' width)
+NEAR_ONLY = {"max_extrapolation_px": 2.0, "max_extrapolation_reach": None,
+             "max_extrapolation_curvature": 0.1, "min_extrapolation_stripe_px": 0.0}
+
+
+def test_limited_extrapolation_covers_more_within_the_stripe(paper_view):
+    plain = decode(paper_view["frames"], PAPER, extrapolate=False)
+    ext = decode(paper_view["frames"], PAPER, extrapolate=True, **NEAR_ONLY)
     n_with = np.isfinite(ext["col_coord"]).sum()
     n_without = np.isfinite(plain["col_coord"]).sum()
     assert n_with > n_without
@@ -255,8 +260,103 @@ def test_limited_extrapolation_covers_more_within_the_stripe(paper_view, paper_d
         near[:, :-k] |= step
         near[:, k:] |= step
     assert near[extra].all(), (~near[extra]).sum()
-    tight = decode(paper_view["frames"], PAPER, extrapolate=True, max_extrapolation_px=1.0)
+    tight = decode(paper_view["frames"], PAPER, extrapolate=True, **{**NEAR_ONLY, "max_extrapolation_px": 1.0})
     assert np.isfinite(tight["col_coord"]).sum() < n_with
+
+
+def test_default_extrapolation_where_stripes_are_wide(paper_view, paper_decoded):
+    # magnified (~27 camera px per stripe): stripes cut by the shadow box and the image
+    # borders get a coordinate over their run, about as accurate as the interpolated ones
+    view = _view(PAPER, u_range=(300, 380), v_range=(200, 260))
+    plain = decode(view["frames"], PAPER, extrapolate=False)
+    ext = decode(view["frames"], PAPER)                  # the default: extrapolate
+    for name, key, ax in (("col", "u", "x"), ("row", "v", "y")):
+        c = ext[name + "_coord"]
+        extra = np.isfinite(c) & np.isnan(plain[name + "_coord"])
+        assert extra.sum() > 0.05 * (ext["reason"] == 0).sum(), name
+        assert ext["quality"][ax]["extrapolated_fraction_of_valid"] > 0.05
+        err = np.abs(c - view[key])[extra & view["lit"]]
+        assert np.sqrt(np.mean(err ** 2)) < 0.03 and err.max() < 0.15, name
+        # where both exist, the extrapolation changes nothing
+        both = np.isfinite(plain[name + "_coord"])
+        assert np.array_equal(c[both], plain[name + "_coord"][both])
+    # bands do not change it (lines are independent)
+    banded = decode(view["frames"], PAPER, band_rows=37, threads=1)
+    for k in ("col_coord", "row_coord"):
+        assert np.array_equal(banded[k], ext[k], equal_nan=True), k
+    # minified (~2.8 camera px per stripe): under min_extrapolation_stripe_px (3), almost
+    # nothing is extrapolated: so narrow a cut stripe lies within the blur of what cuts it
+    assert paper_decoded["quality"]["x"]["extrapolated_fraction_of_valid"] < 0.005
+
+
+def _cut_line(cut_at: int, slope: float = 0.7, u0: float = 10.3, n: int = 60, period: float = 6.0):
+    """One line seeing ``u = u0 + slope x`` (projector px) through stripes ``period``
+    projector px wide, cut (s = -1: a shadow) from ``cut_at`` on. Each Gray bit's signal is
+    linear in u within 2 projector px of the boundaries where it changes, so that the
+    crossings (without ``linearize``) are exact."""
+    n_stripes = 16
+    edges = np.arange(n_stripes + 1) * period
+    trans = transition_bits(n_stripes)
+    u = u0 + slope * np.arange(n, dtype=np.float64)
+    s = np.floor(u / period).astype(np.int16)[None, :]
+    s[0, cut_at:] = -1
+
+    def signal(li, pi, bit):
+        m = np.floor(u[pi] / period).astype(np.int64)
+        value = (gray_encode(m) >> bit) & 1
+        # the boundary of the pixel's own stripe where ``bit`` changes: its lower or upper
+        k = np.where(trans[np.clip(m - 1, 0, trans.size - 1)] == bit, m, m + 1)
+        d = np.abs(u[pi] - edges[k])
+        return ((2 * value - 1) * np.minimum(d / 2.0, 1.0)).astype(np.float32)
+
+    return s, edges, trans, signal, u
+
+
+def test_extrapolation_reach_is_a_share_of_the_measured_stripe_width():
+    slope, u0 = 0.7, 10.3
+    s, edges, trans, signal, u = _cut_line(cut_at=41, slope=slope, u0=u0)
+    plain, _ = line_coords(s, edges, trans, signal, linearize=False)
+    cut = int(s[0, 40])                              # the stripe the shadow cuts
+    in_cut = s[0] == cut
+    assert np.isnan(plain[0, in_cut]).all()          # one boundary: no coordinate
+    width = 6.0 / slope                              # every whole stripe's width (camera px)
+    x0 = (edges[cut] - u0) / slope                   # the located crossing, camera px
+    x = np.arange(u.size)
+    for reach in (0.3, 0.6, 1.0):
+        got, counts = line_coords(s, edges, trans, signal, linearize=False, extrapolate=True,
+                                  max_extrapolation_px=None, max_extrapolation_reach=reach,
+                                  min_extrapolation_stripe_px=3.0)
+        has = np.isfinite(got[0]) & in_cut
+        # u is linear: the parabola is that line, to float32 rounding
+        np.testing.assert_allclose(got[0, has], u[has], atol=2e-4)
+        # every pixel of the cut stripe within ``reach`` widths of the crossing, none beyond
+        assert np.array_equal(has, in_cut & (x - x0 <= reach * width + 1e-6)), reach
+        # (the stripe at the line's start, cut by the image border, gets some too)
+        assert counts["extrapolated"] == (np.isfinite(got) & np.isnan(plain)).sum() > has.sum()
+    # the cap in camera px still holds; and stripes narrower than the minimum give nothing
+    capped, _ = line_coords(s, edges, trans, signal, linearize=False, extrapolate=True,
+                            max_extrapolation_px=2.0, max_extrapolation_reach=1.0)
+    assert 0 < (x[np.isfinite(capped[0]) & in_cut] - x0).max() <= 2.0
+    narrow, counts = line_coords(s, edges, trans, signal, linearize=False, extrapolate=True,
+                                 max_extrapolation_px=None, max_extrapolation_reach=1.0,
+                                 min_extrapolation_stripe_px=width + 0.5)
+    assert counts["extrapolated"] == 0
+    assert np.array_equal(np.isnan(narrow), np.isnan(plain))
+
+
+def test_extrapolation_stays_within_the_stripes_run():
+    # the cut stripe has one invalid pixel within reach of its crossing: the pixels beyond
+    # it may be another surface's (the same stripe index, but not the same run): none
+    s, edges, trans, signal, u = _cut_line(cut_at=41)
+    cut = int(s[0, 40])
+    run = np.flatnonzero(s[0] == cut)
+    gap = run[len(run) // 2]
+    s[0, gap] = -1
+    got, _ = line_coords(s, edges, trans, signal, linearize=False, extrapolate=True,
+                         max_extrapolation_px=None, max_extrapolation_reach=2.0)
+    before, beyond = run[run < gap], run[run > gap]
+    np.testing.assert_allclose(got[0, before], u[before], atol=2e-4)
+    assert np.isnan(got[0, beyond]).all()
 
 
 @pytest.mark.parametrize("frames,match", [

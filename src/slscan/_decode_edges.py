@@ -8,8 +8,9 @@ Per line: find adjacent pixels whose stripes differ by one (or a few, see ``max_
 locate the zero of each changing bit's signal between them; give every pixel of a stripe
 bounded by two located crossings ``u = A + B x`` through them (one map per line and stripe: a
 stripe seen twice in one line, at a fold or an occlusion, is ambiguous and gets none). A
-stripe with one located crossing (cut by a silhouette, a shadow, a mixed pixel) gets, near
-that crossing only, the parabola through it and the two crossings beyond (``extrapolate``).
+stripe with one located crossing (cut by a silhouette, a shadow, a mixed pixel) gets, over
+its own run of pixels and within about the width of the whole stripe next to it, the
+parabola through that crossing and the two beyond (``extrapolate``).
 A crossing whose signal is NaN (the caller's: e.g. clipped) is not located.
 
 Stripes narrower than a camera pixel (1-px projector stripes seen at ~1 projector px per
@@ -44,7 +45,9 @@ def transition_bits(n_stripes: int) -> np.ndarray:
 def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal, *,
                 extrapolate: bool = False, linearize: bool = True, amplitude=None,
                 max_amplitude_change: float | None = 0.5, max_jump: int = 2,
-                max_extrapolation_px: float = 2.0, max_extrapolation_curvature: float = 0.1):
+                max_extrapolation_px: float | None = 2.0, max_extrapolation_curvature: float = 0.1,
+                max_extrapolation_reach: float | None = None,
+                min_extrapolation_stripe_px: float = 0.0):
     """Continuous projector coordinate of every pixel of a band of lines.
 
     Parameters
@@ -74,11 +77,25 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     extrapolate : bool
         Give pixels of a stripe with only one located boundary (cut by a silhouette, a
         shadow or a rejected crossing) a coordinate from the parabola through that boundary
-        and the two beyond it, within ``max_extrapolation_px`` camera px of the boundary and
-        where the parabola's curvature term is at most ``max_extrapolation_curvature``
-        projector px (see :func:`_extrapolate`). Otherwise they get NaN.
-    max_extrapolation_px, max_extrapolation_curvature : float
+        and the two beyond it, over the stripe's own run of pixels, within
+        ``max_extrapolation_px`` camera px of the boundary and ``max_extrapolation_reach``
+        widths of the whole stripe beyond it, where the parabola's curvature term is at most
+        ``max_extrapolation_curvature`` projector px, and where both whole stripes are at
+        least ``min_extrapolation_stripe_px`` wide (see :func:`_extrapolate`). Otherwise
+        they get NaN.
+    max_extrapolation_px : float or None
+        See ``extrapolate``; None: no cap in camera px (``max_extrapolation_reach`` bounds).
+    max_extrapolation_curvature : float
         See ``extrapolate``.
+    max_extrapolation_reach : float or None
+        Also extrapolate no farther from the crossing than this many times the camera-px
+        width of the whole stripe just beyond it (the stripe's own width is unknown, its
+        neighbour's is measured: where stripes narrow fast, towards a silhouette, the reach
+        shrinks with them). None: no such limit.
+    min_extrapolation_stripe_px : float
+        Extrapolate only where both whole stripes beyond the crossing are at least this many
+        camera px wide: narrower, their crossings lie too close together to fix the slope and
+        the bend, and the whole cut stripe lies within the blur of the pixel that cuts it.
 
     Returns
     -------
@@ -178,19 +195,24 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     if extrapolate:
         counts["extrapolated"] = _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr,
                                               seg_ok, width, max_extrapolation_px,
-                                              max_extrapolation_curvature)
+                                              max_extrapolation_curvature,
+                                              max_extrapolation_reach,
+                                              min_extrapolation_stripe_px)
     return coord, counts
 
 
 def _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr, seg_ok, width,
-                 max_px, max_curvature) -> int:
+                 max_px, max_curvature, max_reach=None, min_width=0.0) -> int:
     """Fill (in place) pixels of stripes with one located crossing; returns their count.
 
     The map is the parabola through that crossing and the two crossings beyond it (two
-    whole stripes), evaluated within ``max_px`` camera px of the crossing, and only where
-    its curvature term ``|c (x - x0) (x - x1)|`` stays within ``max_curvature`` projector
-    px (where the straight and the curved extrapolations disagree by more, neither can be
-    trusted) and the result within the pixel's own stripe.
+    whole stripes, each at least ``min_width`` camera px wide), evaluated over the cut
+    stripe's own run of pixels (up to its first other pixel), within ``max_px`` camera px
+    of the crossing (None: no such cap) and ``max_reach`` times the width of the whole
+    stripe next to it (None: no such limit), and only where its curvature term
+    ``|c (x - x0) (x - x1)|`` stays within ``max_curvature`` projector px (where the
+    straight and the curved extrapolations disagree by more, neither can be trusted) and
+    the result within the pixel's own stripe.
     """
     k_count = li.size
     prev_ok = np.zeros(k_count, bool)
@@ -210,18 +232,33 @@ def _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr, seg_ok, wid
     x0, u0, x1 = xc[e], uc[e], xc[p1]
     d01 = (uc[p1] - u0) / (x1 - x0)
     c = ((uc[p2] - uc[p1]) / (xc[p2] - x1) - d01) / (xc[p2] - x0)
-    # the candidate pixels: from the crossing's nearer pixel on, ceil(max_px) + 2 towards the
-    # stripe (the stripe test below drops the first where it is the other stripe's); sparse:
-    # no pass over the band
     n = s.shape[1]
-    reach = np.arange(int(min(np.ceil(max_px), n)) + 2)
+    limit = np.full(e.size, np.inf if max_px is None else float(max_px))
+    if max_reach is not None:
+        # the neighbour's width |x1 - x0|: how far the cut stripe would reach were it as wide
+        np.minimum(limit, float(max_reach) * np.abs(x1 - x0), out=limit)
+    # per crossing, floor(limit) + 2 candidate pixels from its nearer pixel on (the first may
+    # be the other stripe's; the stripe test below drops it); sparse: no pass over the band
+    count = np.floor(np.minimum(limit, n)).astype(np.intp) + 2
+    which = np.repeat(np.arange(e.size), count)
+    offset = np.arange(which.size) - np.repeat(np.cumsum(count) - count, count)
     first = np.where(right[e], np.floor(x0), np.ceil(x0)).astype(np.intp)
-    xx = first[:, None] - step[:, None] * reach[None, :]
-    dx = xx - x0[:, None]
-    near = (np.abs(dx) <= max_px) & (xx >= 0) & (xx < n)
-    which, _ = np.nonzero(near)
-    yy, xx, dx = li[e][which], xx[near], dx[near]
-    near = (s[yy, xx] == np.where(right, sr, sl)[e][which]) & np.isnan(coord[yy, xx])
+    xx = first[which] - step[which] * offset
+    dx = xx - x0[which]
+    near = (np.abs(dx) <= limit[which]) & (xx >= 0) & (xx < n)
+    which, xx, dx, offset = which[near], xx[near], dx[near], offset[near]
+    yy = li[e][which]
+    inside = s[yy, xx] == np.where(right, sr, sl)[e][which]
+    # the stripe's run ends at its first other pixel from offset 1 on (offset 0 may be the
+    # other side's pixel): beyond a gap (an invalid pixel) the same stripe may be another
+    # surface's, so only the run itself
+    end = np.full(e.size, n + 2)
+    stop = ~inside & (offset >= 1)
+    np.minimum.at(end, which[stop], offset[stop])
+    near = inside & (offset < end[which]) & np.isnan(coord[yy, xx])
+    # both whole stripes wide enough (camera px) that their crossings fix slope and bend
+    wide = (np.abs(x1 - x0) >= min_width) & (np.abs(xc[p2] - x1) >= min_width)
+    near &= wide[which]
     which, yy, xx, dx = which[near], yy[near], xx[near], dx[near]
     bend = c[which] * dx * (xx - x1[which])
     u = u0[which] + dx * d01[which] + bend

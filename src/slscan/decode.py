@@ -18,14 +18,24 @@ Crossings where ``W - B`` changes by more than ``max_amplitude_change`` over the
 around them (shadow or depth edges) are not used, and pixels whose ``W - B`` differs by
 more than ``max_amplitude_step`` from a neighbour along the axis (mixed pixels at depth
 and shading edges) get no coordinate (their index stays). A stripe with only one located boundary
-(cut by a silhouette, a shadow, a mixed pixel or a rejected crossing) gets no coordinate by
-default. With ``extrapolate=True`` it gets the parabola through that boundary and the two
-beyond it, only within ``max_extrapolation_px`` camera px of the boundary and where the
-parabola's bend (its difference from the straight extrapolation) is under
-``max_extrapolation_curvature`` projector px. Off by default: on the simulated vessel (these
-pixels lie at the grazing end caps) it adds 0.5-1 % of the valid pixels at ~0.09 px RMS
-(p99 ~0.3; the interpolated ones: ~0.03 / 0.12), but on the real statue capture 1 in 8 of
-the points it added lay > 5 mm off their local plane (depth edges): worse than no point.
+(cut by a silhouette, a shadow, a mixed pixel or a rejected crossing) gets, with
+``extrapolate`` (the default), the parabola through that boundary and the two beyond it:
+over the stripe's own run of pixels (up to its first other pixel), within
+``max_extrapolation_reach`` times the camera-px width of the whole stripe next to the
+boundary (the cut stripe's own width is unknown, its neighbour's measured) and
+``max_extrapolation_px`` (None: no cap), where the parabola's bend (its difference from the
+straight extrapolation) is under ``max_extrapolation_curvature`` projector px, and only
+from two whole stripes each at least ``min_extrapolation_stripe_px`` camera px wide. These
+are the stripes that end at a shadow's terminator or a silhouette: on the simulated vessel
+and bracket (1280 x 960, stripes ~9 camera px) 3.2 / 4.5 % of the pixels both cameras and
+the projector see had an index but no coordinate, nearly all for this; the extrapolation
+gives 2.1 / 3.3 % of those pixels one, at 0.16 / 0.05 projector px RMS (p99 0.51 / 0.17;
+the interpolated ones: p99 0.11 / 0.08), and bench/match.py coverage rose from 95.1 / 93.3 %
+to 97.2 / 97.4 % (RMS disparity 0.070 -> 0.081 px on the vessel, board calibration). The
+minimum width: on the real statue capture (1-px stripes, 1-3 camera px) the same
+extrapolation without it added 16 000 points of which 14 % lay more than 1 mm off their
+local plane (every pixel of so narrow a stripe is within the blur of the pixel that cuts
+it); with it, it adds almost none there (66 points).
 
 Validity, per pixel (codes of :mod:`slscan.reasons`):
 
@@ -98,10 +108,11 @@ DEFAULTS = {
     "saturation": None,       # DN; None: 255 (uint8), else the smallest 2**n - 1 >= data max
     "noise": None,            # DN per frame; None: estimated from the frames
     "neighbour_tol": None,    # stripes; None: from the data (1 unless stripes < 2 px)
-    "extrapolate": False,     # coordinate also for stripes with one located boundary ...
-    "max_extrapolation_px": 2.0,  # ... within this many camera px of it (farther: errors
-                                  # grew ~0.05 projector px per camera px on the vessel) ...
-    "max_extrapolation_curvature": 0.1,  # ... where the parabola bends less (projector px)
+    "extrapolate": True,      # coordinate also for stripes with one located boundary ...
+    "max_extrapolation_px": None,  # ... within this many camera px of it (None: no cap) ...
+    "max_extrapolation_reach": 1.0,  # ... and this many widths of the whole stripe beyond it
+    "max_extrapolation_curvature": 0.3,  # ... where the parabola bends less (projector px)
+    "min_extrapolation_stripe_px": 3.0,  # ... from stripes at least this wide (camera px)
     "linearize_edges": True,  # locate crossings on atanh of the signal (blurred-step model)
     "max_amplitude_change": 0.5,  # skip crossings where W - B changes more (relative)
     "max_amplitude_step": 0.3,    # no coordinate where W - B steps more to a neighbour
@@ -514,8 +525,12 @@ def _amplitude_steps(amp, step, axis) -> np.ndarray:
 
 def _edge_params(p) -> dict:
     return {"extrapolate": p["extrapolate"], "linearize": p["linearize_edges"],
-            "max_extrapolation_px": float(p["max_extrapolation_px"]),
+            "max_extrapolation_px": (None if p["max_extrapolation_px"] is None
+                                     else float(p["max_extrapolation_px"])),
             "max_extrapolation_curvature": float(p["max_extrapolation_curvature"]),
+            "max_extrapolation_reach": (None if p["max_extrapolation_reach"] is None
+                                        else float(p["max_extrapolation_reach"])),
+            "min_extrapolation_stripe_px": float(p["min_extrapolation_stripe_px"]),
             "max_amplitude_change": p["max_amplitude_change"], "max_jump": int(p["max_jump"])}
 
 
