@@ -24,7 +24,15 @@ every pose); triangulate computed normals in float64 with np.delete/np.concatena
 (now float32 component planes) and reprojected through an (H, W, 3) float64 matmul (now one
 4 x 4 matrix, row + column terms); one pose ran one task (ingest, decode and rectify now run
 a task per pose and camera); every stage imported dask.distributed (~0.6 s) to look for a
-client (a named local scheduler is now passed as its function).
+client (a named local scheduler is now passed as its function). Then: fill and triangulate
+ran one task per pose, so one pose used one core; they now run a small graph per pose
+(slscan.parallel.map_graphs: read, row bands with a halo, the writes side by side), and the
+match stages read both cameras side by side. fill computed the gap bounds of every pixel
+with image-sized accumulate and gather passes (now per run of hole pixels, 0.61 -> 0.11 s);
+triangulate's normals streamed a dozen image-sized temporaries through memory (now a few
+rows at a time, in cache: 0.61 -> 0.35 s) and its NaN masking ran on the whole (H, W, 3)
+grid in one task (now per band); the match stages decompressed the white frame they never
+use (and match_coarse the row coordinate).
 
 Usage: python bench/pipeline.py [--poses 1 2 4 8] [--width 3856 --height 2764]
 Writes bench/out/pipeline.json.

@@ -33,7 +33,7 @@ def lanczos(x, a: int = 2) -> np.ndarray:
     return np.where(x < a, np.sinc(x) * np.sinc(x / a), 0.0)
 
 
-def lanczos_fill(disparity, max_hole_px: int, a: int = 2, region=None) -> tuple:
+def lanczos_fill(disparity, max_hole_px: int, a: int = 2, region=None, band_rows=None) -> tuple:
     """Fill enclosed holes of a disparity map by Lanczos interpolation.
 
     Parameters
@@ -47,6 +47,9 @@ def lanczos_fill(disparity, max_hole_px: int, a: int = 2, region=None) -> tuple:
     region : (H, W) bool, optional
         Where filling is allowed (e.g. the pixels the projector lights in the left view);
         pixels outside it are neither filled nor bridged. Default: everywhere.
+    band_rows : int, optional
+        Work in bands of this many rows (see :func:`hole_bounds`); the result does not
+        depend on it. Default: the whole image at once.
 
     Returns
     -------
@@ -55,6 +58,18 @@ def lanczos_fill(disparity, max_hole_px: int, a: int = 2, region=None) -> tuple:
     filled : (H, W) bool
         True where a value was interpolated.
     """
+    d, hole = fill_inputs(disparity, max_hole_px, a, region)
+    h = d.shape[0]
+    step = int(band_rows or max(h, 1))
+    bands = [(r0, min(r0 + step, h)) for r0 in range(0, h, step)]
+    bounds = [hole_bounds(d, hole, max_hole_px, b) for b in bands]
+    todo = fillable(hole, [b["bounded"] for b in bounds])
+    return assemble_fill(d, [fill_band(d, todo, b) for b in bounds])
+
+
+def fill_inputs(disparity, max_hole_px: int, a: int = 2, region=None) -> tuple:
+    """Checked inputs of :func:`lanczos_fill`: ``d`` (H, W) float32 and ``hole`` (H, W) bool
+    (not finite, and inside ``region``)."""
     d = np.asarray(disparity, dtype=np.float32)
     if d.ndim != 2:
         raise ValueError(f"disparity must be 2-D (H, W), got shape {d.shape}")
@@ -62,36 +77,128 @@ def lanczos_fill(disparity, max_hole_px: int, a: int = 2, region=None) -> tuple:
         raise ValueError(f"max_hole_px must be at least 1, got {max_hole_px}")
     if a != 2:
         raise ValueError("only a = 2 (four samples per direction) is implemented")
-    valid = np.isfinite(d)
-    hole = ~valid
+    hole = ~np.isfinite(d)
     if region is not None:
         region = np.asarray(region, dtype=bool)
         if region.shape != d.shape:
             raise ValueError(f"region has shape {region.shape}, expected {d.shape}")
         hole &= region
+    return d, hole
+
+
+def hole_bounds(d, hole, max_hole_px: int, band) -> dict:
+    """The gap around every hole pixel of rows ``band`` = (r0, r1), along its row and column.
+
+    A hole pixel's gap along a row is the run of hole pixels it lies in: the bounds are the
+    pixels just before and after the run, so the work is one pass to find the runs and then
+    per run (holes are a few percent of the pixels), not per pixel. Rows are independent
+    along x; along y the band is looked at with ``max_hole_px + 1`` rows above and below: a
+    run cut off there is longer than ``max_hole_px`` on the whole image too, so both say "not
+    bounded" and the bounded pixels' bounds are the same. Hence any split into bands gives
+    the whole image's result.
+
+    Parameters
+    ----------
+    d : (H, W) float32
+        Disparity, NaN where none (the whole image).
+    hole : (H, W) bool
+        The pixels to fill (:func:`fill_inputs`).
+    max_hole_px : int
+    band : (r0, r1)
+
+    Returns
+    -------
+    dict
+        ``band``; ``bounded``: (r1 - r0, W) bool, the hole pixels bounded by valid disparity
+        within ``max_hole_px`` along their row or their column. Per hole pixel of the band,
+        in raster order (k,): ``ys``, ``xs`` (int64, image row and column); ``xl``, ``xr``,
+        ``yu``, ``yd`` (int64): the nearest non-hole pixel left, right, above, below (-1 / W
+        / -1 / H: none in reach); ``along_row``, ``along_col`` (bool).
+    """
+    r0, r1 = band
     h, w = d.shape
-    out = d.copy()
-    filled = np.zeros((h, w), dtype=bool)
-    if not hole.any() or not valid.any():
-        return out, filled
+    halo = max_hole_px + 1
+    lo, hi = max(r0 - halo, 0), min(r1 + halo, h)
+    valid = np.isfinite(d[lo:hi])
+    hol = hole[lo:hi]
+    inner = slice(r0 - lo, r1 - lo)
+    # along rows: the band's own rows
+    ys, xs, xl, xr, along_row = _run_bounds(hol[inner], valid[inner], max_hole_px)
+    # along columns: the same on the transposed band (halo included), then each hole pixel
+    # of the band's rows picks its column run's bounds from a (rows, W) map
+    cx, cy, yu_c, yd_c, col_c = _run_bounds(np.ascontiguousarray(hol.T), np.ascontiguousarray(valid.T),
+                                            max_hole_px)
+    n = hi - lo
+    # a bound cut off by the band's edge is no bound: -1 above, H below, as on the whole image
+    yu_c = np.where(yu_c >= 0, yu_c + lo, -1)
+    yd_c = np.where(yd_c < n, yd_c + lo, h)
+    ymap = np.empty((3, n, w), dtype=np.int64)
+    ymap[0, cy, cx], ymap[1, cy, cx], ymap[2, cy, cx] = yu_c, yd_c, col_c
+    at = (ys + (r0 - lo), xs)
+    yu, yd, along_col = ymap[0][at], ymap[1][at], ymap[2][at] > 0
+    bounded = np.zeros((r1 - r0, w), dtype=bool)
+    bounded[ys, xs] = along_row | along_col
+    return {"band": band, "bounded": bounded, "ys": ys + r0, "xs": xs, "xl": xl, "xr": xr,
+            "yu": yu, "yd": yd, "along_row": along_row, "along_col": along_col}
 
-    xl, xr = _bounds(hole)
-    yu, yd = (b.T for b in _bounds(np.ascontiguousarray(hole.T)))
-    along_row = _bounded(valid, xl, xr, max_hole_px, axis=1)
-    along_col = _bounded(valid, yu, yd, max_hole_px, axis=0)
 
+def _run_bounds(hole, valid, max_hole_px):
+    """Along the rows of ``hole`` (n, m) bool: for each hole pixel (raster order) its row,
+    column, the column just before and just after its run (-1 / m at the edge), and whether
+    the run is bounded (both exist, are valid, the run is at most ``max_hole_px`` long)."""
+    n, m = hole.shape
+    edge = np.zeros((n, m + 1), dtype=bool)
+    # a run starts where hole goes on and ends where it goes off (edge columns: off outside)
+    np.not_equal(hole[:, 1:], hole[:, :-1], out=edge[:, 1:-1])
+    edge[:, 0], edge[:, -1] = hole[:, 0], hole[:, -1]
+    ry, rx = np.nonzero(edge)          # per row: start, end, start, end, ...
+    y, start, end = ry[0::2], rx[0::2], rx[1::2]
+    before, after = start - 1, end
+    ok = (before >= 0) & (after < m) & (end - start <= max_hole_px)
+    ok[ok] = valid[y[ok], before[ok]] & valid[y[ok], after[ok]]
+    length = end - start
+    ys = np.repeat(y, length)
+    # the hole pixels' columns: run start plus the offset inside the run
+    offset = np.arange(ys.size) - np.repeat(np.cumsum(length) - length, length)
+    xs = np.repeat(start, length) + offset
+    return ys, xs, np.repeat(before, length), np.repeat(after, length), np.repeat(ok, length)
+
+
+def fillable(hole, bounded) -> np.ndarray:
+    """The hole pixels that are filled: (H, W) bool.
+
+    A connected hole (8-neighbour) is filled only when each of its pixels is bounded
+    (``bounded``: (H, W) bool, or the list of the bands' (rows, W) parts, in order) and it
+    does not touch the image border. The one step that sees the whole image at once.
+    """
+    bounded = np.concatenate(bounded) if isinstance(bounded, (list, tuple)) else bounded
+    if not hole.any() or not bounded.any():   # nothing to fill: no labelling needed
+        return np.zeros(hole.shape, dtype=bool)
     n, comp = cv2.connectedComponents(hole.astype(np.uint8), connectivity=8)
     reject = np.zeros(n, dtype=bool)
     reject[0] = True  # label 0: not a hole
-    reject[comp[hole & ~(along_row | along_col)]] = True
+    reject[comp[hole & ~bounded]] = True
     for edge in (comp[0], comp[-1], comp[:, 0], comp[:, -1]):
         reject[edge] = True
-    todo = hole & ~reject[comp]
+    return hole & ~reject[comp]
 
-    ys, xs = np.nonzero(todo)
-    r_ok, c_ok = along_row[ys, xs], along_col[ys, xs]
-    cols, wx = _samples(xs, xl[ys, xs], xr[ys, xs], w)
-    rows, wy = _samples(ys, yu[ys, xs], yd[ys, xs], h)
+
+def fill_band(d, todo, bounds: dict) -> tuple:
+    """Interpolated values of the ``todo`` pixels of one band (its :func:`hole_bounds`).
+
+    Returns
+    -------
+    ys, xs : (k,) int64
+        Image row and column of each filled pixel (raster order).
+    values : (k,) float64
+        Their values (finite).
+    """
+    h, w = d.shape
+    pick = todo[bounds["ys"], bounds["xs"]]
+    ys, xs = bounds["ys"][pick], bounds["xs"][pick]
+    r_ok, c_ok = bounds["along_row"][pick], bounds["along_col"][pick]
+    cols, wx = _samples(xs, bounds["xl"][pick], bounds["xr"][pick], w)
+    rows, wy = _samples(ys, bounds["yu"][pick], bounds["yd"][pick], h)
     wx[~r_ok] = 0
     wy[~c_ok] = 0
     both = r_ok & c_ok
@@ -104,28 +211,17 @@ def lanczos_fill(disparity, max_hole_px: int, a: int = 2, region=None) -> tuple:
     col_only = ~r_ok & c_ok | both & ~np.isfinite(val)
     val[col_only] = _weighted(d[rows[col_only], xs[col_only, None]], wy[col_only])
     ok = np.isfinite(val)
-    out[ys[ok], xs[ok]] = val[ok]
-    filled[ys[ok], xs[ok]] = True
+    return ys[ok], xs[ok], val[ok]
+
+
+def assemble_fill(d, parts) -> tuple:
+    """:func:`lanczos_fill`'s result from the bands' :func:`fill_band` parts."""
+    out = d.copy()
+    filled = np.zeros(d.shape, dtype=bool)
+    for ys, xs, val in parts:
+        out[ys, xs] = val
+        filled[ys, xs] = True
     return out, filled
-
-
-def _bounds(hole):
-    """Along rows: index of the nearest non-hole pixel left and right of each pixel (-1 / W: none)."""
-    h, w = hole.shape
-    x = np.arange(w)
-    left = np.maximum.accumulate(np.where(hole, -1, x), axis=1)
-    right = np.minimum.accumulate(np.where(hole, w, x)[:, ::-1], axis=1)[:, ::-1]
-    return left, right
-
-
-def _bounded(valid, lo, hi, max_hole_px, axis):
-    """True where both bounds exist, are valid disparity and the gap is at most max_hole_px."""
-    n = valid.shape[axis]
-    ok = (lo >= 0) & (hi < n) & (hi - lo - 1 <= max_hole_px)
-    lo_c, hi_c = np.clip(lo, 0, n - 1), np.clip(hi, 0, n - 1)
-    if axis == 1:
-        return ok & np.take_along_axis(valid, lo_c, 1) & np.take_along_axis(valid, hi_c, 1)
-    return ok & np.take_along_axis(valid, lo_c, 0) & np.take_along_axis(valid, hi_c, 0)
 
 
 def _samples(p, lo, hi, n):

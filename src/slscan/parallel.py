@@ -54,6 +54,66 @@ class _PoseProgress(Callback):
                 log.info("progress: %d/%d %s done", self.done, self.n, self.what)
 
 
+#: Rows per band of the banded stages (fill, triangulate). Not a stage parameter:
+#: every band size gives the same bytes. ~500 rows of a paper-resolution image (3856 px)
+#: make 6 bands a pose, enough for two cores to share a single pose evenly, and few enough
+#: that the per-band overhead (slicing, task bookkeeping) stays in the milliseconds.
+BAND_ROWS = 512
+
+
+def row_bands(n_rows: int, band_rows: int | None = None) -> list:
+    """``[(r0, r1), ...]``: consecutive row bands covering ``range(n_rows)``.
+
+    Parameters
+    ----------
+    n_rows : int
+        Image height (rows).
+    band_rows : int, optional
+        Rows per band (the last one may be shorter). Default :data:`BAND_ROWS`, or the
+        environment variable ``SLSCAN_BAND_ROWS`` (tests use it to show that the band size
+        does not change a byte).
+    """
+    if band_rows is None:
+        band_rows = os.environ.get("SLSCAN_BAND_ROWS") or BAND_ROWS
+    band_rows = int(band_rows)
+    if band_rows < 1:
+        raise ValueError(f"band_rows must be at least 1, got {band_rows}")
+    return [(r0, min(r0 + band_rows, n_rows)) for r0 in range(0, max(n_rows, 1), band_rows)]
+
+
+def step(func, *args, **kwargs):
+    """A dask task of :func:`map_graphs`' graphs: ``func(*args, **kwargs)`` run lazily.
+
+    ``func`` must pickle (module-level or a ``functools.partial`` of one). When an argument
+    (or an entry of a list argument) is a failed task's result, ``func`` is not called and
+    the failure passes on, so that the pose's last task reports the first error.
+    """
+    return dask.delayed(_step, pure=True)(func, *args, **kwargs)
+
+
+def last_step(func, *args, **kwargs):
+    """Like :func:`step`, for the one task per item whose result :func:`map_graphs` returns
+    (the progress log counts these)."""
+    return dask.delayed(_captured_step, pure=True)(func, *args, **kwargs)
+
+
+def map_graphs(build, items, scheduler: str | None = None, what: str = "poses") -> list:
+    """Run a small task graph per item (e.g. read, row bands, join); results in item order.
+
+    Parameters
+    ----------
+    build : callable
+        ``build(item)`` returns the item's last task, made with :func:`last_step` from
+        tasks made with :func:`step`. Each task of the graph is a dask task, so the bands
+        of one pose run on all the workers (threads, or a dask.distributed cluster).
+    items : sequence
+        One entry per graph (e.g. pose indices).
+    scheduler : str, optional
+        As for :func:`map_tasks`.
+    """
+    return _compute([build(it) for it in items], scheduler, what)
+
+
 def map_tasks(func, items, scheduler: str | None = None, what: str = "poses") -> list:
     """Apply ``func`` to every item as one dask task each; results in item order.
 
@@ -71,7 +131,10 @@ def map_tasks(func, items, scheduler: str | None = None, what: str = "poses") ->
         variable ``SLSCAN_DASK_SCHEDULER`` (set by the Snakefile from config.yaml), else
         threads. It is not a stage parameter: every scheduler gives the same bytes.
     """
-    tasks = [dask.delayed(_captured, pure=True)(func, it) for it in items]
+    return _compute([dask.delayed(_captured, pure=True)(func, it) for it in items], scheduler, what)
+
+
+def _compute(tasks, scheduler, what) -> list:
     if not tasks:
         return []
     scheduler = scheduler or os.environ.get("SLSCAN_DASK_SCHEDULER") or "threads"
@@ -103,6 +166,33 @@ def _captured(func, item):
         return func(item)
     except Exception as e:   # re-raised by map_tasks once all tasks are done
         return _Failed(e)
+
+
+def _failure(args):
+    for a in args:
+        if isinstance(a, _Failed):
+            return a
+        if isinstance(a, (list, tuple)):
+            f = _failure(a)
+            if f is not None:
+                return f
+    return None
+
+
+def _step(func, *args, **kwargs):
+    """Run one inner task of a graph; an exception is returned (see :func:`_captured`)."""
+    failed = _failure(args) or _failure(list(kwargs.values()))
+    if failed is not None:
+        return failed
+    try:
+        return func(*args, **kwargs)
+    except Exception as e:   # passed on to the last task, re-raised by map_graphs
+        return _Failed(e)
+
+
+def _captured_step(func, *args, **kwargs):
+    """The last task of a graph (its key starts with ``_captured``: the progress log counts it)."""
+    return _step(func, *args, **kwargs)
 
 
 def working_poses(poses, failed) -> list:

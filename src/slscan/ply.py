@@ -65,7 +65,7 @@ def write_ply(path, points, normals, gray, filled, confidence) -> Path:
     try:
         with open(tmp, "wb") as f:
             f.write(("\n".join(header) + "\n").encode("ascii"))
-            f.write(body.tobytes())
+            body.tofile(f)   # no 100 MB copy of a paper-size pose
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

@@ -24,6 +24,18 @@ def disparity_to_points(disparity, Q, R1) -> np.ndarray:
         mm, in the LEFT camera's ORIGINAL (unrectified) frame; NaN where no disparity.
     """
     d = np.asarray(disparity, dtype=np.float32)
+    return mask_points(reproject(d, Q, R1), d)
+
+
+def reproject(disparity, Q, R1) -> np.ndarray:
+    """:func:`disparity_to_points` before :func:`mask_points`: (H, W, 3) float32, any value
+    where the disparity is missing.
+
+    OpenCV sums the row terms from the row number of the array it is given, so it is run on
+    the whole grid (a band's rows would not give the same bytes); the masking, the larger
+    part of the work, is per pixel and may run band by band.
+    """
+    d = np.asarray(disparity, dtype=np.float32)
     Q = np.asarray(Q, dtype=np.float64)
     R1 = np.asarray(R1, dtype=np.float64)
     if d.ndim != 2:
@@ -34,11 +46,29 @@ def disparity_to_points(disparity, Q, R1) -> np.ndarray:
     # so one 4 x 4 matrix takes (x, y, d, 1) straight to the original frame: OpenCV's
     # reprojection with it needs no (H, W, 3) rotation afterwards
     to_original = np.vstack([R1.T @ Q[:3], Q[3:]])
-    missing = ~np.isfinite(d)
-    pts = cv2.reprojectImageTo3D(np.where(missing, np.float32(0), d), to_original)
+    return cv2.reprojectImageTo3D(np.where(np.isfinite(d), d, np.float32(0)), to_original)
+
+
+def mask_points(pts, disparity) -> np.ndarray:
+    """NaN, in place, the points of :func:`reproject` that have no disparity or are not finite.
+
+    Parameters
+    ----------
+    pts : (H, W, 3) float32
+        Reprojected points (any rows of them).
+    disparity : (H, W) float
+        The disparity of the same rows.
+
+    Returns
+    -------
+    pts : the same array
+    """
+    missing = ~np.isfinite(np.asarray(disparity))
     # d = 0 can reproject to infinity. The sum of the components is finite exactly where all
     # three are (a reduction over the short last axis would cost more than the reprojection).
-    pts[missing | ~np.isfinite(pts[..., 0] + pts[..., 1] + pts[..., 2])] = np.nan
+    with np.errstate(invalid="ignore"):   # inf - inf is the NaN this is looking for
+        total = pts[..., 0] + pts[..., 1] + pts[..., 2]
+    pts[missing | ~np.isfinite(total)] = np.nan
     return pts
 
 
@@ -69,6 +99,28 @@ def point_normals(points) -> np.ndarray:
     p = np.asarray(points, dtype=np.float32)
     if p.ndim != 3 or p.shape[-1] != 3:
         raise ValueError(f"points must be (H, W, 3), got shape {p.shape}")
+    out = np.empty_like(p)
+    h = p.shape[0]
+    # A few rows at a time, each with its neighbour rows: the dozen temporary planes of a
+    # block stay in the CPU cache instead of streaming the whole image through memory a
+    # dozen times (the same float32 operations on every pixel, so the same bytes).
+    rows = max(_MIN_BLOCK_ROWS, _BLOCK_VALUES // max(1, p.shape[1]))
+    for r0 in range(0, h, rows):
+        r1 = min(r0 + rows, h)
+        lo, hi = max(r0 - 1, 0), min(r1 + 1, h)
+        out[r0:r1] = _normals(p[lo:hi])[r0 - lo:r1 - lo]
+    return out
+
+
+# values per plane of a block of point_normals: its dozen float32 planes of 64k values
+# (~3 MB) stay in cache; 0.35 s instead of 0.61 s at paper resolution (17 rows a block).
+# At least 8 rows a block, so that the two neighbour rows add at most a quarter.
+_BLOCK_VALUES = 1 << 16
+_MIN_BLOCK_ROWS = 8
+
+
+def _normals(p):
+    """:func:`point_normals` of one block (its first and last rows have no outer neighbour)."""
     # component planes: contiguous (H, W) arrays, so every step is a plain 2-D ufunc
     c = [np.ascontiguousarray(p[..., k]) for k in range(3)]
     tx = [_tangent(ck, axis=1) for ck in c]

@@ -9,11 +9,15 @@ import zarr
 
 from .. import reasons
 from ..match import disparity_range, match_coarse
-from ..parallel import map_tasks, working_poses
+from ..parallel import last_step, map_graphs, step, working_poses
 from ..store import open_store, output_store
 
 STAGE = "match_coarse"
 MATCH_MAPS = ("col_index", "row_index", "col_coord", "row_coord", "reason", "white")
+# what each matcher reads of a camera's rectified maps (the white frame neither; the row
+# coordinate only the fine match): a third less to decompress than MATCH_MAPS
+COARSE_MAPS = ("col_index", "row_index", "col_coord", "reason")
+FINE_MAPS = COARSE_MAPS + ("row_coord",)
 
 
 def convergence_distance(R, T) -> float | None:
@@ -43,18 +47,29 @@ def working_range(calib_group, params: dict) -> tuple:
     return float(z_min), float(z_max)
 
 
-def read_maps(group, cam: str, index: int) -> dict:
-    return {name: group[f"{cam}/{name}"][index] for name in MATCH_MAPS}
+def read_maps(group, cam: str, index: int, names=MATCH_MAPS) -> dict:
+    """Maps ``names`` of camera ``cam`` of pose ``index`` of a rectify store (group or path)."""
+    if not isinstance(group, zarr.Group):
+        group = zarr.open_group(group, mode="r")
+    return {name: group[f"{cam}/{name}"][index] for name in names}
 
 
-def _match_pose(index, rectify, tmp_store, d_range):
-    rect = zarr.open_group(rectify, mode="r")
+def _match(left, right, d_range):
+    return match_coarse(left, right, min_disp=d_range[0], max_disp=d_range[1])
+
+
+def _write_pose(index, result, tmp_store):
     out = zarr.open_group(tmp_store, mode="r+")
-    disp, reason = match_coarse(read_maps(rect, "left", index), read_maps(rect, "right", index),
-                                min_disp=d_range[0], max_disp=d_range[1])
-    out["disparity"][index] = disp
-    out["reason"][index] = reason
+    out["disparity"][index], out["reason"][index] = result
     return index
+
+
+def _pose_graph(index, rectify, tmp_store, d_range):
+    """Both cameras' maps read side by side -> the match (rows depend on each other through
+    the ambiguous-label fallback of match.py, so one task) -> write."""
+    left = step(read_maps, rectify, "left", index, COARSE_MAPS)
+    right = step(read_maps, rectify, "right", index, COARSE_MAPS)
+    return last_step(_write_pose, index, step(_match, left, right, d_range), tmp_store)
 
 
 def run(inputs: dict, outputs: dict, params: dict) -> None:
@@ -73,6 +88,6 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         # a failed pose is never written: its pixels read as POSE_FAILED
         w.create("reason", shape, "uint8", ("pose", "y", "x"), "code", fill_value=reasons.POSE_FAILED,
                  attrs={"legend": reasons.legend()})
-        map_tasks(partial(_match_pose, rectify=inputs["rectify"], tmp_store=str(w.root.store.root),
-                          d_range=tuple(float(d) for d in d_range)),
-                  working_poses(poses, attrs["failed_poses"]))
+        map_graphs(partial(_pose_graph, rectify=inputs["rectify"], tmp_store=str(w.root.store.root),
+                           d_range=tuple(float(d) for d in d_range)),
+                   working_poses(poses, attrs["failed_poses"]))

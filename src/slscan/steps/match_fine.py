@@ -8,28 +8,45 @@ import zarr
 
 from .. import reasons
 from ..match import match_fine
-from ..parallel import map_tasks, working_poses
+from ..parallel import last_step, map_graphs, step, working_poses
 from ..store import open_store, output_store
-from .match_coarse import read_maps
+from .match_coarse import FINE_MAPS, read_maps
 
 STAGE = "match_fine"
 # config.yaml's match keys -> match_fine's keyword arguments
 _FINE_PARAMS = {"lr_tolerance_px": "lr_tol_px", "continuity_tolerance_px": "continuity_tol_px"}
 
 
-def _match_pose(index, rectify, coarse, tmp_store, mode, kw):
-    rect = zarr.open_group(rectify, mode="r")
+def _read_frames(rectify, cam, index):
+    return zarr.open_group(rectify, mode="r")[f"{cam}/frames"][index]
+
+
+def _read_coarse(coarse, index):
     co = zarr.open_group(coarse, mode="r")
-    out = zarr.open_group(tmp_store, mode="r+")
-    left, right = read_maps(rect, "left", index), read_maps(rect, "right", index)
+    return co["disparity"][index], co["reason"][index]
+
+
+def _match(left, right, coarse, frames, mode, kw):
     if mode == "paper":
-        left["frames"], right["frames"] = rect["left/frames"][index], rect["right/frames"][index]
-    disp, cost, reason = match_fine(left, right, (co["disparity"][index], co["reason"][index]),
-                                    mode=mode, **kw)
-    out["disparity"][index] = disp
-    out["cost"][index] = cost
-    out["reason"][index] = reason
+        left, right = {**left, "frames": frames[0]}, {**right, "frames": frames[1]}
+    return match_fine(left, right, coarse, mode=mode, **kw)
+
+
+def _write_pose(index, result, tmp_store):
+    out = zarr.open_group(tmp_store, mode="r+")
+    out["disparity"][index], out["cost"][index], out["reason"][index] = result
     return index
+
+
+def _pose_graph(index, rectify, coarse, tmp_store, mode, kw):
+    """The inputs read side by side -> the match (match_fine threads its row bands itself)
+    -> write."""
+    left = step(read_maps, rectify, "left", index, FINE_MAPS)
+    right = step(read_maps, rectify, "right", index, FINE_MAPS)
+    frames = [step(_read_frames, rectify, cam, index) for cam in ("left", "right")] \
+        if mode == "paper" else None
+    matched = step(_match, left, right, step(_read_coarse, coarse, index), frames, mode, kw)
+    return last_step(_write_pose, index, matched, tmp_store)
 
 
 def run(inputs: dict, outputs: dict, params: dict) -> None:
@@ -53,6 +70,6 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         # a failed pose is never written: its pixels read as POSE_FAILED
         w.create("reason", shape, "uint8", ("pose", "y", "x"), "code", fill_value=reasons.POSE_FAILED,
                  attrs={"legend": reasons.legend()})
-        map_tasks(partial(_match_pose, rectify=inputs["rectify"], coarse=inputs["coarse"],
-                          tmp_store=str(w.root.store.root), mode=mode, kw=kw),
-                  working_poses(poses, attrs["failed_poses"]))
+        map_graphs(partial(_pose_graph, rectify=inputs["rectify"], coarse=inputs["coarse"],
+                           tmp_store=str(w.root.store.root), mode=mode, kw=kw),
+                   working_poses(poses, attrs["failed_poses"]))
