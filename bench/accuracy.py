@@ -9,7 +9,9 @@ measured against the ground-truth mesh of its pose (left camera frame):
   measured point within 0.5 mm (target >= 95 %);
 * filled points, reported separately: RMS and share of all points.
 
-Usage: python bench/accuracy.py [--width W --height H --poses N]
+Usage: python bench/accuracy.py [--width W --height H --poses N] [--results NAME] [--reuse]
+(``--results results-x --reuse`` reads the board-calibration runs ``bench/match.py --results
+results-x`` just made: the same archives.)
 Writes bench/out/accuracy.json.
 """
 
@@ -57,12 +59,15 @@ def main():
     ap.add_argument("--height", type=int, default=960)
     ap.add_argument("--poses", type=int, default=2)
     ap.add_argument("--scenes", nargs="+", default=["vessel", "bracket"])
+    ap.add_argument("--results", default="results",
+                    help="runs go to WORK/NAME-<mode>")
+    ap.add_argument("--reuse", action="store_true", help="read the runs already there (no rerun)")
     a = ap.parse_args()
     rows, out = [], {"size": [a.width, a.height], "results": {}}
     for scene in a.scenes:
         archive = simulated(scene, width=a.width, height=a.height, poses=a.poses, board_views=40)
         for mode in ("precise", "paper"):
-            res = run_pipeline(archive, WORK / f"results-{mode}", mode)
+            res = run_pipeline(archive, WORK / f"{a.results}-{mode}", mode, fresh=not a.reuse)
             f = cloud_figures(res, archive)
             out["results"][f"{scene}/{mode}"] = f
             rows.append([scene, mode, f["measured_rms_mm"], f["measured_p99_mm"], f["coverage"],
