@@ -312,7 +312,10 @@ class _Sampler:
         out = np.zeros(self.shape, np.float32)
         for corner, wgt in zip(self.corners, self.weights):
             out += wgt * _fetch(plane, corner, np.nan)
-        gap = np.isnan(out) & self.inside
+        # Only samples whose nearest raw pixel is valid can get a first-order value: the
+        # rest (the background, shadows) would cost the gradient work for nothing.
+        gap = np.isnan(out)
+        gap &= np.isfinite(_fetch(plane, self.nearest_map, np.nan))
         if gap.any():
             out[gap] = self._first_order(plane, gap)
         return out
