@@ -220,15 +220,19 @@ def _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr, seg_ok, wid
     # stripe right of crossing k unbounded, the two stripes left of it whole; or mirrored
     right = ~seg_ok & prev_ok & np.concatenate([[False], prev_ok[:-1]])
     left = ~prev_ok & seg_ok & np.concatenate([seg_ok[1:], [False]])
-    ekey = li * width + np.where(right, sr, sl) + 1
+    cut = np.where(right, sr, sl)                  # the stripe with one located crossing
+    ekey = li * width + cut + 1
     use = right | left
     n_ext = np.bincount(ekey[use], minlength=n_interp.size)
     use &= (n_ext[ekey] == 1) & (n_interp[ekey] == 0)
     e = np.flatnonzero(use)
-    if e.size == 0:
-        return 0
     step = np.where(right[e], -1, 1)
     p1, p2 = e + step, e + 2 * step
+    # both whole stripes wide enough (camera px) that their crossings fix slope and bend
+    wide = (np.abs(xc[p1] - xc[e]) >= min_width) & (np.abs(xc[p2] - xc[p1]) >= min_width)
+    e, step, p1, p2 = e[wide], step[wide], p1[wide], p2[wide]
+    if e.size == 0:
+        return 0
     x0, u0, x1 = xc[e], uc[e], xc[p1]
     d01 = (uc[p1] - u0) / (x1 - x0)
     c = ((uc[p2] - uc[p1]) / (xc[p2] - x1) - d01) / (xc[p2] - x0)
@@ -248,7 +252,7 @@ def _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr, seg_ok, wid
     near = (np.abs(dx) <= limit[which]) & (xx >= 0) & (xx < n)
     which, xx, dx, offset = which[near], xx[near], dx[near], offset[near]
     yy = li[e][which]
-    inside = s[yy, xx] == np.where(right, sr, sl)[e][which]
+    inside = s[yy, xx] == cut[e][which]
     # the stripe's run ends at its first other pixel from offset 1 on (offset 0 may be the
     # other side's pixel): beyond a gap (an invalid pixel) the same stripe may be another
     # surface's, so only the run itself
@@ -256,9 +260,6 @@ def _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr, seg_ok, wid
     stop = ~inside & (offset >= 1)
     np.minimum.at(end, which[stop], offset[stop])
     near = inside & (offset < end[which]) & np.isnan(coord[yy, xx])
-    # both whole stripes wide enough (camera px) that their crossings fix slope and bend
-    wide = (np.abs(x1 - x0) >= min_width) & (np.abs(xc[p2] - x1) >= min_width)
-    near &= wide[which]
     which, yy, xx, dx = which[near], yy[near], xx[near], dx[near]
     bend = c[which] * dx * (xx - x1[which])
     u = u0[which] + dx * d01[which] + bend

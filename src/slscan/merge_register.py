@@ -745,11 +745,11 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
 
     # The most support wins; among equals, the one nearest the guess, else the one whose
     # supporters span the most steps.
+    guess_r = None if guess is None else cv2.Rodrigues(
+        np.asarray(guess["axis"], np.float64) * np.deg2rad(guess["step_deg"]))[0]
+
     def near(axis, phi):
-        if guess is None:
-            return 0.0
-        r = cv2.Rodrigues(np.asarray(guess["axis"], np.float64) * np.deg2rad(guess["step_deg"]))[0]
-        return -_rotation_deg(cv2.Rodrigues(axis * phi)[0].T @ r)
+        return 0.0 if guess_r is None else -_rotation_deg(cv2.Rodrigues(axis * phi)[0].T @ guess_r)
 
     scored = [(support(a, phi), a, phi) for a, phi in cands]
     best = max(scored, key=lambda c: (c[0].sum(), near(c[1], c[2]), np.abs(steps[c[0]]).sum()))
@@ -1115,11 +1115,8 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
         e["information"] = _p2plane_information(data.fine(e["source"]), data.fine(e["target"]),
                                                 e["transform"], data.d_fine)
     # 5. pose graph with weak turntable edges between consecutive nodes
-    prior = [(s, t, _screw(tt["axis"], tt["point"], tt["step_deg"] * (t - s)))
-             for s, t in zip(nodes[:-1], nodes[1:])]
-    if full_turn and len(nodes) > 2:
-        prior.append((nodes[-1], nodes[0],
-                      _screw(tt["axis"], tt["point"], tt["step_deg"] * (nodes[0] + n - nodes[-1]))))
+    pairs = list(zip(nodes[:-1], nodes[1:])) + ([(nodes[-1], nodes[0])] if full_turn and len(nodes) > 2 else [])
+    prior = [(s, t, _screw(tt["axis"], tt["point"], tt["step_deg"] * steps_of(s, t))) for s, t in pairs]
     poses = _optimise(nodes, accepted, init, prior, p["prior_weight"], ref)
     # 6. all poses at once: on the turntable (axis line and one angle per pose), or free
     if p["motion"] == "turntable":

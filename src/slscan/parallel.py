@@ -39,7 +39,6 @@ def reuse_freed_memory() -> None:
     mallopt(M_TOP_PAD, 64 << 20)
 
 
-
 class _PoseProgress(Callback):
     """Logs 'k/N poses done' as tasks finish (the stage log, and slscan run's screen)."""
 

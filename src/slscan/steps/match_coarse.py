@@ -13,9 +13,8 @@ from ..parallel import last_step, map_graphs, step, working_poses
 from ..store import open_store, output_store
 
 STAGE = "match_coarse"
-MATCH_MAPS = ("col_index", "row_index", "col_coord", "row_coord", "reason", "white")
 # what each matcher reads of a camera's rectified maps (the white frame neither; the row
-# coordinate only the fine match): a third less to decompress than MATCH_MAPS
+# coordinate only the fine match): a third less to decompress than all of them
 COARSE_MAPS = ("col_index", "row_index", "col_coord", "reason")
 FINE_MAPS = COARSE_MAPS + ("row_coord",)
 
@@ -47,10 +46,9 @@ def working_range(calib_group, params: dict) -> tuple:
     return float(z_min), float(z_max)
 
 
-def read_maps(group, cam: str, index: int, names=MATCH_MAPS) -> dict:
-    """Maps ``names`` of camera ``cam`` of pose ``index`` of a rectify store (group or path)."""
-    if not isinstance(group, zarr.Group):
-        group = zarr.open_group(group, mode="r")
+def read_maps(rectify: str, cam: str, index: int, names) -> dict:
+    """Maps ``names`` of camera ``cam`` of pose ``index`` of the rectify store at ``rectify``."""
+    group = zarr.open_group(rectify, mode="r")
     return {name: group[f"{cam}/{name}"][index] for name in names}
 
 
