@@ -32,9 +32,18 @@ with image-sized accumulate and gather passes (now per run of hole pixels, 0.61 
 triangulate's normals streamed a dozen image-sized temporaries through memory (now a few
 rows at a time, in cache: 0.61 -> 0.35 s) and its NaN masking ran on the whole (H, W, 3)
 grid in one task (now per band); the match stages decompressed the white frame they never
-use (and match_coarse the row coordinate).
+use (and match_coarse the row coordinate). Then: rectify carried the contrast and the row
+code's reasons, which no later stage reads, and blended the white frame with the exact
+float weights that only coordinates need (now cv2.remap's bilinear mode: it is a gray
+level); its lookup built the bilinear weights even for calibrate's check, which remaps
+labels only (now on first use), and calibrate built a lookup per checked pose (now one per
+camera); the epipolar check sorted 64-bit labels three times a pose (now a 16-bit key
+sorted once per camera, the groups summed from it, same results); zarr compared every chunk
+with the fill value before writing it (now every chunk is written); triangulate's normals
+ran over the empty columns beside the part (now over the span that has points, same
+bytes); decode ran two threads inside each of the stage's two tasks a pose (now one).
 
-Usage: python bench/pipeline.py [--poses 1 2 4 8] [--width 3856 --height 2764]
+Usage: python bench/pipeline.py [--poses 1 2 4 8] [--width 3856 --height 2764] [--repeat 2]
 Writes bench/out/pipeline.json.
 """
 
@@ -98,8 +107,9 @@ def worker(archive: Path, results: Path) -> dict:
         mod.run(*io[stage])
         times[stage] = time.perf_counter() - t
         cpu[stage] = time.process_time() - c
-    return {"seconds": times, "cpu_seconds": cpu,
-            "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return {"seconds": times, "cpu_seconds": cpu, "cpu_system_s": usage.ru_stime,
+            "peak_rss_gb": usage.ru_maxrss / 2 ** 20}
 
 
 def main():
@@ -107,22 +117,32 @@ def main():
     ap.add_argument("--poses", type=int, nargs="+", default=[1, 2, 4, 8])
     ap.add_argument("--width", type=int, default=3856)
     ap.add_argument("--height", type=int, default=2764)
+    ap.add_argument("--repeat", type=int, default=2, help="runs per pose count; the fastest is kept")
     ap.add_argument("--worker", nargs=2, metavar=("ARCHIVE", "RESULTS"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.worker:
         print(json.dumps(worker(Path(a.worker[0]), Path(a.worker[1]))))
         return
     base = simulated("vessel", width=a.width, height=a.height, poses=1, board_views=0)
-    runs = {}
-    for n in a.poses:
-        archive = make_archive(base, n)
-        r = subprocess.run([sys.executable, __file__, "--worker", str(archive), str(WORK / f"pipeline-x{n}")],
-                           capture_output=True, text=True)
-        if r.returncode != 0:
-            raise SystemExit(r.stderr[-3000:])
-        runs[n] = json.loads(r.stdout.strip().splitlines()[-1])
-        sec = runs[n]["seconds"]
-        print(f"{n} pose(s): {sum(sec.values()):.1f} s in all, peak {runs[n]['peak_rss_gb']:.2f} GB", flush=True)
+    archives = {n: make_archive(base, n) for n in a.poses}
+    runs, totals = {}, {n: [] for n in a.poses}
+    # Each pose count runs --repeat times, the counts interleaved; the run with the least
+    # total time is kept (as timeit does). On a virtual machine the first touch of memory
+    # a process gets back from the host sometimes costs seconds of system time, whichever
+    # run meets it; every total is printed and written.
+    for rep in range(a.repeat):
+        for n in a.poses:
+            r = subprocess.run([sys.executable, __file__, "--worker", str(archives[n]), str(WORK / f"pipeline-x{n}")],
+                               capture_output=True, text=True)
+            if r.returncode != 0:
+                raise SystemExit(r.stderr[-3000:])
+            run = json.loads(r.stdout.strip().splitlines()[-1])
+            total = sum(run["seconds"].values())
+            totals[n].append(total)
+            if n not in runs or total < sum(runs[n]["seconds"].values()):
+                runs[n] = run
+            print(f"{n} pose(s), run {rep + 1}: {total:.1f} s in all ({run['cpu_system_s']:.1f} s of it "
+                  f"system CPU), peak {run['peak_rss_gb']:.2f} GB", flush=True)
     rows = [[st] + [runs[n]["seconds"][st] / n for n in a.poses] for st in STAGES]
     per_pose_png = {n: sum(runs[n]["seconds"].values()) / n for n in a.poses}
     per_pose_zarr = {n: sum(v for k, v in runs[n]["seconds"].items() if k != "ingest") / n for n in a.poses}
@@ -141,6 +161,7 @@ def main():
     print(f"scaling: per-pose time from zarr varies by {100 * spread:.0f} % over {a.poses} poses")
     write_json("pipeline", {"size": [a.width, a.height], "runs": runs, "per_pose_from_zarr_s": per_pose_zarr,
                             "per_pose_from_png_s": per_pose_png, "scaling_spread": spread,
+                            "total_s_every_run": totals,
                             "load_average_1min": os.getloadavg()[0]})
 
 

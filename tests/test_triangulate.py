@@ -6,7 +6,7 @@ import open3d as o3d
 import pytest
 
 from slscan.ply import read_ply, write_ply
-from slscan.triangulate import depth, disparity_to_points, point_normals
+from slscan.triangulate import _normals, depth, disparity_to_points, point_normals
 
 SIZE = (320, 240)
 N_PLANE = np.array([0.2, -0.1, -1.0]) / np.linalg.norm([0.2, -0.1, -1.0])  # faces the camera
@@ -65,6 +65,30 @@ def test_normals_of_a_lone_point_are_nan():
     pts = np.full((5, 5, 3), np.nan, np.float32)
     pts[2, 2] = (0, 0, 100)
     assert np.isnan(point_normals(pts)).all()
+
+
+def test_normals_skip_empty_columns_without_changing_a_byte():
+    """Empty margins (and points with only some components NaN) give the bytes that the
+    central differences over the whole width give."""
+    rng = np.random.default_rng(3)
+    h, w = 120, 300
+    z = 500.0 + 0.05 * np.arange(w)[None, :] + rng.normal(0, 0.01, (h, w))
+    pts = np.dstack([np.tile(np.arange(w, dtype=float), (h, 1)) * 0.1,
+                     np.tile(np.arange(h, dtype=float)[:, None], (1, w)) * 0.1, z]).astype(np.float32)
+    pts[:, :40] = np.nan
+    pts[:, 250:] = np.nan
+    pts[60:80] = np.nan
+    pts[rng.random((h, w)) < 0.2] = np.nan
+    pts[rng.random((h, w, 3)) < 0.02] = np.nan
+    pts[5, 41, 1:] = np.nan                      # a point missing its y and z only
+    whole = np.empty_like(pts)
+    for r0 in range(0, h, 8):                    # the kernel on every column, block by block
+        r1 = min(r0 + 8, h)
+        lo, hi = max(r0 - 1, 0), min(r1 + 1, h)
+        whole[r0:r1] = _normals(pts[lo:hi])[r0 - lo:r1 - lo]
+    n = point_normals(pts)
+    assert np.isfinite(n).any(axis=-1).sum() > 0.5 * np.isfinite(pts).all(-1).sum()
+    assert np.array_equal(n, whole, equal_nan=True)
 
 
 def test_bad_input():

@@ -69,10 +69,10 @@ def epipolar_check(left: dict, right: dict, rect: dict | None = None) -> dict:
         return result
 
     # block size of single codes, then codes grouped to blocks of MIN_BLOCK_PX or more
-    h1, w1 = _median_extent(left, mask_l, (1, 1))
+    codes_l, codes_r = _code_blocks(left, mask_l), _code_blocks(right, mask_r)
+    h1, w1 = float(np.median(codes_l["height"])), float(np.median(codes_l["width"]))
     group = (max(1, int(np.ceil(MIN_BLOCK_PX / h1))), max(1, int(np.ceil(MIN_BLOCK_PX / w1))))
-    bl = _blocks(left, mask_l, group)
-    br = _blocks(right, mask_r, group)
+    bl, br = _blocks(codes_l, group), _blocks(codes_r, group)
     common, il, ir = np.intersect1d(bl["label"], br["label"], return_indices=True)
     # a block cut by an occlusion or the image border in one view only has a different
     # height there; its centroid says nothing about the calibration
@@ -128,31 +128,52 @@ def _valid(maps: dict) -> np.ndarray:
     return valid
 
 
-def _median_extent(maps: dict, mask: np.ndarray, group) -> tuple:
-    b = _blocks(maps, mask, group)
-    return float(np.median(b["height"])), float(np.median(b["width"]))
+def _code_blocks(maps: dict, mask: np.ndarray) -> dict:
+    """Pixel count, coordinate sums and extent of every (column stripe, row stripe) code.
+
+    The one pass over the pixels; :func:`_blocks` groups these small arrays.
+    """
+    y, x = np.nonzero(mask)
+    col = np.asarray(maps["col_index"])[mask].astype(np.int32)   # in nonzero's order
+    row = np.asarray(maps["row_index"])[mask].astype(np.int32)
+    # the codes are few (stripes x stripes): a dense key, 16 bits where it fits, sorts by
+    # radix (~2x faster than a 64-bit key)
+    n_rows = int(row.max()) + 1 if row.size else 1
+    key = col * n_rows + row                    # < 2**30: stripe indices are int16
+    order = np.argsort(key.astype(np.uint16) if key.size and key.max() < 1 << 16 else key, kind="stable")
+    key, x, y = key[order], x[order], y[order]
+    start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    return {"col": key[start] // n_rows, "row": key[start] % n_rows,
+            "n": np.diff(np.r_[start, len(key)]),
+            # sums of integer coordinates: exact in float64, so grouped sums are too
+            "sx": np.add.reduceat(x.astype(np.float64), start),
+            "sy": np.add.reduceat(y.astype(np.float64), start),
+            "x0": np.minimum.reduceat(x, start), "x1": np.maximum.reduceat(x, start),
+            "y0": np.minimum.reduceat(y, start), "y1": np.maximum.reduceat(y, start),
+            "height": np.maximum.reduceat(y, start) - np.minimum.reduceat(y, start) + 1,
+            "width": np.maximum.reduceat(x, start) - np.minimum.reduceat(x, start) + 1}
 
 
-def _blocks(maps: dict, mask: np.ndarray, group) -> dict:
-    """Centroid and extent of every (row group, column group) block.
+def _blocks(codes: dict, group) -> dict:
+    """Centroid and extent of every (row group, column group) block of :func:`_code_blocks`.
 
     Returns
     -------
     blocks : dict of (n,) arrays
         ``label`` (sorted int64), ``cx cy`` (px), ``height width`` (px, extent + 1).
     """
-    y, x = np.nonzero(mask)
-    col = np.asarray(maps["col_index"])[y, x].astype(np.int64) // group[1]
-    row = np.asarray(maps["row_index"])[y, x].astype(np.int64) // group[0]
-    label = col * (1 << 20) + row
+    label = (codes["col"] // group[1]).astype(np.int64) * (1 << 20) + codes["row"] // group[0]
     order = np.argsort(label, kind="stable")
-    label, x, y = label[order], x[order], y[order]
+    label = label[order]
     start = np.flatnonzero(np.r_[True, label[1:] != label[:-1]])
-    count = np.diff(np.r_[start, len(label)])
+    n = np.add.reduceat(codes["n"][order], start)
+
+    def agg(ufunc, k):
+        return ufunc.reduceat(codes[k][order], start)
+
     return {
         "label": label[start],
-        "cx": np.add.reduceat(x.astype(np.float64), start) / count,
-        "cy": np.add.reduceat(y.astype(np.float64), start) / count,
-        "height": np.maximum.reduceat(y, start) - np.minimum.reduceat(y, start) + 1,
-        "width": np.maximum.reduceat(x, start) - np.minimum.reduceat(x, start) + 1,
+        "cx": agg(np.add, "sx") / n, "cy": agg(np.add, "sy") / n,
+        "height": agg(np.maximum, "y1") - agg(np.minimum, "y0") + 1,
+        "width": agg(np.maximum, "x1") - agg(np.minimum, "x0") + 1,
     }

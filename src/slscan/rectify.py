@@ -16,6 +16,8 @@ positions, which is exact and multithreaded).
 
 from __future__ import annotations
 
+import threading
+
 import cv2
 import numpy as np
 
@@ -140,7 +142,8 @@ def remap_decoded(decoded: dict, map_x: np.ndarray, map_y: np.ndarray,
         * ``reason`` (or a name ending in ``_reason``): nearest; ``OUTSIDE_VIEW`` outside.
         * signed integers (stripe indices, labels): nearest; -1 outside.
         * bool: nearest; False outside.
-        * unsigned integers (images such as ``white``): bilinear, rounded; 0 outside.
+        * unsigned integers (images such as ``white``): bilinear, rounded (``cv2.remap``'s
+          1/32 px weights: a gray level, not a measurement); 0 outside.
 
         Entries that are not arrays pass through unchanged.
     map_x, map_y : (H, W) float32
@@ -179,15 +182,13 @@ def remap_decoded(decoded: dict, map_x: np.ndarray, map_y: np.ndarray,
         if name == "reason" or name.endswith("_reason"):
             out[name] = s.nearest(value, reasons.OUTSIDE_VIEW)
         elif kind == "f":
-            out[name] = s.bilinear(value).astype(value.dtype)
+            out[name] = s.bilinear(value).astype(value.dtype, copy=False)
         elif kind == "b":
             out[name] = s.nearest(value, False)
         elif kind == "i" or (kind == "u" and name in nearest):
             out[name] = s.nearest(value, -1 if kind == "i" else 0)
         elif kind == "u":
-            info = np.iinfo(value.dtype)
-            img = s.bilinear(value.astype(np.float64))
-            out[name] = np.clip(np.rint(np.nan_to_num(img, nan=0.0)), info.min, info.max).astype(value.dtype)
+            out[name] = s.image(value)
         else:
             raise ValueError(f"decoded[{name!r}] has dtype {value.dtype}, which cannot be remapped")
     if "reason" not in out:
@@ -275,31 +276,68 @@ class _Sampler:
         mx = np.asarray(map_x, np.float32)
         my = np.asarray(map_y, np.float32)
         self.inside = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
-        outside = ~self.inside
+        self._outside = ~self.inside
         x = np.where(self.inside, mx, np.float32(0))
         y = np.where(self.inside, my, np.float32(0))
         # cv2's integer maps (int16 pairs) where the image allows, else int32 positions
-        # for numpy's gather; x, y >= 0 here, so truncation is floor
-        itype = np.int16 if max(h, w) < 2 ** 15 else np.int32
-        x0 = np.minimum(x.astype(itype), itype(w - 2))
-        y0 = np.minimum(y.astype(itype), itype(h - 2))
-        fx, fy = x - x0, y - y0
-        gx, gy = 1 - fx, 1 - fy
-        self.weights = [gx * gy, fx * gy, gx * fy, fx * fy]
-        # fx == 1 only on the last column (x0 is clipped): the weighted neighbour is x0 + 1
-        lo_x, hi_x = x0 + (fx >= 1), x0 + (fx > 0)
-        lo_y, hi_y = y0 + (fy >= 1), y0 + (fy > 0)
-        del x0, y0, fx, fy, gx, gy
-        self.corners = [_xy_map(cx, cy, outside) for cx, cy in
-                        ((lo_x, lo_y), (hi_x, lo_y), (lo_x, hi_y), (hi_x, hi_y))]
-        self.nearest_map = _xy_map(np.rint(x).astype(itype), np.rint(y).astype(itype), outside)
+        # for numpy's gather
+        self._itype = np.int16 if max(h, w) < 2 ** 15 else np.int32
+        self.nearest_map = _xy_map(np.rint(x).astype(self._itype), np.rint(y).astype(self._itype),
+                                   self._outside)
         self.map_x, self.map_y = x, y                  # for the samples at a region's edge
         self.shape = mx.shape
         self.raw_shape = (h, w)
+        # the bilinear neighbours and weights cost ~4x the nearest map: built on first use
+        # (a check that remaps only labels never needs them); pose tasks share one sampler
+        self._bilinear_parts = None
+        self._lock = threading.Lock()
+
+    def _parts(self) -> tuple:
+        """(corners, weights) of the bilinear samples, built once."""
+        with self._lock:
+            if self._bilinear_parts is None:
+                h, w = self.raw_shape
+                x, y, itype = self.map_x, self.map_y, self._itype
+                # x, y >= 0 here, so truncation is floor
+                x0 = np.minimum(x.astype(itype), itype(w - 2))
+                y0 = np.minimum(y.astype(itype), itype(h - 2))
+                fx, fy = x - x0, y - y0
+                gx, gy = 1 - fx, 1 - fy
+                weights = [gx * gy, fx * gy, gx * fy, fx * fy]
+                # fx == 1 only on the last column (x0 is clipped): the weighted neighbour is x0 + 1
+                lo_x, hi_x = x0 + (fx >= 1), x0 + (fx > 0)
+                lo_y, hi_y = y0 + (fy >= 1), y0 + (fy > 0)
+                del x0, y0, fx, fy, gx, gy
+                corners = [_xy_map(cx, cy, self._outside) for cx, cy in
+                           ((lo_x, lo_y), (hi_x, lo_y), (lo_x, hi_y), (hi_x, hi_y))]
+                self._bilinear_parts = (corners, weights)
+            return self._bilinear_parts
+
+    @property
+    def corners(self) -> list:
+        return self._parts()[0]
+
+    @property
+    def weights(self) -> list:
+        return self._parts()[1]
 
     def bilinear(self, img: np.ndarray) -> np.ndarray:
         """float32 on the rect grid; NaN outside or where a weighted neighbour is NaN."""
         return _per_plane(img, np.float32, self._bilinear2d)
+
+    def image(self, img: np.ndarray) -> np.ndarray:
+        """An unsigned-integer image, bilinear and rounded; 0 outside (``img``'s dtype)."""
+        if self.nearest_map.dtype != np.int16 or img.dtype.itemsize > 2:   # beyond cv2's reach
+            info = np.iinfo(img.dtype)
+            blend = np.nan_to_num(self.bilinear(img), nan=0.0)
+            return np.clip(np.rint(blend), info.min, info.max).astype(img.dtype)
+
+        def plane(p):
+            r = cv2.remap(p, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=0)
+            r[self._outside] = 0
+            return r
+        return _per_plane(img, img.dtype, plane)
 
     def nearest(self, img: np.ndarray, fill) -> np.ndarray:
         """``img``'s dtype on the rect grid; ``fill`` outside."""
@@ -309,8 +347,9 @@ class _Sampler:
 
     def _bilinear2d(self, plane):
         plane = np.asarray(plane, np.float32)
+        corners, weights = self._parts()
         out = np.zeros(self.shape, np.float32)
-        for corner, wgt in zip(self.corners, self.weights):
+        for corner, wgt in zip(corners, weights):
             out += wgt * _fetch(plane, corner, np.nan)
         # Only samples whose nearest raw pixel is valid can get a first-order value: the
         # rest (the background, shadows) would cost the gradient work for nothing.
@@ -360,8 +399,9 @@ class _Sampler:
 
 def _xy_map(x, y, outside) -> np.ndarray:
     """(H, W, 2) map of integer positions for cv2.remap; -1 (the constant border) outside."""
-    xy = np.stack([x, y], axis=-1)
-    xy[outside] = -1
+    xy = np.empty(x.shape + (2,), x.dtype)
+    for k, v in enumerate((x, y)):
+        xy[..., k] = np.where(outside, v.dtype.type(-1), v)
     return xy
 
 
@@ -382,7 +422,8 @@ def _per_plane(img, dtype, func) -> np.ndarray:
     img = np.asarray(img)
     planes = img.reshape((-1,) + img.shape[-2:])
     out = [func(np.ascontiguousarray(pl)) for pl in planes]
-    return np.stack(out).astype(dtype, copy=False).reshape(img.shape[:-2] + out[0].shape)
+    stacked = out[0][None] if len(out) == 1 else np.stack(out)     # one plane: no copy
+    return stacked.astype(dtype, copy=False).reshape(img.shape[:-2] + out[0].shape)
 
 
 def _f64(a) -> np.ndarray:

@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 
 from .epipolar import ROW_TOL_PX, epipolar_check
-from .rectify import rectification, rectify_maps, remap_decoded
+from .rectify import rect_lookup, rectification, rectify_maps, remap_decoded
 
 log = logging.getLogger("slscan")
 
@@ -443,10 +443,14 @@ def _checks(calib: dict, decoded_poses) -> list:
     rect = {**calib, **rectification(calib)}
     lx, ly, rx, ry = rectify_maps(rect)
     keys = ("col_index", "row_index", "reason")
+    lookups = None                      # one per camera for all poses (the labels: nearest)
     out = []
     for left, right in decoded_poses:
-        out.append(epipolar_check(remap_decoded({k: left[k] for k in keys}, lx, ly),
-                                  remap_decoded({k: right[k] for k in keys}, rx, ry), rect))
+        if lookups is None:
+            lookups = (rect_lookup(lx, ly, left["reason"].shape), rect_lookup(rx, ry, right["reason"].shape))
+        out.append(epipolar_check(remap_decoded({k: left[k] for k in keys}, lx, ly, lookup=lookups[0]),
+                                  remap_decoded({k: right[k] for k in keys}, rx, ry, lookup=lookups[1]),
+                                  rect))
     return out
 
 

@@ -107,6 +107,11 @@ class StoreWriter:
             name, shape=shape, dtype=dtype, chunks=tuple(int(c) for c in chunks),
             compressors=[compressor_for(dtype)], dimension_names=list(dims),
             fill_value=fill_value if fill_value is not None else _default_fill(dtype),
+            # every chunk is written, even one that holds only the fill value: zarr's test for
+            # that compares each chunk with the fill value (on a paper-size map it made the
+            # write ~3x slower), and reading a chunk that was left out builds it afresh (~5x
+            # slower than decompressing it); such chunks compress to a few bytes
+            config={"write_empty_chunks": True},
         )
         a.attrs.update(jsonable({
             "_ARRAY_DIMENSIONS": list(dims), "units": units, "stage": self.stage,

@@ -108,7 +108,17 @@ def point_normals(points) -> np.ndarray:
     for r0 in range(0, h, rows):
         r1 = min(r0 + rows, h)
         lo, hi = max(r0 - 1, 0), min(r1 + 1, h)
-        out[r0:r1] = _normals(p[lo:hi])[r0 - lo:r1 - lo]
+        block = p[lo:hi]
+        # Only the columns from the first to the last with a point (in the block or its
+        # neighbour rows): beyond them every normal is NaN, and a tangent at the span's edge
+        # falls back to its one-sided difference whether or not the NaN columns are there,
+        # so the span gives the same bytes as the whole width, for a fraction of the work
+        # where the part does not fill the view.
+        cols = np.flatnonzero(~np.isnan(block).all(axis=2).all(axis=0))
+        out[r0:r1] = np.nan
+        if cols.size:
+            c0, c1 = cols[0], cols[-1] + 1
+            out[r0:r1, c0:c1] = _normals(block[:, c0:c1])[r0 - lo:r1 - lo]
     return out
 
 

@@ -71,6 +71,9 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     ing = open_store(inputs["ingest"], "ingest")
     poses = ing.attrs["poses"]
     kernel_params = {k: v for k, v in params.items() if v is not None}
+    # the stage already runs a task per pose and camera (two per pose fill two cores):
+    # threads inside a task too would only contend for the cores and the GIL
+    kernel_params.setdefault("threads", 1)
     with output_store(outputs["store"], STAGE, params, {"ingest": inputs["ingest"]},
                       {"poses": poses}) as w:
         for cam in CAMERAS:

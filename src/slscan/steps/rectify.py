@@ -15,11 +15,13 @@ from ..errors import SlscanError
 from ..parallel import map_tasks
 from ..rectify import rect_lookup, remap_decoded, remap_stack
 from ..store import open_store, output_store
-from .decode import MAPS
 
 log = logging.getLogger("slscan")
 STAGE = "rectify"
-CARRIED = tuple(MAPS) + ("white",)
+# what the later stages read on the rectified grid: the labels and coordinates the matchers
+# need, the reasons, and the white frame (the points' gray level). The contrast and the row
+# code's own reasons are read by no later stage: they stay on the raw grid (decode.zarr).
+CARRIED = ("col_index", "row_index", "col_coord", "row_coord", "reason", "white")
 
 
 # (calibrate store, its digest, camera) -> (map_x, map_y, rect_lookup): built once per camera
