@@ -35,9 +35,10 @@ grid in one task (now per band); the match stages decompressed the white frame t
 use (and match_coarse the row coordinate). Then: rectify carried the contrast and the row
 code's reasons, which no later stage reads, and blended the white frame with the exact
 float weights that only coordinates need (now cv2.remap's bilinear mode: it is a gray
-level); its lookup built the bilinear weights even for calibrate's check, which remaps
-labels only (now on first use), and calibrate built a lookup per checked pose (now one per
-camera); the epipolar check sorted 64-bit labels three times a pose (now a 16-bit key
+level); its lookup kept every pixel's four bilinear corners and weights (a third of a GB a
+camera, built even for calibrate's check, which remaps labels only: now built per band of
+32 rows as the blend goes, in the CPU cache, the same bytes), and calibrate built a lookup
+per checked pose (now one per camera); the epipolar check sorted 64-bit labels three times a pose (now a 16-bit key
 sorted once per camera, the groups summed from it, same results); zarr compared every chunk
 with the fill value before writing it (now every chunk is written); triangulate's normals
 ran over the empty columns beside the part (now over the span that has points, same

@@ -16,8 +16,6 @@ positions, which is exact and multithreaded).
 
 from __future__ import annotations
 
-import threading
-
 import cv2
 import numpy as np
 
@@ -109,10 +107,11 @@ def rectify_maps(calib: dict) -> tuple:
 
 
 def rect_lookup(map_x: np.ndarray, map_y: np.ndarray, raw_shape) -> "_Sampler":
-    """The neighbours and weights of one camera's rect -> raw lookup, for :func:`remap_decoded`.
+    """One camera's rect -> raw lookup, for :func:`remap_decoded`.
 
-    Building them costs about as much as remapping a camera's maps; a stage that remaps
-    many poses with one calibration builds them once per camera.
+    Building it (the valid region, the nearest-pixel map) costs about as much as remapping
+    a camera's labels; a stage that remaps many poses with one calibration builds it once
+    per camera.
 
     Parameters
     ----------
@@ -169,20 +168,25 @@ def remap_decoded(decoded: dict, map_x: np.ndarray, map_y: np.ndarray,
     if lookup is not None and (lookup.shape != map_x.shape or lookup.raw_shape != tuple(raw_shape)):
         raise ValueError(f"lookup is for a {lookup.raw_shape} raw grid and {lookup.shape} maps, not "
                          f"{tuple(raw_shape)} and {map_x.shape}")
+    for name, value in decoded.items():
+        if isinstance(value, np.ndarray) and value.shape[-2:] != raw_shape:
+            raise ValueError(f"decoded[{name!r}] is {value.shape[-2:]} but the other maps are "
+                             f"{raw_shape}: all maps of one camera share its raw grid")
     s = lookup if lookup is not None else _Sampler(map_x, map_y, raw_shape)
+    # the float maps blended together: each band's weights are built once for all of them
+    floats = [name for name, value in decoded.items() if isinstance(value, np.ndarray)
+              and value.dtype.kind == "f" and not (name == "reason" or name.endswith("_reason"))]
+    blended = dict(zip(floats, s.bilinear_arrays([decoded[name] for name in floats])))
     out = {}
     for name, value in decoded.items():
         if not isinstance(value, np.ndarray):
             out[name] = value
             continue
-        if value.shape[-2:] != raw_shape:
-            raise ValueError(f"decoded[{name!r}] is {value.shape[-2:]} but the other maps are "
-                             f"{raw_shape}: all maps of one camera share its raw grid")
         kind = value.dtype.kind
         if name == "reason" or name.endswith("_reason"):
             out[name] = s.nearest(value, reasons.OUTSIDE_VIEW)
         elif kind == "f":
-            out[name] = s.bilinear(value).astype(value.dtype, copy=False)
+            out[name] = blended.pop(name).astype(value.dtype, copy=False)
         elif kind == "b":
             out[name] = s.nearest(value, False)
         elif kind == "i" or (kind == "u" and name in nearest):
@@ -255,17 +259,19 @@ def truth_disparity(depth_raw: np.ndarray, calib: dict) -> np.ndarray:
 # the slope to be carried half a pixel on: the extrapolation then errs by at most ~0.1 of a
 # pixel's step of the map (0.375 * 0.25), against noise-driven slope differences of ~10-25 %.
 _EDGE_LINEARITY = 0.25
+# rect rows per band of the bilinear blend (its corner maps and weights, ~0.5 MB a plane at
+# paper width, stay in the CPU cache)
+_BAND_ROWS = 32
 
 
 class _Sampler:
-    """Precomputed neighbours and weights of one rect -> raw lookup.
+    """One rect -> raw lookup: its nearest-pixel map, and its bilinear samples band by band.
 
     The neighbours are fetched with ``cv2.remap`` at exact integer positions (nearest
-    neighbour, so no fixed-point weights; multithreaded, and far faster than numpy's gather,
-    which serves only images beyond cv2's 32767 px),
-    and blended with exact float32 weights here. A neighbour that gets no weight (an exact
-    pixel position, or the last row/column) is fetched from its weighted partner instead,
-    so a NaN there cannot poison the result.
+    neighbour, so no fixed-point weights; far faster than numpy's gather, which serves only
+    images beyond cv2's 32767 px), and blended with exact float32 weights here. A neighbour
+    that gets no weight (an exact pixel position, or the last row/column) is fetched from
+    its weighted partner instead, so a NaN there cannot poison the result.
     """
 
     def __init__(self, map_x: np.ndarray, map_y: np.ndarray, raw_shape):
@@ -287,43 +293,61 @@ class _Sampler:
         self.map_x, self.map_y = x, y                  # for the samples at a region's edge
         self.shape = mx.shape
         self.raw_shape = (h, w)
-        # the bilinear neighbours and weights cost ~4x the nearest map: built on first use
-        # (a check that remaps only labels never needs them); pose tasks share one sampler
-        self._bilinear_parts = None
-        self._lock = threading.Lock()
 
-    def _parts(self) -> tuple:
-        """(corners, weights) of the bilinear samples, built once."""
-        with self._lock:
-            if self._bilinear_parts is None:
-                h, w = self.raw_shape
-                x, y, itype = self.map_x, self.map_y, self._itype
-                # x, y >= 0 here, so truncation is floor
-                x0 = np.minimum(x.astype(itype), itype(w - 2))
-                y0 = np.minimum(y.astype(itype), itype(h - 2))
-                fx, fy = x - x0, y - y0
-                gx, gy = 1 - fx, 1 - fy
-                weights = [gx * gy, fx * gy, gx * fy, fx * fy]
-                # fx == 1 only on the last column (x0 is clipped): the weighted neighbour is x0 + 1
-                lo_x, hi_x = x0 + (fx >= 1), x0 + (fx > 0)
-                lo_y, hi_y = y0 + (fy >= 1), y0 + (fy > 0)
-                del x0, y0, fx, fy, gx, gy
-                corners = [_xy_map(cx, cy, self._outside) for cx, cy in
-                           ((lo_x, lo_y), (hi_x, lo_y), (lo_x, hi_y), (hi_x, hi_y))]
-                self._bilinear_parts = (corners, weights)
-            return self._bilinear_parts
+    def _parts(self, r0: int, r1: int) -> tuple:
+        """(corners, weights) of the bilinear samples of rect rows [r0, r1).
 
-    @property
-    def corners(self) -> list:
-        return self._parts()[0]
-
-    @property
-    def weights(self) -> list:
-        return self._parts()[1]
+        Built per band of rows and dropped: a whole grid's four corner maps and four weight
+        planes are ~32 bytes a pixel (a third of a GB a paper-size camera) that would have
+        to be kept for every pose, or built through memory each time; a band's stay in the
+        CPU cache. The same float32 operations on every pixel: the same bytes. A corner is
+        a pair of integer-valued float32 maps (cv2.remap's nearest mode reads them exactly);
+        outside the raw image they point at pixel (0, 0) and the caller masks the result.
+        """
+        h, w = self.raw_shape
+        x, y = self.map_x[r0:r1], self.map_y[r0:r1]
+        # x, y >= 0 here; the last column/row is clipped so that x0 + 1 exists
+        x0 = np.minimum(np.floor(x), np.float32(w - 2))
+        y0 = np.minimum(np.floor(y), np.float32(h - 2))
+        fx, fy = x - x0, y - y0
+        gx, gy = 1 - fx, 1 - fy
+        weights = [gx * gy, fx * gy, gx * fy, fx * fy]
+        # fx == 1 only on the last column (x0 is clipped): the weighted neighbour is x0 + 1
+        lo_x, hi_x = x0 + (fx >= 1), x0 + (fx > 0)
+        lo_y, hi_y = y0 + (fy >= 1), y0 + (fy > 0)
+        return [(lo_x, lo_y), (hi_x, lo_y), (lo_x, hi_y), (hi_x, hi_y)], weights
 
     def bilinear(self, img: np.ndarray) -> np.ndarray:
         """float32 on the rect grid; NaN outside or where a weighted neighbour is NaN."""
-        return _per_plane(img, np.float32, self._bilinear2d)
+        return self.bilinear_arrays([img])[0]
+
+    def bilinear_arrays(self, imgs: list) -> list:
+        """:meth:`bilinear` of several (..., H_raw, W_raw) arrays, each band's weights built once."""
+        arrays = [np.asarray(a) for a in imgs]
+        planes = [np.ascontiguousarray(pl, dtype=np.float32)
+                  for a in arrays for pl in a.reshape((-1,) + a.shape[-2:])]
+        outs = [np.zeros(self.shape, np.float32) for _ in planes]
+        for r0 in range(0, self.shape[0], _BAND_ROWS):
+            r1 = min(r0 + _BAND_ROWS, self.shape[0])
+            corners, weights = self._parts(r0, r1)
+            for plane, out in zip(planes, outs):
+                band = out[r0:r1]
+                for (cx, cy), wgt in zip(corners, weights):
+                    band += wgt * _fetch_at(plane, cx, cy)
+        for plane, out in zip(planes, outs):
+            out[self._outside] = np.nan
+            # Only samples whose nearest raw pixel is valid can get a first-order value: the
+            # rest (the background, shadows) would cost the gradient work for nothing.
+            gap = np.isnan(out)
+            gap &= np.isfinite(_fetch(plane, self.nearest_map, np.nan))
+            if gap.any():
+                out[gap] = self._first_order(plane, gap)
+        result, k = [], 0
+        for a in arrays:
+            n = int(np.prod(a.shape[:-2], dtype=np.int64))
+            result.append(np.stack(outs[k:k + n]).reshape(a.shape[:-2] + self.shape) if a.ndim > 2 else outs[k])
+            k += n
+        return result
 
     def image(self, img: np.ndarray) -> np.ndarray:
         """An unsigned-integer image, bilinear and rounded; 0 outside (``img``'s dtype)."""
@@ -344,20 +368,6 @@ class _Sampler:
         if img.dtype == bool:
             return self.nearest(img.view(np.uint8), int(fill)).view(bool)
         return _per_plane(img, img.dtype, lambda plane: _fetch(plane, self.nearest_map, fill))
-
-    def _bilinear2d(self, plane):
-        plane = np.asarray(plane, np.float32)
-        corners, weights = self._parts()
-        out = np.zeros(self.shape, np.float32)
-        for corner, wgt in zip(corners, weights):
-            out += wgt * _fetch(plane, corner, np.nan)
-        # Only samples whose nearest raw pixel is valid can get a first-order value: the
-        # rest (the background, shadows) would cost the gradient work for nothing.
-        gap = np.isnan(out)
-        gap &= np.isfinite(_fetch(plane, self.nearest_map, np.nan))
-        if gap.any():
-            out[gap] = self._first_order(plane, gap)
-        return out
 
     def _first_order(self, plane, gap):
         """Values at the ``gap`` samples, from their nearest raw pixel and its gradient.
@@ -415,6 +425,13 @@ def _fetch(plane, xy_map, fill) -> np.ndarray:
     out = plane[np.maximum(ys, 0), np.maximum(xs, 0)]
     out[xs < 0] = fill
     return out
+
+
+def _fetch_at(plane, x, y) -> np.ndarray:
+    """``plane`` at integer-valued float32 positions ``x``, ``y`` (all within the plane)."""
+    if max(plane.shape) < 2 ** 15:
+        return cv2.remap(plane, x, y, cv2.INTER_NEAREST)
+    return plane[y.astype(np.intp), x.astype(np.intp)]      # beyond cv2.remap's reach
 
 
 def _per_plane(img, dtype, func) -> np.ndarray:
