@@ -41,3 +41,17 @@ def test_wrong_stage_is_named(tmp_path):
         w.write("v", np.zeros(2), ("x",), "1")
     with pytest.raises(SlscanError, match="expected the output of stage 'fill'"):
         open_store(tmp_path / "s.zarr", "fill")
+
+
+def test_task_output_writes_every_chunk(tmp_path):
+    """A chunk holding only the fill value is written too (ARRAY_CONFIG), by the task's
+    handle as by the creating one, so which chunk files exist never depends on the handle."""
+    from slscan.store import task_output
+    with output_store(tmp_path / "s.zarr", "test") as w:
+        w.create("a", (2, 8, 8), "float32", ("pose", "y", "x"), "1", chunks=(1, 8, 8))
+        w.write("b", np.full((8, 8), np.nan, np.float32), ("y", "x"), "1")
+        task_output(w.root.store.root)["a"][1] = np.nan          # the fill value
+    chunks = sorted(p.relative_to(tmp_path / "s.zarr").as_posix()
+                    for p in (tmp_path / "s.zarr").rglob("*") if p.is_file() and p.name != "zarr.json")
+    assert "a/c/1/0/0" in chunks and "a/c/0/0/0" not in chunks
+    assert any(c.startswith("b/c/") for c in chunks)

@@ -34,6 +34,7 @@ correspondences or the change is implausibly large (:data:`MAX_ROTATION_CHANGE_D
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -443,14 +444,16 @@ def _checks(calib: dict, decoded_poses) -> list:
     rect = {**calib, **rectification(calib)}
     lx, ly, rx, ry = rectify_maps(rect)
     keys = ("col_index", "row_index", "reason")
-    lookups = None                      # one per camera for all poses (the labels: nearest)
+    if not decoded_poses:
+        return []
     out = []
-    for left, right in decoded_poses:
-        if lookups is None:
-            lookups = (rect_lookup(lx, ly, left["reason"].shape), rect_lookup(rx, ry, right["reason"].shape))
-        out.append(epipolar_check(remap_decoded({k: left[k] for k in keys}, lx, ly, lookup=lookups[0]),
-                                  remap_decoded({k: right[k] for k in keys}, rx, ry, lookup=lookups[1]),
-                                  rect))
+    with ThreadPoolExecutor(2) as pool:     # the two cameras side by side (numpy, cv2: no GIL)
+        shapes = [m["reason"].shape for m in decoded_poses[0]]
+        lookups = list(pool.map(rect_lookup, (lx, rx), (ly, ry), shapes))   # one per camera, all poses
+        for left, right in decoded_poses:
+            rl, rr = pool.map(lambda m, mx, my, lk: remap_decoded({k: m[k] for k in keys}, mx, my, lookup=lk),
+                              (left, right), (lx, rx), (ly, ry), lookups)
+            out.append(epipolar_check(rl, rr, rect))
     return out
 
 

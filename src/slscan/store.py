@@ -14,6 +14,7 @@ import hashlib
 import json
 import os
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -31,6 +32,29 @@ STORE_FORMAT = "slscan-store/1"
 # 1-byte values (frames, reasons) only the bit shuffle has anything to regroup.
 _COMPRESSORS = {wide: BloscCodec(cname="lz4", clevel=5, shuffle="shuffle" if wide else "bitshuffle")
                 for wide in (False, True)}
+
+
+# Every chunk is written, even one that holds only the fill value: zarr's test for that
+# compares each chunk with the fill value (on a paper-size map it made the write ~3x
+# slower), and reading a chunk that was left out builds it afresh (~5x slower than
+# decompressing it); such chunks compress to a few bytes. zarr keeps this setting out of
+# the metadata, and it decides which chunk files exist, i.e. the store's bytes: every
+# handle that writes gets it from here (:func:`task_output`, :meth:`StoreWriter.create`).
+ARRAY_CONFIG = {"write_empty_chunks": True}
+
+
+class _TaskOutput:
+    def __init__(self, path):
+        self._group = zarr.open_group(str(path), mode="r+")
+
+    def __getitem__(self, name: str) -> zarr.Array:
+        return self._group[name].with_config(ARRAY_CONFIG)
+
+
+def task_output(path) -> _TaskOutput:
+    """A stage's temporary store, opened by one task to write its part of the arrays:
+    ``task_output(tmp)[name][index] = data`` (with :data:`ARRAY_CONFIG`)."""
+    return _TaskOutput(path)
 
 
 def compressor_for(dtype) -> BloscCodec:
@@ -56,27 +80,30 @@ def jsonable(obj):
 
 
 def content_digest(path) -> str:
-    """sha256 over every file of a folder (relative name and bytes), or of one file.
+    """sha256 of a file; of a folder, sha256 over every file's relative name and sha256.
 
-    The root ``zarr.json`` of a store is left out so that the digest can be stored in it.
+    The files are hashed on all cores (hashlib releases the GIL), in name order. The root
+    ``zarr.json`` of a store is left out so that the digest can be stored in it.
     """
     path = Path(path)
-    h = hashlib.sha256()
     if path.is_file():
-        with open(path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-        return h.hexdigest()
-    for f in sorted(p for p in path.rglob("*") if p.is_file()):
-        rel = f.relative_to(path).as_posix()
-        if rel == "zarr.json":
-            continue
-        h.update(rel.encode() + b"\0")
-        with open(f, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-        h.update(b"\0")
+        return _file_sha256(path).hex()
+    files = [f for f in sorted(p for p in path.rglob("*") if p.is_file())
+             if f.relative_to(path).as_posix() != "zarr.json"]
+    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+        digests = list(pool.map(_file_sha256, files))
+    h = hashlib.sha256()
+    for f, d in zip(files, digests):
+        h.update(f.relative_to(path).as_posix().encode() + b"\0" + d)
     return h.hexdigest()
+
+
+def _file_sha256(path: Path) -> bytes:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.digest()
 
 
 def store_digest(path) -> str:
@@ -107,11 +134,7 @@ class StoreWriter:
             name, shape=shape, dtype=dtype, chunks=tuple(int(c) for c in chunks),
             compressors=[compressor_for(dtype)], dimension_names=list(dims),
             fill_value=fill_value if fill_value is not None else _default_fill(dtype),
-            # every chunk is written, even one that holds only the fill value: zarr's test for
-            # that compares each chunk with the fill value (on a paper-size map it made the
-            # write ~3x slower), and reading a chunk that was left out builds it afresh (~5x
-            # slower than decompressing it); such chunks compress to a few bytes
-            config={"write_empty_chunks": True},
+            config=ARRAY_CONFIG,
         )
         a.attrs.update(jsonable({
             "_ARRAY_DIMENSIONS": list(dims), "units": units, "stage": self.stage,

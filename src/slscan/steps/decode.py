@@ -14,7 +14,7 @@ from ..decode import decode
 from ..parallel import map_tasks
 from ..patterns import from_rig
 from ..errors import SlscanError
-from ..store import open_store, output_store
+from ..store import open_store, output_store, task_output
 
 log = logging.getLogger("slscan")
 STAGE = "decode"
@@ -55,7 +55,7 @@ def _decode_camera(item, ingest, tmp_store, params):
     """Decode one camera of one pose; one task (two per pose keep both cores busy)."""
     index, cam = item
     ing = zarr.open_group(ingest, mode="r")
-    out = zarr.open_group(tmp_store, mode="r+")
+    out = task_output(tmp_store)
     res = decode(ing[f"{cam}/frames"][index], from_rig(ing.attrs["rig"]), **params)
     for name in MAPS:
         out[f"{cam}/{name}"][index] = res[name]

@@ -10,7 +10,7 @@ import zarr
 from .. import reasons
 from ..fill import assemble_fill, fill_band, fill_inputs, fillable, hole_bounds
 from ..parallel import last_step, map_graphs, map_tasks, row_bands, step, working_poses
-from ..store import open_store, output_store
+from ..store import open_store, output_store, task_output
 
 STAGE = "fill"
 
@@ -39,7 +39,7 @@ def _values(pose, todo, bounds):
 
 
 def _write_pose(index, pose, parts, tmp_store) -> int:
-    out = zarr.open_group(tmp_store, mode="r+")
+    out = task_output(tmp_store)
     filled, mask = assemble_fill(pose[0], parts)
     out["disparity"][index] = filled
     out["filled"][index] = mask
@@ -49,7 +49,7 @@ def _write_pose(index, pose, parts, tmp_store) -> int:
 def _copy_pose(index, fine, tmp_store) -> int:
     """fill.enabled false: the measured disparity as it is, nothing filled."""
     fi = zarr.open_group(fine, mode="r")
-    out = zarr.open_group(tmp_store, mode="r+")
+    out = task_output(tmp_store)
     disp = fi["disparity"][index]
     out["disparity"][index] = disp
     out["filled"][index] = np.zeros(disp.shape, bool)

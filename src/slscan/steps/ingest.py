@@ -6,13 +6,12 @@ import logging
 from functools import partial
 from pathlib import Path
 
-import zarr
 
 from ..archive import CAMERAS, archive_problems, open_archive
 from ..errors import SlscanError
 from ..images import read_gray
 from ..parallel import map_tasks
-from ..store import output_store
+from ..store import output_store, task_output
 
 log = logging.getLogger("slscan")
 STAGE = "ingest"
@@ -25,7 +24,7 @@ def _load_camera(item, tmp_store, paths, poses):
     (cv2.imdecode, which releases the GIL) is most of the stage.
     """
     index, cam = item
-    arr = zarr.open_group(tmp_store, mode="r+")[f"{cam}/frames"]
+    arr = task_output(tmp_store)[f"{cam}/frames"]
     where = f"pose {poses[index]}, {cam} camera"
     for i, p in enumerate(paths[index][cam]):
         try:

@@ -10,7 +10,7 @@ import zarr
 from .. import reasons
 from ..match import disparity_range, match_coarse
 from ..parallel import last_step, map_graphs, step, working_poses
-from ..store import open_store, output_store
+from ..store import open_store, output_store, task_output
 
 STAGE = "match_coarse"
 # what each matcher reads of a camera's rectified maps (the white frame neither; the row
@@ -57,7 +57,7 @@ def _match(left, right, d_range):
 
 
 def _write_pose(index, result, tmp_store):
-    out = zarr.open_group(tmp_store, mode="r+")
+    out = task_output(tmp_store)
     out["disparity"][index], out["reason"][index] = result
     return index
 

@@ -9,7 +9,7 @@ import zarr
 from .. import reasons
 from ..match import match_fine
 from ..parallel import last_step, map_graphs, step, working_poses
-from ..store import open_store, output_store
+from ..store import open_store, output_store, task_output
 from .match_coarse import FINE_MAPS, read_maps
 
 STAGE = "match_fine"
@@ -33,7 +33,7 @@ def _match(left, right, coarse, frames, mode, kw):
 
 
 def _write_pose(index, result, tmp_store):
-    out = zarr.open_group(tmp_store, mode="r+")
+    out = task_output(tmp_store)
     out["disparity"][index], out["cost"][index], out["reason"][index] = result
     return index
 

@@ -14,7 +14,7 @@ from ..epipolar import epipolar_check
 from ..errors import SlscanError
 from ..parallel import map_tasks
 from ..rectify import rect_lookup, remap_decoded, remap_stack
-from ..store import open_store, output_store
+from ..store import open_store, output_store, task_output
 
 log = logging.getLogger("slscan")
 STAGE = "rectify"
@@ -49,7 +49,7 @@ def _rectify_camera(item, decode, calibrate, ingest, tmp_store, with_frames):
     index, cam = item
     dec = zarr.open_group(decode, mode="r")
     cal = zarr.open_group(calibrate, mode="r")
-    out = zarr.open_group(tmp_store, mode="r+")
+    out = task_output(tmp_store)
     maps = {name: dec[f"{cam}/{name}"][index] for name in CARRIED}
     mx, my, lookup = _lookup(cal, calibrate, cam, maps["reason"].shape)
     rect = remap_decoded(maps, mx, my, lookup=lookup)

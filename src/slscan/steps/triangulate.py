@@ -11,7 +11,7 @@ import zarr
 
 from ..parallel import last_step, map_graphs, row_bands, step, working_poses
 from ..ply import write_ply
-from ..store import open_store, output_folder, output_store
+from ..store import open_store, output_folder, output_store, task_output
 from ..triangulate import mask_points, point_normals, reproject
 
 log = logging.getLogger("slscan")
@@ -87,7 +87,7 @@ def _band(raw, pix: dict, band, include_filled) -> dict:
 
 
 def _write_points(index, bands, pix, tmp_store) -> None:
-    out = zarr.open_group(tmp_store, mode="r+")
+    out = task_output(tmp_store)
     pts = np.concatenate([b["points"] for b in bands])
     out["points"][index] = pts
     out["depth"][index] = pts[..., 2]
@@ -95,7 +95,7 @@ def _write_points(index, bands, pix, tmp_store) -> None:
 
 
 def _write_normals(index, bands, tmp_store) -> None:
-    zarr.open_group(tmp_store, mode="r+")["normals"][index] = np.concatenate([b["normals"] for b in bands])
+    task_output(tmp_store)["normals"][index] = np.concatenate([b["normals"] for b in bands])
 
 
 def _write_cloud(index, bands, clouds_dir, poses) -> dict:
