@@ -440,9 +440,13 @@ def refine_extrinsics(calib: dict, pts_left, pts_right, intrinsics: str = "keep"
 
 # -- pipeline entry --------------------------------------------------------------------------
 
-def _checks(calib: dict, decoded_poses) -> list:
-    rect = {**calib, **rectification(calib)}
-    lx, ly, rx, ry = rectify_maps(rect)
+def _checks(calib: dict, decoded_poses, rectified=None) -> list:
+    if rectified is None:
+        rect = {**calib, **rectification(calib)}
+        lx, ly, rx, ry = rectify_maps(rect)
+    else:
+        rect = {**calib, **rectified[0]}
+        lx, ly, rx, ry = rectified[1]
     keys = ("col_index", "row_index", "reason")
     if not decoded_poses:
         return []
@@ -462,7 +466,7 @@ def _summary(check: dict) -> dict:
                                   "threshold_px")}
 
 
-def refine_if_needed(calib: dict, decoded_poses, pset, mode: str = "auto") -> tuple:
+def refine_if_needed(calib: dict, decoded_poses, pset, mode: str = "auto", rectified=None) -> tuple:
     """The calibrate stage's self-calibration: check the calibration, refine when it fails.
 
     Parameters
@@ -476,6 +480,10 @@ def refine_if_needed(calib: dict, decoded_poses, pset, mode: str = "auto") -> tu
     mode : {'auto', 'never', 'always'}
         'auto': refine only when the epipolar check of some pose fails; 'never': only check;
         'always': refine whatever the check says.
+    rectified : (dict, tuple), optional
+        ``calib``'s rectification (:func:`slscan.rectify.rectification`) and its maps
+        (:func:`slscan.rectify.rectify_maps`) as the caller will use them: the check of
+        ``calib`` uses these instead of building its own (default alpha).
 
     Returns
     -------
@@ -490,7 +498,7 @@ def refine_if_needed(calib: dict, decoded_poses, pset, mode: str = "auto") -> tu
     if mode not in ("auto", "never", "always"):
         raise ValueError(f"mode must be 'auto', 'never' or 'always', got {mode!r}")
     base = {k: v for k, v in calib.items() if k not in _RECT_KEYS}
-    before = _checks(base, decoded_poses)
+    before = _checks(base, decoded_poses, rectified)
     report = {"mode": mode, "status": "", "reason": "", "refinement": None,
               "check_before": [_summary(c) for c in before], "check_after": None}
     if mode == "never":

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -69,12 +70,37 @@ def calibration_of(ing) -> dict:
 SELFCAL_POSES = 3
 
 
+class _PoseMaps(Mapping):
+    """One camera's decoded maps of one pose, each read from decode.zarr when first used
+    (the check reads the labels; only a refinement reads the coordinates)."""
+
+    def __init__(self, dec, cam: str, index: int, keys):
+        self._dec, self._cam, self._index, self._keys = dec, cam, index, tuple(keys)
+        self._read = {}
+
+    def __getitem__(self, key):
+        if key not in self._keys:
+            raise KeyError(key)
+        if key not in self._read:
+            self._read[key] = self._dec[f"{self._cam}/{key}"][self._index]
+        return self._read[key]
+
+    def __contains__(self, key):
+        return key in self._keys
+
+    def __iter__(self):
+        return iter(self._keys)
+
+    def __len__(self):
+        return len(self._keys)
+
+
 def decoded_poses(dec) -> list:
     """(left maps, right maps) of up to SELFCAL_POSES working poses, spread over the scan."""
     keys = ("col_index", "row_index", "col_coord", "row_coord", "reason")
     ok = working_poses(dec.attrs["poses"], dec.attrs.get("failed_poses"))
     pick = [ok[j] for j in np.unique(np.linspace(0, len(ok) - 1, SELFCAL_POSES).round().astype(int))] if ok else []
-    return [tuple({k: dec[f"{c}/{k}"][i] for k in keys} for c in ("left", "right")) for i in pick]
+    return [tuple(_PoseMaps(dec, c, i, keys) for c in ("left", "right")) for i in pick]
 
 
 def run(inputs: dict, outputs: dict, params: dict) -> None:
@@ -83,16 +109,21 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     dec = open_store(inputs["decode"], "decode")
     calib = calibration_of(ing)
     source = calib["source"]
+    # the rectification the stage writes is the one checked: built once, unless refined
+    rect = rectification(calib, alpha=params.get("alpha", -1.0))
+    maps = rectify_maps({**calib, **rect})
     calib, selfcal = refine_if_needed(calib, decoded_poses(dec), from_rig(ing.attrs["rig"]),
-                                      params.get("refine_extrinsics", "auto"))
+                                      params.get("refine_extrinsics", "auto"), rectified=(rect, maps))
     calib["source"] = source + (" + self-calibration" if selfcal.get("status") == "refined" else "")
     if selfcal.get("status") == "refined":
         before = (selfcal.get("check_before") or [{}])[0]
         log.warning("the %s does not fit the images (pose 1: %s); refined from the "
                     "structured-light correspondences: %s", source, before.get("verdict"),
                     selfcal.get("reason"))
-    calib.update(rectification(calib, alpha=params.get("alpha", -1.0)))
-    maps = rectify_maps(calib)
+    if selfcal.get("status") == "refined":
+        rect = rectification(calib, alpha=params.get("alpha", -1.0))
+        maps = rectify_maps({**calib, **rect})
+    calib.update(rect)
     attrs = {k: calib.get(k) for k in ("image_size", "rms", "rms_left", "rms_right", "per_view",
                                        "left_out", "roi1", "roi2", "source")}
     attrs["poses"] = ing.attrs["poses"]
