@@ -68,8 +68,15 @@ def mask_points(pts, disparity) -> np.ndarray:
     # three are (a reduction over the short last axis would cost more than the reprojection).
     with np.errstate(invalid="ignore"):   # inf - inf is the NaN this is looking for
         total = pts[..., 0] + pts[..., 1] + pts[..., 2]
-    pts[missing | ~np.isfinite(total)] = np.nan
+    _set_nan(pts, missing | ~np.isfinite(total))
     return pts
+
+
+def _set_nan(pts, mask) -> None:
+    """``pts[mask] = nan`` for (H, W, 3) points and an (H, W) mask, a component at a time
+    (numpy's boolean assignment of whole points takes a slow path, ~6x slower)."""
+    for k in range(pts.shape[-1]):
+        np.copyto(pts[..., k], np.nan, where=mask)
 
 
 def depth(points) -> np.ndarray:
@@ -114,7 +121,8 @@ def point_normals(points) -> np.ndarray:
         # falls back to its one-sided difference whether or not the NaN columns are there,
         # so the span gives the same bytes as the whole width, for a fraction of the work
         # where the part does not fill the view.
-        cols = np.flatnonzero(~np.isnan(block).all(axis=2).all(axis=0))
+        empty = np.isnan(block[..., 0]) & np.isnan(block[..., 1]) & np.isnan(block[..., 2])
+        cols = np.flatnonzero(~empty.all(axis=0))
         out[r0:r1] = np.nan
         if cols.size:
             c0, c1 = cols[0], cols[-1] + 1
@@ -146,7 +154,7 @@ def _normals(p):
     for k in range(3):
         np.multiply(n[k], scale, out=out[..., k])
     # a missing point has no normal, even where its two neighbours give tangents
-    out[np.isnan(c[0] + c[1] + c[2])] = np.nan
+    _set_nan(out, np.isnan(c[0] + c[1] + c[2]))
     return out
 
 

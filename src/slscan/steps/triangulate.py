@@ -81,9 +81,15 @@ def _band(raw, pix: dict, band, include_filled) -> dict:
     if not include_filled:
         keep &= ~filled
     conf = confidence_of(pix["cost"][r0:r1], filled, pix["scale"])
-    # raster order within the band, bands in order: the pose's raster order
+    # raster order within the band, bands in order: the pose's raster order (flat indices:
+    # numpy's boolean gather of whole (x, y, z) points takes a slow path)
+    idx = np.flatnonzero(keep)
+
+    def kept(a):
+        return a.reshape((-1,) + a.shape[2:])[idx]
+
     return {"points": points, "normals": normals, "n_filled": int((keep & filled).sum()),
-            "ply": (points[keep], normals[keep], pix["gray"][r0:r1][keep], filled[keep], conf[keep])}
+            "ply": (kept(points), kept(normals), kept(pix["gray"][r0:r1]), kept(filled), kept(conf))}
 
 
 def _write_points(index, bands, pix, tmp_store) -> None:
