@@ -70,7 +70,8 @@ def epipolar_check(left: dict, right: dict, rect: dict | None = None) -> dict:
 
     # block size of single codes, then codes grouped to blocks of MIN_BLOCK_PX or more
     codes_l, codes_r = _code_blocks(left, mask_l), _code_blocks(right, mask_r)
-    h1, w1 = float(np.median(codes_l["height"])), float(np.median(codes_l["width"]))
+    h1 = float(np.median(codes_l["y1"] - codes_l["y0"] + 1))
+    w1 = float(np.median(codes_l["x1"] - codes_l["x0"] + 1))
     group = (max(1, int(np.ceil(MIN_BLOCK_PX / h1))), max(1, int(np.ceil(MIN_BLOCK_PX / w1))))
     bl, br = _blocks(codes_l, group), _blocks(codes_r, group)
     common, il, ir = np.intersect1d(bl["label"], br["label"], return_indices=True)
@@ -149,9 +150,7 @@ def _code_blocks(maps: dict, mask: np.ndarray) -> dict:
             "sx": np.add.reduceat(x.astype(np.float64), start),
             "sy": np.add.reduceat(y.astype(np.float64), start),
             "x0": np.minimum.reduceat(x, start), "x1": np.maximum.reduceat(x, start),
-            "y0": np.minimum.reduceat(y, start), "y1": np.maximum.reduceat(y, start),
-            "height": np.maximum.reduceat(y, start) - np.minimum.reduceat(y, start) + 1,
-            "width": np.maximum.reduceat(x, start) - np.minimum.reduceat(x, start) + 1}
+            "y0": np.minimum.reduceat(y, start), "y1": np.maximum.reduceat(y, start)}
 
 
 def _blocks(codes: dict, group) -> dict:

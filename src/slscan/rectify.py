@@ -287,9 +287,8 @@ class _Sampler:
         y = np.where(self.inside, my, np.float32(0))
         # cv2's integer maps (int16 pairs) where the image allows, else int32 positions
         # for numpy's gather
-        self._itype = np.int16 if max(h, w) < 2 ** 15 else np.int32
-        self.nearest_map = _xy_map(np.rint(x).astype(self._itype), np.rint(y).astype(self._itype),
-                                   self._outside)
+        itype = np.int16 if max(h, w) < 2 ** 15 else np.int32
+        self.nearest_map = _xy_map(np.rint(x).astype(itype), np.rint(y).astype(itype), self._outside)
         self.map_x, self.map_y = x, y                  # for the samples at a region's edge
         self.shape = mx.shape
         self.raw_shape = (h, w)

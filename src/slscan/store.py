@@ -88,13 +88,13 @@ def content_digest(path) -> str:
     path = Path(path)
     if path.is_file():
         return _file_sha256(path).hex()
-    files = [f for f in sorted(p for p in path.rglob("*") if p.is_file())
-             if f.relative_to(path).as_posix() != "zarr.json"]
+    names = [rel for rel in (f.relative_to(path).as_posix()
+                             for f in sorted(p for p in path.rglob("*") if p.is_file())) if rel != "zarr.json"]
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
-        digests = list(pool.map(_file_sha256, files))
+        digests = list(pool.map(_file_sha256, (path / rel for rel in names)))
     h = hashlib.sha256()
-    for f, d in zip(files, digests):
-        h.update(f.relative_to(path).as_posix().encode() + b"\0" + d)
+    for rel, d in zip(names, digests):
+        h.update(rel.encode() + b"\0" + d)
     return h.hexdigest()
 
 

@@ -110,7 +110,8 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     calib = calibration_of(ing)
     source = calib["source"]
     # the rectification the stage writes is the one checked: built once, unless refined
-    rect = rectification(calib, alpha=params.get("alpha", -1.0))
+    alpha = params.get("alpha", -1.0)
+    rect = rectification(calib, alpha=alpha)
     maps = rectify_maps({**calib, **rect})
     calib, selfcal = refine_if_needed(calib, decoded_poses(dec), from_rig(ing.attrs["rig"]),
                                       params.get("refine_extrinsics", "auto"), rectified=(rect, maps))
@@ -120,8 +121,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         log.warning("the %s does not fit the images (pose 1: %s); refined from the "
                     "structured-light correspondences: %s", source, before.get("verdict"),
                     selfcal.get("reason"))
-    if selfcal.get("status") == "refined":
-        rect = rectification(calib, alpha=params.get("alpha", -1.0))
+        rect = rectification(calib, alpha=alpha)
         maps = rectify_maps({**calib, **rect})
     calib.update(rect)
     attrs = {k: calib.get(k) for k in ("image_size", "rms", "rms_left", "rms_right", "per_view",
