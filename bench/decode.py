@@ -116,7 +116,7 @@ def cut_by(dec, missing) -> dict:
     the pixel itself masked by the amplitude-step test: counted apart)."""
     from slscan.decode import DEFAULTS, _amplitude_steps
     s = dec["col_index"].astype(np.int32)
-    amp = dec["contrast"].astype(dec["white"].dtype)      # W - B as decode had it (integer DN)
+    amp = dec["contrast"]                        # W - B as decode had it (integer DN)
     step = _amplitude_steps(amp, DEFAULTS["max_amplitude_step"], 1) > 0
     s = np.where(step, -1, s)                    # as the coordinate pass sees the line
     first, last = _run_ends(s)

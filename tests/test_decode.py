@@ -84,7 +84,7 @@ def test_magnified_view_is_a_hundredth_of_a_projector_pixel():
 def test_output_types(paper_decoded):
     d = paper_decoded
     for k, dt in (("col_index", np.int16), ("row_index", np.int16), ("col_coord", np.float32),
-                  ("row_coord", np.float32), ("contrast", np.float32), ("reason", np.uint8),
+                  ("row_coord", np.float32), ("contrast", np.uint8), ("reason", np.uint8),
                   ("row_reason", np.uint8), ("white", np.uint8)):
         assert d[k].dtype == dt and d[k].shape == (H, W), k
     bad = d["reason"] > 0

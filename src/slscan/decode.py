@@ -148,8 +148,9 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
         Continuous projector column u / row v in projector px (pixel i covers [i, i+1)),
         NaN where invalid or where the boundaries of the pixel's stripe along its row
         (column) were not located (one is enough near it, see ``extrapolate``).
-    contrast : float32
-        ``white - black`` in DN.
+    contrast : frames' dtype
+        ``white - black`` in DN (an integer difference of integer frames, so stored exactly
+        in their dtype, a quarter of float32's bytes at 8 bits).
     reason : uint8
         0 valid, else SHADOW, SATURATED, LOW_CONTRAST, OUT_OF_RANGE, INCONSISTENT (the column
         code's; see the module docstring).
@@ -194,7 +195,7 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
     if "y" in plan.axes:
         out["coord_y"], counts["y"] = _coords_y(ctx, out)
 
-    result = {"white": out["white"], "contrast": out["contrast"]}
+    result = {"white": out["white"], "contrast": out["contrast"].astype(frames.dtype)}
     quality = {"noise_dn": noise, "noise_model": model.as_dict(),
                "shadow_threshold_dn": ctx.shadow_threshold(model.level), "saturation_dn": sat,
                "white": plan.white_source, "black": plan.black_source, "notes": list(plan.notes)}

@@ -55,21 +55,48 @@ def epipolar_check(left: dict, right: dict, rect: dict | None = None) -> dict:
         of one code's patch); ``group``
         (row stripes, column stripes per block); ``threshold_px``.
     """
-    mask_l, mask_r = _valid(left), _valid(right)
+    return compare_codes(code_summary(left), code_summary(right), rect)
+
+
+def code_summary(maps: dict) -> dict:
+    """One camera's part of :func:`epipolar_check`: every code's pixel count, coordinate
+    sums and extent (the one pass over its pixels).
+
+    A stage that remaps each camera in its own task summarises it there;
+    :func:`compare_codes` of the two summaries is the check.
+
+    Parameters
+    ----------
+    maps : dict
+        As ``left`` or ``right`` of :func:`epipolar_check`.
+
+    Returns
+    -------
+    dict: ``codes`` (dict of (n,) arrays, None where no pixel has both codes) and
+    ``has_rows`` (some pixel has a row code).
+    """
+    mask = _valid(maps)
+    if not mask.any():
+        return {"codes": None, "has_rows": bool((np.asarray(maps["row_index"]) >= 0).any())}
+    return {"codes": _code_blocks(maps, mask), "has_rows": True}
+
+
+def compare_codes(left: dict, right: dict, rect: dict | None = None) -> dict:
+    """:func:`epipolar_check` from the two cameras' :func:`code_summary`."""
     result = {"ok": False, "n_codes": 0, "rms_row_px": float("nan"), "median_row_px": float("nan"),
               "median_disparity_px": float("nan"), "disparity_sign": 0,
               "positive_fraction": float("nan"), "block_px": (float("nan"), float("nan")),
               "stripe_px": (float("nan"), float("nan")), "group": (1, 1),
               "threshold_px": float("nan")}
-    if not mask_l.any() or not mask_r.any():
-        has_rows = any((d["row_index"] >= 0).any() for d in (left, right))
+    if left["codes"] is None or right["codes"] is None:
+        has_rows = left["has_rows"] or right["has_rows"]
         why = ("no row code decoded (row_index is all -1): the check needs projected row codes"
                if not has_rows else "no pixel with both a column and a row code in one of the images")
         result["verdict"] = f"cannot check: {why}"
         return result
 
     # block size of single codes, then codes grouped to blocks of MIN_BLOCK_PX or more
-    codes_l, codes_r = _code_blocks(left, mask_l), _code_blocks(right, mask_r)
+    codes_l, codes_r = left["codes"], right["codes"]
     h1 = float(np.median(codes_l["y1"] - codes_l["y0"] + 1))
     w1 = float(np.median(codes_l["x1"] - codes_l["x0"] + 1))
     group = (max(1, int(np.ceil(MIN_BLOCK_PX / h1))), max(1, int(np.ceil(MIN_BLOCK_PX / w1))))

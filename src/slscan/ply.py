@@ -41,6 +41,12 @@ def write_ply(path, points, normals, gray, filled, confidence) -> Path:
     -------
     path : Path
     """
+    return write_ply_parts(path, [ply_vertices(points, normals, gray, filled, confidence)])
+
+
+def ply_vertices(points, normals, gray, filled, confidence) -> np.ndarray:
+    """The vertices of :func:`write_ply` (same parameters) as one (N,) :data:`VERTEX` array:
+    a part of a cloud that :func:`write_ply_parts` writes with others."""
     points = np.asarray(points)
     n = len(points)
     cols = {"points": (points, (n, 3)), "normals": (np.asarray(normals), (n, 3)),
@@ -56,6 +62,23 @@ def write_ply(path, points, normals, gray, filled, confidence) -> Path:
     body["gray"] = cols["gray"][0]
     body["filled"] = cols["filled"][0].astype(bool)
     body["confidence"] = cols["confidence"][0]
+    return body
+
+
+def write_ply_parts(path, parts) -> Path:
+    """Write one point cloud from its parts (:func:`ply_vertices` arrays, in order),
+    atomically: the same file as :func:`write_ply` of the parts' columns joined, without
+    joining them (the parts of a paper-size pose are ~100 MB).
+
+    Returns
+    -------
+    path : Path
+    """
+    parts = list(parts)
+    for k, part in enumerate(parts):
+        if part.dtype != VERTEX or part.ndim != 1:
+            raise ValueError(f"part {k} is not a (N,) array of slscan's PLY vertices")
+    n = sum(len(part) for part in parts)
     header = ["ply", "format binary_little_endian 1.0", "comment slscan point cloud, mm",
               f"element vertex {n}"]
     header += [f"property {_NAMES[VERTEX[k].str.lstrip('|')]} {k}" for k in VERTEX.names]
@@ -65,7 +88,8 @@ def write_ply(path, points, normals, gray, filled, confidence) -> Path:
     try:
         with open(tmp, "wb") as f:
             f.write(("\n".join(header) + "\n").encode("ascii"))
-            body.tofile(f)   # no 100 MB copy of a paper-size pose
+            for part in parts:
+                part.tofile(f)   # no copy of the part
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

@@ -39,7 +39,7 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 
-from .epipolar import ROW_TOL_PX, epipolar_check
+from .epipolar import ROW_TOL_PX, code_summary, compare_codes
 from .rectify import rect_lookup, rectification, rectify_maps, remap_decoded
 
 log = logging.getLogger("slscan")
@@ -450,14 +450,15 @@ def _checks(calib: dict, decoded_poses, rectified=None) -> list:
     keys = ("col_index", "row_index", "reason")
     if not decoded_poses:
         return []
+    def summary(m, mx, my, lk):
+        return code_summary(remap_decoded({k: m[k] for k in keys}, mx, my, lookup=lk))
+
     out = []
     with ThreadPoolExecutor(2) as pool:     # the two cameras side by side (numpy, cv2: no GIL)
         shapes = [m["reason"].shape for m in decoded_poses[0]]
         lookups = list(pool.map(rect_lookup, (lx, rx), (ly, ry), shapes))   # one per camera, all poses
         for left, right in decoded_poses:
-            rl, rr = pool.map(lambda m, mx, my, lk: remap_decoded({k: m[k] for k in keys}, mx, my, lookup=lk),
-                              (left, right), (lx, rx), (ly, ry), lookups)
-            out.append(epipolar_check(rl, rr, rect))
+            out.append(compare_codes(*pool.map(summary, (left, right), (lx, rx), (ly, ry), lookups), rect))
     return out
 
 

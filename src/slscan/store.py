@@ -28,10 +28,15 @@ from .errors import SlscanError
 STORE_FORMAT = "slscan-store/1"
 # lz4 through blosc: a stage writes and reads ~1 GB of maps per pose at paper resolution, and
 # lz4 encodes ~4x faster than zstd level 3 for ~10-30 % more bytes (bench/pipeline.py).
-# Byte shuffle groups the bytes of multi-byte values (floats, int16) by significance; for
-# 1-byte values (frames, reasons) only the bit shuffle has anything to regroup.
-_COMPRESSORS = {wide: BloscCodec(cname="lz4", clevel=5, shuffle="shuffle" if wide else "bitshuffle")
-                for wide in (False, True)}
+# Byte shuffle groups the bytes of multi-byte values (floats, int16) by significance. Of
+# 1-byte values, gray levels (frames, white; units DN) compress to half the bytes with the
+# bit shuffle; codes and flags (reasons, masks) are long runs of one value, which lz4 packs
+# as well unshuffled, and blosc's bit shuffle of 1-byte values has no SIMD path: on a
+# paper-size reason map it made the write ~6x and the read ~12x slower, for the same size.
+_COMPRESSORS = {"wide": BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"),
+                "gray": BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle"),
+                "codes": BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle")}
+GRAY_UNITS = "DN"
 
 
 # Every chunk is written, even one that holds only the fill value: zarr's test for that
@@ -57,9 +62,13 @@ def task_output(path) -> _TaskOutput:
     return _TaskOutput(path)
 
 
-def compressor_for(dtype) -> BloscCodec:
-    """The codec of an array of ``dtype`` (every store uses these, so reruns match byte for byte)."""
-    return _COMPRESSORS[np.dtype(dtype).itemsize > 1]
+def compressor_for(dtype, units: str = "") -> BloscCodec:
+    """The codec of an array of ``dtype`` and ``units`` (every store uses these, so reruns
+    match byte for byte): 1-byte arrays in :data:`GRAY_UNITS` are gray levels, other 1-byte
+    arrays codes or flags."""
+    if np.dtype(dtype).itemsize > 1:
+        return _COMPRESSORS["wide"]
+    return _COMPRESSORS["gray" if units == GRAY_UNITS else "codes"]
 
 
 def jsonable(obj):
@@ -132,7 +141,7 @@ class StoreWriter:
             chunks = default_chunks(shape, np.dtype(dtype))
         a = self.root.create_array(
             name, shape=shape, dtype=dtype, chunks=tuple(int(c) for c in chunks),
-            compressors=[compressor_for(dtype)], dimension_names=list(dims),
+            compressors=[compressor_for(dtype, units)], dimension_names=list(dims),
             fill_value=fill_value if fill_value is not None else _default_fill(dtype),
             config=ARRAY_CONFIG,
         )

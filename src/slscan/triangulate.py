@@ -27,13 +27,26 @@ def disparity_to_points(disparity, Q, R1) -> np.ndarray:
     return mask_points(reproject(d, Q, R1), d)
 
 
-def reproject(disparity, Q, R1) -> np.ndarray:
+#: rows reprojected at once. OpenCV sums each row's terms from the row's number in the array
+#: it is given, so rows are always reprojected in these fixed blocks (counted from row 0, each
+#: with its own row offset folded into the matrix): a band of any size, or the whole grid,
+#: gives the same bytes.
+REPROJECT_ROWS = 64
+
+
+def reproject(disparity, Q, R1, rows=None) -> np.ndarray:
     """:func:`disparity_to_points` before :func:`mask_points`: (H, W, 3) float32, any value
     where the disparity is missing.
 
-    OpenCV sums the row terms from the row number of the array it is given, so it is run on
-    the whole grid (a band's rows would not give the same bytes); the masking, the larger
-    part of the work, is per pixel and may run band by band.
+    Parameters
+    ----------
+    disparity : (H, W) float array
+        As for :func:`disparity_to_points` (the whole grid).
+    Q, R1 : array_like
+        As for :func:`disparity_to_points`.
+    rows : (r0, r1), optional
+        Reproject only these rows (default all): (r1 - r0, W, 3), the same bytes as those
+        rows of the whole grid's reprojection.
     """
     d = np.asarray(disparity, dtype=np.float32)
     Q = np.asarray(Q, dtype=np.float64)
@@ -42,11 +55,22 @@ def reproject(disparity, Q, R1) -> np.ndarray:
         raise ValueError(f"disparity must be 2-D (H, W), got shape {d.shape}")
     if Q.shape != (4, 4) or R1.shape != (3, 3):
         raise ValueError(f"Q must be 4 x 4 and R1 3 x 3, got {Q.shape} and {R1.shape}")
+    r0, r1 = (0, d.shape[0]) if rows is None else (int(rows[0]), int(rows[1]))
     # Q [x y d 1] is the homogeneous point in the rectified frame and p_orig = R1^T p_rect,
     # so one 4 x 4 matrix takes (x, y, d, 1) straight to the original frame: OpenCV's
     # reprojection with it needs no (H, W, 3) rotation afterwards
     to_original = np.vstack([R1.T @ Q[:3], Q[3:]])
-    return cv2.reprojectImageTo3D(np.where(np.isfinite(d), d, np.float32(0)), to_original)
+    out = np.empty((max(r1 - r0, 0), d.shape[1], 3), np.float32)
+    for b0 in range(r0 - r0 % REPROJECT_ROWS, r1, REPROJECT_ROWS):
+        b1 = min(b0 + REPROJECT_ROWS, d.shape[0])
+        # the block's row y is the grid's row b0 + y: the offset moves into the matrix
+        shifted = to_original.copy()
+        shifted[:, 3] += b0 * to_original[:, 1]
+        block = d[b0:b1]
+        pts = cv2.reprojectImageTo3D(np.where(np.isfinite(block), block, np.float32(0)), shifted)
+        lo, hi = max(r0, b0), min(r1, b1)
+        out[lo - r0:hi - r0] = pts[lo - b0:hi - b0]
+    return out
 
 
 def mask_points(pts, disparity) -> np.ndarray:

@@ -18,12 +18,12 @@ from ..store import open_store, output_store, task_output
 
 log = logging.getLogger("slscan")
 STAGE = "decode"
-MAPS = {  # name: (dtype, units, description)
+MAPS = {  # name: (dtype (None: the frames'), units, description)
     "col_index": ("int16", "stripe", "column stripe index, -1 invalid"),
     "row_index": ("int16", "stripe", "row stripe index, -1 invalid or no row code"),
     "col_coord": ("float32", "projector px", "continuous projector column u, NaN invalid"),
     "row_coord": ("float32", "projector px", "continuous projector row v, NaN invalid"),
-    "contrast": ("float32", "DN", "white - black contrast"),
+    "contrast": (None, "DN", "white - black contrast (the frames' dtype)"),
     "reason": ("uint8", "code", "0 valid, else why not (slscan.reasons)"),
     "row_reason": ("uint8", "code", "why the row code alone failed (row_index -1 with reason 0)"),
 }
@@ -80,6 +80,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
             frames = ing[f"{cam}/frames"]
             shape = (len(poses),) + frames.shape[2:]
             for name, (dtype, units, desc) in MAPS.items():
+                dtype = dtype or frames.dtype       # gray levels: the frames' own type
                 a = w.create(f"{cam}/{name}", shape, dtype, ("pose", "y", "x"), units,
                              fill_value=-1 if dtype == "int16" else None, description=desc)
                 if name.endswith("reason"):

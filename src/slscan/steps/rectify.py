@@ -10,7 +10,7 @@ import zarr
 
 from .. import reasons
 from ..archive import CAMERAS
-from ..epipolar import epipolar_check
+from ..epipolar import code_summary, compare_codes
 from ..errors import SlscanError
 from ..parallel import map_tasks
 from ..rectify import rect_lookup, remap_decoded, remap_stack
@@ -58,15 +58,13 @@ def _rectify_camera(item, decode, calibrate, ingest, tmp_store, with_frames):
     if with_frames:
         ing = zarr.open_group(ingest, mode="r")
         out[f"{cam}/frames"][index] = remap_stack(ing[f"{cam}/frames"][index], mx, my)
-    return index
+    # this camera's half of the pose's epipolar check, while its labels are at hand
+    return code_summary(rect)
 
 
-def _check_pose(index, calibrate, tmp_store):
-    """The epipolar check of one rectified pose, from the labels just written."""
-    cal = zarr.open_group(calibrate, mode="r")
-    out = zarr.open_group(tmp_store, mode="r")
-    maps = [{k: out[f"{cam}/{k}"][index] for k in ("col_index", "row_index", "reason")} for cam in CAMERAS]
-    check = epipolar_check(*maps, {"P1": cal["P1"][...], "P2": cal["P2"][...]})
+def _check_pose(left, right, rect) -> dict:
+    """The epipolar check of one rectified pose from its cameras' code summaries."""
+    check = compare_codes(left, right, rect)
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in check.items()}
 
 
@@ -98,15 +96,17 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                          ("pose", "frame", "y", "x"), "DN", chunks=(1, 1, h, wd),
                          description="frames on the rectified grid (paper mode's SSD)")
         tmp = str(w.root.store.root)
+        items = [(i, cam) for i in range(len(poses)) for cam in CAMERAS]
         try:
-            map_tasks(partial(_rectify_camera, decode=inputs["decode"], calibrate=inputs["calibrate"],
-                              ingest=inputs["ingest"], tmp_store=tmp, with_frames=with_frames),
-                      [(i, cam) for i in range(len(poses)) for cam in CAMERAS], what="pose cameras")
+            codes = map_tasks(partial(_rectify_camera, decode=inputs["decode"], calibrate=inputs["calibrate"],
+                                      ingest=inputs["ingest"], tmp_store=tmp, with_frames=with_frames),
+                              items, what="pose cameras")
         finally:
             with _LOOKUPS_LOCK:
                 _LOOKUPS.clear()
-        checks = map_tasks(partial(_check_pose, calibrate=inputs["calibrate"], tmp_store=tmp),
-                           range(len(poses)), what="epipolar checks")
+        by_camera = dict(zip(items, codes))
+        P = {"P1": cal["P1"][...], "P2": cal["P2"][...]}
+        checks = [_check_pose(by_camera[i, "left"], by_camera[i, "right"], P) for i in range(len(poses))]
         w.set_attrs(epipolar=dict(zip(poses, checks)))
         _judge_epipolar(poses, checks, attrs["failed_poses"])
 

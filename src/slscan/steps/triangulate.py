@@ -10,7 +10,7 @@ import numpy as np
 import zarr
 
 from ..parallel import last_step, map_graphs, row_bands, step, working_poses
-from ..ply import write_ply
+from ..ply import ply_vertices, write_ply_parts
 from ..store import open_store, output_folder, output_store, task_output
 from ..triangulate import mask_points, point_normals, reproject
 
@@ -18,6 +18,9 @@ log = logging.getLogger("slscan")
 STAGE = "triangulate"
 # rows above and below a band that its normals need (central differences along y)
 NORMALS_HALO = 1
+# rows per chunk of the store's arrays: fixed (the store's bytes do not depend on the band
+# size), and a divisor of parallel.BAND_ROWS, so that a band writes whole chunks of its own
+CHUNK_ROWS = 256
 
 
 def confidence_scale(cost: np.ndarray, filled: np.ndarray) -> float:
@@ -50,10 +53,8 @@ def confidence_of(cost: np.ndarray, filled: np.ndarray, scale: float | None = No
     return np.where(ok, conf, 0.0).astype(np.float32)
 
 
-def _points(index, fill, Q, R1) -> tuple:
-    """The pose's disparity and its reprojection, not yet masked (see :func:`reproject`)."""
-    disp = zarr.open_group(fill, mode="r")["disparity"][index]
-    return disp, reproject(disp, Q, R1)
+def _disparity(index, fill) -> np.ndarray:
+    return zarr.open_group(fill, mode="r")["disparity"][index]
 
 
 def _pixels(index, fill, fine, rectify) -> dict:
@@ -67,13 +68,12 @@ def _pixels(index, fill, fine, rectify) -> dict:
             "gray": white if white.dtype == np.uint8 else (white >> 8).astype(np.uint8)}
 
 
-def _band(raw, pix: dict, band, include_filled) -> dict:
-    """Points, normals and the PLY's points of rows ``band`` = (r0, r1) of one pose."""
+def _band(disp, pix: dict, band, Q, R1, include_filled) -> dict:
+    """Points, normals and the PLY's vertices of rows ``band`` = (r0, r1) of one pose."""
     r0, r1 = band
-    disp, pts = raw
-    lo, hi = max(r0 - NORMALS_HALO, 0), min(r1 + NORMALS_HALO, pts.shape[0])
-    # masked on a copy: the neighbour bands read these rows as their halo
-    near = mask_points(pts[lo:hi].copy(), disp[lo:hi])
+    lo, hi = max(r0 - NORMALS_HALO, 0), min(r1 + NORMALS_HALO, disp.shape[0])
+    # the band's own rows and their halo, reprojected here (the same bytes as the whole grid's)
+    near = mask_points(reproject(disp, Q, R1, rows=(lo, hi)), disp[lo:hi])
     normals = point_normals(near)[r0 - lo:r1 - lo]
     points, filled = near[r0 - lo:r1 - lo], pix["filled"][r0:r1]
     # a normal is NaN wherever its point is; a component sum is finite only where all are
@@ -88,41 +88,53 @@ def _band(raw, pix: dict, band, include_filled) -> dict:
     def kept(a):
         return a.reshape((-1,) + a.shape[2:])[idx]
 
-    return {"points": points, "normals": normals, "n_filled": int((keep & filled).sum()),
-            "ply": (kept(points), kept(normals), kept(pix["gray"][r0:r1]), kept(filled), kept(conf))}
+    return {"rows": band, "points": points, "normals": normals, "n_filled": int((keep & filled).sum()),
+            "ply": ply_vertices(kept(points), kept(normals), kept(pix["gray"][r0:r1]), kept(filled),
+                                kept(conf))}
 
 
-def _write_points(index, bands, pix, tmp_store) -> None:
+def _rows_of(bands, name, c0, c1) -> np.ndarray:
+    """Rows [c0, c1) of the bands' ``name`` (a view when one band holds them all)."""
+    parts = [b[name][max(c0, b["rows"][0]) - b["rows"][0]:min(c1, b["rows"][1]) - b["rows"][0]]
+             for b in bands if b["rows"][0] < c1 and c0 < b["rows"][1]]
+    return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
+def _write_chunks(index, rows, bands, pix, tmp_store) -> None:
+    """One chunk of rows of every array: whole chunks, so the writes of a pose run side by
+    side and no band waits for the whole pose."""
+    c0, c1 = rows
     out = task_output(tmp_store)
-    pts = np.concatenate([b["points"] for b in bands])
-    out["points"][index] = pts
-    out["depth"][index] = pts[..., 2]
-    out["filled"][index] = pix["filled"]
-
-
-def _write_normals(index, bands, tmp_store) -> None:
-    task_output(tmp_store)["normals"][index] = np.concatenate([b["normals"] for b in bands])
+    pts = _rows_of(bands, "points", c0, c1)
+    out["points"][index, c0:c1] = pts
+    out["depth"][index, c0:c1] = pts[..., 2]
+    out["normals"][index, c0:c1] = _rows_of(bands, "normals", c0, c1)
+    out["filled"][index, c0:c1] = pix["filled"][c0:c1]
 
 
 def _write_cloud(index, bands, clouds_dir, poses) -> dict:
-    cols = [np.concatenate([b["ply"][k] for b in bands]) for k in range(5)]
-    write_ply(Path(clouds_dir) / f"{poses[index]}.ply", *cols)
-    return {"pose": poses[index], "points": len(cols[0]), "filled": sum(b["n_filled"] for b in bands)}
+    parts = [b["ply"] for b in bands]
+    write_ply_parts(Path(clouds_dir) / f"{poses[index]}.ply", parts)
+    return {"pose": poses[index], "points": sum(len(p) for p in parts),
+            "filled": sum(b["n_filled"] for b in bands)}
 
 
-def _summary(_points_written, _normals_written, cloud) -> dict:
+def _summary(cloud, *_chunks_written) -> dict:
     return cloud
 
 
 def _pose_graph(index, fill, fine, rectify, Q, R1, tmp_store, clouds_dir, poses, include_filled, height):
-    """Reads (points; the other inputs) -> one task per row band -> three writes (points,
-    depth and filled; normals; the PLY): each stage's tasks side by side on the workers."""
-    raw = step(_points, index, fill, Q, R1)
+    """Reads -> one task per row band (reprojection, normals, the PLY's vertices) -> the
+    writes, a task per chunk of rows and one for the PLY, side by side on the workers."""
+    disp = step(_disparity, index, fill)
     pix = step(_pixels, index, fill, fine, rectify)
-    bands = [step(_band, raw, pix, b, include_filled) for b in row_bands(height)]
-    return last_step(_summary, step(_write_points, index, bands, pix, tmp_store),
-                     step(_write_normals, index, bands, tmp_store),
-                     step(_write_cloud, index, bands, clouds_dir, poses))
+    ranges = row_bands(height)
+    bands = [step(_band, disp, pix, b, Q, R1, include_filled) for b in ranges]
+    writes = []
+    for c0, c1 in row_bands(height, CHUNK_ROWS):
+        near = [band for band, (r0, r1) in zip(bands, ranges) if r0 < c1 and c0 < r1]
+        writes.append(step(_write_chunks, index, (c0, c1), near, pix, tmp_store))
+    return last_step(_summary, step(_write_cloud, index, bands, clouds_dir, poses), *writes)
 
 
 def run(inputs: dict, outputs: dict, params: dict) -> None:
@@ -136,13 +148,14 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     # the clouds go into place before the store does: a finished store means both are
     with output_store(outputs["store"], STAGE, params, dict(inputs), attrs) as w, \
             output_folder(outputs["clouds"]) as tmp_clouds:
-        w.create("points", shape + (3,), "float32", ("pose", "y", "x", "xyz"), "mm",
+        chunks = (1, min(CHUNK_ROWS, shape[1]), shape[2])
+        w.create("points", shape + (3,), "float32", ("pose", "y", "x", "xyz"), "mm", chunks=chunks + (3,),
                  description="3D point of each rectified left pixel, left camera frame")
-        w.create("normals", shape + (3,), "float32", ("pose", "y", "x", "xyz"), "1",
+        w.create("normals", shape + (3,), "float32", ("pose", "y", "x", "xyz"), "1", chunks=chunks + (3,),
                  description="unit normal, oriented towards the left camera")
-        w.create("depth", shape, "float32", ("pose", "y", "x"), "mm",
+        w.create("depth", shape, "float32", ("pose", "y", "x"), "mm", chunks=chunks,
                  description="Z of the point in the left camera frame (rectified left grid)")
-        w.create("filled", shape, "bool", ("pose", "y", "x"), "1",
+        w.create("filled", shape, "bool", ("pose", "y", "x"), "1", chunks=chunks,
                  description="true: the point comes from a filled (interpolated) disparity")
         summary = map_graphs(partial(_pose_graph, fill=inputs["fill"], fine=inputs["fine"],
                                      rectify=inputs["rectify"], Q=cal["Q"][...], R1=cal["R1"][...],
