@@ -183,7 +183,7 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
     ctx = _Context(frames, plan, p, model, sat)
     ctx.tol, ctx.both_edges = _neighbour_tols(ctx)
 
-    out = {"white": np.empty((h, w), frames.dtype), "contrast": np.empty((h, w), np.float32),
+    out = {"white": np.empty((h, w), frames.dtype), "contrast": np.empty((h, w), frames.dtype),
            "coord_x": np.empty((h, w), np.float32)}
     if "y" in plan.axes and p["max_amplitude_step"] is not None:
         out["step_y"] = np.empty((h, w), np.uint8)   # pixels that get no v (see below)
@@ -195,7 +195,7 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
     if "y" in plan.axes:
         out["coord_y"], counts["y"] = _coords_y(ctx, out)
 
-    result = {"white": out["white"], "contrast": out["contrast"].astype(frames.dtype)}
+    result = {"white": out["white"], "contrast": out["contrast"]}
     quality = {"noise_dn": noise, "noise_model": model.as_dict(),
                "shadow_threshold_dn": ctx.shadow_threshold(model.level), "saturation_dn": sat,
                "white": plan.white_source, "black": plan.black_source, "notes": list(plan.notes)}
@@ -674,7 +674,7 @@ def _signal(ctx: _Context, out, ax, y, x, bit):
     plan, frames = ctx.plan, ctx.frames
     pos, inv = plan.pos[ax][bit], plan.inv[ax][bit]
     fp = frames[pos, y, x].astype(np.float32)
-    a = out["contrast"][y, x]
+    a = out["contrast"][y, x].astype(np.float32)
     has = inv >= 0
     if has.all():
         fi = frames[inv, y, x]

@@ -53,13 +53,17 @@ def _rectify_camera(item, decode, calibrate, ingest, tmp_store, with_frames):
     maps = {name: dec[f"{cam}/{name}"][index] for name in CARRIED}
     mx, my, lookup = _lookup(cal, calibrate, cam, maps["reason"].shape)
     rect = remap_decoded(maps, mx, my, lookup=lookup)
+    del maps
     for name in CARRIED:
         out[f"{cam}/{name}"][index] = rect[name]
+    # this camera's half of the pose's epipolar check, while its labels are at hand (the
+    # other maps dropped first: the check's temporaries would add to the task's peak)
+    labels = {k: rect[k] for k in ("col_index", "row_index", "reason")}
+    del rect
     if with_frames:
         ing = zarr.open_group(ingest, mode="r")
         out[f"{cam}/frames"][index] = remap_stack(ing[f"{cam}/frames"][index], mx, my)
-    # this camera's half of the pose's epipolar check, while its labels are at hand
-    return code_summary(rect)
+    return code_summary(labels)
 
 
 def _check_pose(left, right, rect) -> dict:
