@@ -42,7 +42,15 @@ per checked pose (now one per camera); the epipolar check sorted 64-bit labels t
 sorted once per camera, the groups summed from it, same results); zarr compared every chunk
 with the fill value before writing it (now every chunk is written); triangulate's normals
 ran over the empty columns beside the part (now over the span that has points, same
-bytes); decode ran two threads inside each of the stage's two tasks a pose (now one).
+bytes); decode ran two threads inside each of the stage's two tasks a pose (now one). Then:
+rectify re-read every pose's labels in a task of its own for the epipolar check (now each
+camera task summarises its labels as it writes them, and the pose's check compares the two
+summaries; calibrate's check likewise); blosc's bit shuffle of 1-byte values runs without
+SIMD (codes and flags are now stored unshuffled, as small and ~6-12x faster; gray levels
+shuffled as pixel pairs); decode stored its integer contrast as float32 (now in the frames'
+dtype); triangulate reprojected the whole grid in one task and joined its bands into
+whole-pose arrays before writing (now each band reprojects its rows, the arrays are written
+a chunk of rows at a time and the PLY from the bands' vertices: 0.25 GB less memory a pose).
 
 Usage: python bench/pipeline.py [--poses 1 2 4 8] [--width 3856 --height 2764] [--repeat 2]
 Writes bench/out/pipeline.json.

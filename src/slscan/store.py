@@ -31,10 +31,12 @@ STORE_FORMAT = "slscan-store/1"
 # Byte shuffle groups the bytes of multi-byte values (floats, int16) by significance. Of
 # 1-byte values, gray levels (frames, white; units DN) compress to half the bytes with the
 # bit shuffle; codes and flags (reasons, masks) are long runs of one value, which lz4 packs
-# as well unshuffled, and blosc's bit shuffle of 1-byte values has no SIMD path: on a
-# paper-size reason map it made the write ~6x and the read ~12x slower, for the same size.
+# as well unshuffled. Blosc's bit shuffle has no SIMD path for an odd element size: on a
+# paper-size reason map it made the write ~6x and the read ~12x slower, for the same size,
+# and 8-bit gray levels are shuffled as pairs of pixels (typesize 2: frames 4 % larger,
+# read ~20 % faster than as single bytes).
 _COMPRESSORS = {"wide": BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"),
-                "gray": BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle"),
+                "gray": BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle", typesize=2),
                 "codes": BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle")}
 GRAY_UNITS = "DN"
 
