@@ -52,7 +52,7 @@ dtype); triangulate reprojected the whole grid in one task and joined its bands 
 whole-pose arrays before writing (now each band reprojects its rows, the arrays are written
 a chunk of rows at a time and the PLY from the bands' vertices: 0.25 GB less memory a pose).
 
-Usage: python bench/pipeline.py [--poses 1 2 4 8] [--width 3856 --height 2764] [--repeat 2]
+Usage: python bench/pipeline.py [--poses 1 2 4 8] [--width 3856 --height 2764] [--repeat 3]
 Writes bench/out/pipeline.json.
 """
 
@@ -126,7 +126,7 @@ def main():
     ap.add_argument("--poses", type=int, nargs="+", default=[1, 2, 4, 8])
     ap.add_argument("--width", type=int, default=3856)
     ap.add_argument("--height", type=int, default=2764)
-    ap.add_argument("--repeat", type=int, default=2, help="runs per pose count; the fastest is kept")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per pose count; the fastest is kept")
     ap.add_argument("--worker", nargs=2, metavar=("ARCHIVE", "RESULTS"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.worker:
