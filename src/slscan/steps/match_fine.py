@@ -70,6 +70,11 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         # a failed pose is never written: its pixels read as POSE_FAILED
         w.create("reason", shape, "uint8", ("pose", "y", "x"), "code", fill_value=reasons.POSE_FAILED,
                  attrs={"legend": reasons.legend()})
+        todo = working_poses(poses, attrs["failed_poses"])
+        if mode == "precise":
+            # several poses fill the cores by themselves: threads inside each match would only
+            # contend (bench/pipeline.py, 4 poses: ~10 % less time with one); a lone pose
+            # matches its row bands on two (the bands are independent: the same bytes)
+            kw["threads"] = 2 if len(todo) == 1 else 1
         map_graphs(partial(_pose_graph, rectify=inputs["rectify"], coarse=inputs["coarse"],
-                           tmp_store=str(w.root.store.root), mode=mode, kw=kw),
-                   working_poses(poses, attrs["failed_poses"]))
+                           tmp_store=str(w.root.store.root), mode=mode, kw=kw), todo)
