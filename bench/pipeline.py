@@ -50,7 +50,9 @@ SIMD (codes and flags are now stored unshuffled, as small and ~6-12x faster; gra
 shuffled as pixel pairs); decode stored its integer contrast as float32 (now in the frames'
 dtype); triangulate reprojected the whole grid in one task and joined its bands into
 whole-pose arrays before writing (now each band reprojects its rows, the arrays are written
-a chunk of rows at a time and the PLY from the bands' vertices: 0.25 GB less memory a pose).
+a chunk of rows at a time and the PLY from the bands' vertices: 0.25 GB less memory a pose);
+match_fine threaded each pose's row bands inside its task while the poses already filled the
+cores (now one thread when several poses run).
 
 Usage: python bench/pipeline.py [--poses 1 2 4 8] [--width 3856 --height 2764] [--repeat 3]
 Writes bench/out/pipeline.json.
