@@ -38,8 +38,9 @@ float weights that only coordinates need (now cv2.remap's bilinear mode: it is a
 level); its lookup kept every pixel's four bilinear corners and weights (a third of a GB a
 camera, built even for calibrate's check, which remaps labels only: now built per band of
 32 rows as the blend goes, in the CPU cache, the same bytes), and calibrate built a lookup
-per checked pose (now one per camera); the epipolar check sorted 64-bit labels three times a pose (now a 16-bit key
-sorted once per camera, the groups summed from it, same results); zarr compared every chunk
+per checked pose (now one per camera); the epipolar check sorted 64-bit labels three times
+a pose (now a 16-bit key sorted once per camera, the groups summed from it, same results);
+zarr compared every chunk
 with the fill value before writing it (now every chunk is written); triangulate's normals
 ran over the empty columns beside the part (now over the span that has points, same
 bytes); decode ran two threads inside each of the stage's two tasks a pose (now one). Then:

@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import cv2
 import numpy as np
 import pytest
 import zarr
@@ -81,6 +82,22 @@ def test_masking_band_by_band_is_the_whole_masking():
     raw = tri.reproject(d, Q, R1)
     bands = [tri.mask_points(raw[r0:r1].copy(), d[r0:r1]) for r0, r1 in row_bands(len(d), 9)]
     assert np.concatenate(bands).tobytes() == whole.tobytes()
+
+
+@pytest.mark.parametrize("block_rows", [8, 64])
+def test_rows_reprojected_alone_are_the_whole_grids_rows(monkeypatch, block_rows):
+    # 70 rows: with 8-row blocks every band below starts or ends inside a block
+    monkeypatch.setattr(tri, "REPROJECT_ROWS", block_rows)
+    d, Q, R1 = _points()
+    whole = tri.reproject(d, Q, R1)
+    for r0, r1 in [(0, 70), (0, 9), (5, 13), (9, 18), (63, 70), (69, 70)]:
+        assert tri.reproject(d, Q, R1, rows=(r0, r1)).tobytes() == whole[r0:r1].tobytes(), (r0, r1)
+    # each block's row offset is in its matrix: the points are OpenCV's of the whole grid
+    # (up to float rounding; a missed offset would move them by whole rows)
+    one_shot = cv2.reprojectImageTo3D(np.where(np.isfinite(d), d, 0).astype(np.float32),
+                                      np.vstack([R1.T @ Q[:3], Q[3:]]))
+    ok = np.isfinite(d)
+    np.testing.assert_allclose(whole[ok], one_shot[ok], rtol=1e-6, atol=1e-4)
 
 
 def test_row_bands_cover_the_rows():

@@ -450,6 +450,7 @@ def _checks(calib: dict, decoded_poses, rectified=None) -> list:
     keys = ("col_index", "row_index", "reason")
     if not decoded_poses:
         return []
+
     def summary(m, mx, my, lk):
         return code_summary(remap_decoded({k: m[k] for k in keys}, mx, my, lookup=lk))
 

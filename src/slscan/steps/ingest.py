@@ -6,7 +6,6 @@ import logging
 from functools import partial
 from pathlib import Path
 
-
 from ..archive import CAMERAS, archive_problems, open_archive
 from ..errors import SlscanError
 from ..images import read_gray

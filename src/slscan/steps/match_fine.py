@@ -73,8 +73,9 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         todo = working_poses(poses, attrs["failed_poses"])
         if mode == "precise":
             # several poses fill the cores by themselves: threads inside each match would only
-            # contend (bench/pipeline.py, 4 poses: ~10 % less time with one); a lone pose
-            # matches its row bands on two (the bands are independent: the same bytes)
+            # contend (the stage alone at 4 poses, paired runs: ~10 % less time with one);
+            # a lone pose matches its row bands on two (the bands are independent: the same
+            # bytes)
             kw["threads"] = 2 if len(todo) == 1 else 1
         map_graphs(partial(_pose_graph, rectify=inputs["rectify"], coarse=inputs["coarse"],
                            tmp_store=str(w.root.store.root), mode=mode, kw=kw), todo)
