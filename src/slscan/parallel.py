@@ -24,9 +24,18 @@ def reuse_freed_memory() -> None:
     them from memory already mapped; the peak RSS stays that of the largest working set.
     Without glibc (or on another OS) nothing changes. Process-wide, so only a stage's own
     process calls it (``steps.runner.stage_main``), never a program that imports slscan.
+
+    numpy also stops asking the kernel for transparent huge pages for its arrays. A huge
+    page needs a whole free 2 MB block, and on a virtual machine whose host takes free
+    memory back (virtio free page reporting, as on this project's 2-core machines) those
+    are the blocks the host has taken: each first touch faults in 512 host pages. A 1 GB
+    array first filled took ~2.4 s with huge pages there, ~0.6 s without; the decode stage
+    of one paper-size pose, run alone, 2.1 -> 1.6 s (half its system time). The arrays are
+    streamed through once or twice, so the huge pages' fewer TLB misses do not pay for it.
     """
     if not sys.platform.startswith("linux"):
         return
+    _no_numpy_huge_pages()
     try:
         libc = ctypes.CDLL("libc.so.6")
         mallopt = libc.mallopt
@@ -37,6 +46,18 @@ def reuse_freed_memory() -> None:
     mallopt(M_MMAP_THRESHOLD, 1 << 30)     # arrays up to 1 GB from the heap, not fresh maps
     mallopt(M_TRIM_THRESHOLD, 1 << 31)     # keep freed memory for the next temporary
     mallopt(M_TOP_PAD, 64 << 20)
+
+
+def _no_numpy_huge_pages() -> None:
+    # numpy's switch for what NUMPY_MADVISE_HUGEPAGE=0 does at import
+    try:
+        from numpy._core.multiarray import _set_madvise_hugepage
+    except ImportError:                      # numpy < 2
+        try:
+            from numpy.core.multiarray import _set_madvise_hugepage
+        except ImportError:
+            return
+    _set_madvise_hugepage(False)
 
 
 class _PoseProgress(Callback):

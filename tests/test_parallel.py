@@ -1,0 +1,23 @@
+import subprocess
+import sys
+
+import pytest
+
+PROBE = """
+import numpy as np
+try:
+    from numpy._core.multiarray import _set_madvise_hugepage
+except ImportError:
+    from numpy.core.multiarray import _set_madvise_hugepage
+_set_madvise_hugepage(True)           # numpy's default on Linux: huge pages asked for
+from slscan.parallel import reuse_freed_memory
+reuse_freed_memory()
+print(_set_madvise_hugepage(False))   # the setting it found
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc and THP are Linux's")
+def test_stage_processes_ask_for_no_huge_pages():
+    # process-wide, so in a process of its own
+    out = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False"]
