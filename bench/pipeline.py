@@ -55,9 +55,9 @@ a chunk of rows at a time and the PLY from the bands' vertices: 0.25 GB less mem
 match_fine threaded each pose's row bands inside its task while the poses already filled the
 cores (now one thread when several poses run). Then: the kernel's time was mostly zeroing
 huge pages (clear_page under folio_zero_user: 39 % of a lone decode stage's CPU samples):
-numpy asks for transparent huge pages for large arrays, and on this virtual machine those
-come from the free 2 MB blocks the host has taken back (now not asked for; the decode stage
-of one pose, run alone: system CPU ~1.2 -> ~0.65 s, wall ~2.1 -> ~1.6 s).
+numpy asks for transparent huge pages for large arrays, and on the bench's virtual machine
+those come from the free 2 MB blocks the host has taken back (now not asked for; the decode
+stage of one pose, run alone: system CPU ~1.2 -> ~0.65 s, wall ~2.1 -> ~1.6 s).
 
 Usage: python bench/pipeline.py [--poses 1 2 4 8] [--width 3856 --height 2764] [--repeat 3]
 Writes bench/out/pipeline.json.

@@ -27,11 +27,11 @@ def reuse_freed_memory() -> None:
 
     numpy also stops asking the kernel for transparent huge pages for its arrays. A huge
     page needs a whole free 2 MB block, and on a virtual machine whose host takes free
-    memory back (virtio free page reporting, as on this project's 2-core machines) those
-    are the blocks the host has taken: each first touch faults in 512 host pages. A 1 GB
-    array first filled took ~2.4 s with huge pages there, ~0.6 s without; the decode stage
-    of one paper-size pose, run alone, 2.1 -> 1.6 s (half its system time). The arrays are
-    streamed through once or twice, so the huge pages' fewer TLB misses do not pay for it.
+    memory back (virtio free page reporting) those are the blocks the host has taken: each
+    first touch faults in 512 host pages. On a 2-core virtual machine a 1 GB array first
+    filled took ~2.4 s with huge pages, ~0.6 s without; the decode stage of one paper-size
+    pose, run alone, 2.1 -> 1.6 s (half its system time). The arrays are streamed through
+    once or twice, so the huge pages' fewer TLB misses do not pay for it.
     """
     if not sys.platform.startswith("linux"):
         return
