@@ -27,6 +27,8 @@ ROW_TOL_PX = 0.5
 ROW_TOL_FRACTION = 0.1
 #: fewest blocks seen by both cameras for a verdict
 MIN_CODES = 20
+#: the decoded maps the check reads (what a caller remaps for it)
+CHECKED_MAPS = ("col_index", "row_index", "reason")
 
 
 def epipolar_check(left: dict, right: dict, rect: dict | None = None) -> dict:

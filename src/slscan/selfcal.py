@@ -39,7 +39,7 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 
-from .epipolar import ROW_TOL_PX, code_summary, compare_codes
+from .epipolar import CHECKED_MAPS, ROW_TOL_PX, code_summary, compare_codes
 from .rectify import rect_lookup, rectification, rectify_maps, remap_decoded
 
 log = logging.getLogger("slscan")
@@ -447,12 +447,11 @@ def _checks(calib: dict, decoded_poses, rectified=None) -> list:
     else:
         rect = {**calib, **rectified[0]}
         lx, ly, rx, ry = rectified[1]
-    keys = ("col_index", "row_index", "reason")
     if not decoded_poses:
         return []
 
     def summary(m, mx, my, lk):
-        return code_summary(remap_decoded({k: m[k] for k in keys}, mx, my, lookup=lk))
+        return code_summary(remap_decoded({k: m[k] for k in CHECKED_MAPS}, mx, my, lookup=lk))
 
     out = []
     with ThreadPoolExecutor(2) as pool:     # the two cameras side by side (numpy, cv2: no GIL)

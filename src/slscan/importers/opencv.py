@@ -22,7 +22,7 @@ import numpy as np
 
 from ..calibfile import read_calibration_file, write_calibration_file
 from ..decode import decode
-from ..epipolar import epipolar_check
+from ..epipolar import CHECKED_MAPS, epipolar_check
 from ..errors import SlscanError
 from ..images import read_gray
 from ..patterns import make_pattern_set
@@ -104,7 +104,7 @@ def choose_pairing(lists: dict, pset, calib: dict) -> tuple:
     decoded = {}
     for cam, files in lists.items():
         d = decode(np.stack([read_gray(p) for p in files]), pset)
-        decoded[cam] = {k: d[k] for k in ("col_index", "row_index", "reason")}
+        decoded[cam] = {k: d[k] for k in CHECKED_MAPS}
     rect = {**calib, **rectification(calib)}
     lx, ly, rx, ry = rectify_maps(rect)
     checks = {}

@@ -10,7 +10,7 @@ import zarr
 
 from .. import reasons
 from ..archive import CAMERAS
-from ..epipolar import code_summary, compare_codes
+from ..epipolar import CHECKED_MAPS, code_summary, compare_codes
 from ..errors import SlscanError
 from ..parallel import map_tasks
 from ..rectify import rect_lookup, remap_decoded, remap_stack
@@ -58,7 +58,7 @@ def _rectify_camera(item, decode, calibrate, ingest, tmp_store, with_frames):
         out[f"{cam}/{name}"][index] = rect[name]
     # this camera's half of the pose's epipolar check, while its labels are at hand (the
     # other maps dropped first: the check's temporaries would add to the task's peak)
-    labels = {k: rect[k] for k in ("col_index", "row_index", "reason")}
+    labels = {k: rect[k] for k in CHECKED_MAPS}
     del rect
     if with_frames:
         ing = zarr.open_group(ingest, mode="r")
