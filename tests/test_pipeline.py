@@ -70,6 +70,27 @@ def test_ply_is_in_the_left_camera_frame(tiny_results, tiny_archive):
         assert np.median(d_rect) > 5 * np.median(d), (np.median(d_rect), np.median(d))
 
 
+def test_rectify_uses_the_calibrate_stores_rectification(tiny_results):
+    """calibrate.zarr keeps no lookup maps: rectify rebuilds them from its matrices, and its
+    grids are the decoded maps remapped through exactly those (pose 1, both cameras)."""
+    from slscan.rectify import camera_maps, remap_decoded
+    from slscan.steps.calibrate import load_calibration
+
+    work = tiny_results / "work"
+    calib = load_calibration(work / "calibrate.zarr")
+    dec = zarr.open_group(str(work / "decode.zarr"), mode="r")
+    rect = zarr.open_group(str(work / "rectify.zarr"), mode="r")
+    names = ("col_index", "row_index", "col_coord", "row_coord", "reason", "white")
+    for cam in ("left", "right"):
+        mx, my = camera_maps(calib, cam)
+        assert mx.shape == rect[f"{cam}/reason"].shape[1:]
+        want = remap_decoded({n: dec[f"{cam}/{n}"][1] for n in names}, mx, my)
+        for n in names:
+            np.testing.assert_array_equal(rect[f"{cam}/{n}"][1], want[n], err_msg=f"{cam}/{n}")
+    other = camera_maps(calib, "right")
+    assert not np.array_equal(camera_maps(calib, "left")[0], other[0])
+
+
 def test_rerun_is_a_noop(tiny_results, tiny_archive):
     r = snakemake(tiny_results, tiny_archive, "--dry-run")
     assert "Nothing to be done" in r.stdout + r.stderr

@@ -97,13 +97,33 @@ def rectify_maps(calib: dict) -> tuple:
         For rectified pixel (y, x), the raw pixel to read (pixel centres at integers).
     """
     rect = calib if all(k in calib for k in _RECT_KEYS) else {**calib, **rectification(calib)}
+    return camera_maps(rect, "left") + camera_maps(rect, "right")
+
+
+def camera_maps(calib: dict, camera: str) -> tuple:
+    """Rect -> raw lookup maps of one camera (what :func:`rectify_maps` gives for it).
+
+    Parameters
+    ----------
+    calib : dict
+        A calibration with its rectification: ``K1 D1 R1 P1`` (left) or ``K2 D2 R2 P2``
+        (right), and ``image_size`` (w, h).
+    camera : {'left', 'right'}
+
+    Returns
+    -------
+    map_x, map_y : (H, W) float32, raw px
+        For rectified pixel (y, x), the raw pixel to read (pixel centres at integers).
+        ``cv2.initUndistortRectifyMap`` of the same matrices gives the same bytes, so a
+        stage rebuilds them (~20 ms a paper-size camera) rather than storing 85 MB.
+    """
+    if camera not in ("left", "right"):
+        raise ValueError(f"camera must be 'left' or 'right', got {camera!r}")
+    k = "1" if camera == "left" else "2"
     size = tuple(int(v) for v in calib["image_size"])
-    maps = []
-    for K, D, R, P in (("K1", "D1", "R1", "P1"), ("K2", "D2", "R2", "P2")):
-        mx, my = cv2.initUndistortRectifyMap(_f64(calib[K]), _f64(calib[D]), _f64(rect[R]),
-                                             _f64(rect[P]), size, cv2.CV_32FC1)
-        maps += [mx, my]
-    return tuple(maps)
+    return tuple(cv2.initUndistortRectifyMap(_f64(calib["K" + k]), _f64(calib["D" + k]),
+                                             _f64(calib["R" + k]), _f64(calib["P" + k]),
+                                             size, cv2.CV_32FC1))
 
 
 def rect_lookup(map_x: np.ndarray, map_y: np.ndarray, raw_shape) -> "_Sampler":

@@ -141,17 +141,17 @@ class StoreWriter:
             raise ValueError(f"{name}: dims {dims} do not match shape {shape}")
         if chunks is None:
             chunks = default_chunks(shape, np.dtype(dtype))
-        a = self.root.create_array(
+        # the attributes go in with the metadata: set afterwards, each update rewrote the
+        # array's zarr.json (~5 ms an array, in the serial start of every stage)
+        return self.root.create_array(
             name, shape=shape, dtype=dtype, chunks=tuple(int(c) for c in chunks),
             compressors=[compressor_for(dtype, units)], dimension_names=list(dims),
             fill_value=fill_value if fill_value is not None else _default_fill(dtype),
-            config=ARRAY_CONFIG,
+            config=ARRAY_CONFIG, attributes=jsonable({
+                "_ARRAY_DIMENSIONS": list(dims), "units": units, "stage": self.stage,
+                "version": __version__, "description": description, **(attrs or {}),
+            }),
         )
-        a.attrs.update(jsonable({
-            "_ARRAY_DIMENSIONS": list(dims), "units": units, "stage": self.stage,
-            "version": __version__, "description": description, **(attrs or {}),
-        }))
-        return a
 
     def write(self, name: str, data, dims, units: str, chunks=None, attrs: dict | None = None,
               description: str = ""):
@@ -221,11 +221,12 @@ def output_store(path, stage: str, params: dict | None = None, inputs: dict | No
         recorded_inputs = {}
         for k, p in (inputs or {}).items():
             recorded_inputs[k] = {"path": Path(p).name, "digest": input_digest(p)}
+        # the digest leaves the root zarr.json out, so it can go in with the rest: one write
         root.attrs.update(jsonable({
             "format": STORE_FORMAT, "stage": stage, "version": __version__,
             "parameters": params or {}, "inputs": recorded_inputs, **(attrs or {}),
+            "content_digest": content_digest(tmp),
         }))
-        root.attrs["content_digest"] = content_digest(tmp)
         if path.exists():
             shutil.rmtree(path)
         os.replace(tmp, path)

@@ -133,9 +133,6 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         for k, dims in _MATRICES.items():
             w.write(k, np.asarray(calib[k], np.float64).reshape(-1) if len(dims) == 1
                     else np.asarray(calib[k], np.float64), dims, _UNITS[k])
-        for cam, (mx, my) in (("left", maps[:2]), ("right", maps[2:])):
-            w.write(f"{cam}/map_x", mx, ("y", "x"), "raw px", description="rect -> raw column lookup")
-            w.write(f"{cam}/map_y", my, ("y", "x"), "raw px", description="rect -> raw row lookup")
         write_calibration_file(outputs["yml"], calib)
     rms = calib.get("rms")
     log.info("calibration from %s: baseline %.2f mm%s", calib["source"], attrs["baseline_mm"],

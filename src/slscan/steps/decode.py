@@ -81,10 +81,9 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
             shape = (len(poses),) + frames.shape[2:]
             for name, (dtype, units, desc) in MAPS.items():
                 dtype = dtype or frames.dtype       # gray levels: the frames' own type
-                a = w.create(f"{cam}/{name}", shape, dtype, ("pose", "y", "x"), units,
-                             fill_value=-1 if dtype == "int16" else None, description=desc)
-                if name.endswith("reason"):
-                    a.attrs["legend"] = reasons.legend()
+                w.create(f"{cam}/{name}", shape, dtype, ("pose", "y", "x"), units,
+                         fill_value=-1 if dtype == "int16" else None, description=desc,
+                         attrs={"legend": reasons.legend()} if name.endswith("reason") else None)
             w.create(f"{cam}/white", shape, frames.dtype, ("pose", "y", "x"), "DN",
                      description="white frame (gray level of the points)")
         items = [(i, cam) for i in range(len(poses)) for cam in CAMERAS]

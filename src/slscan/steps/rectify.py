@@ -13,7 +13,7 @@ from ..archive import CAMERAS
 from ..epipolar import CHECKED_MAPS, code_summary, compare_codes
 from ..errors import SlscanError
 from ..parallel import map_tasks
-from ..rectify import rect_lookup, remap_decoded, remap_stack
+from ..rectify import camera_maps, rect_lookup, remap_decoded, remap_stack
 from ..store import open_store, output_store, task_output
 
 log = logging.getLogger("slscan")
@@ -25,8 +25,9 @@ CARRIED = ("col_index", "row_index", "col_coord", "row_coord", "reason", "white"
 
 
 # (calibrate store, its digest, camera) -> (map_x, map_y, rect_lookup): built once per camera
-# and process, shared by the pose tasks of a run (threads). Only one calibration's entries are
-# kept (a distributed worker serving many archives holds at most two), and run() drops them.
+# and process from calibrate's matrices, shared by the pose tasks of a run (threads). Only one
+# calibration's entries are kept (a distributed worker serving many archives holds at most
+# two), and run() drops them.
 _LOOKUPS: dict = {}
 _LOOKUPS_LOCK = threading.Lock()
 
@@ -39,9 +40,16 @@ def _lookup(cal, calibrate: str, cam: str, raw_shape) -> tuple:
         entry = _LOOKUPS.setdefault(key, {"lock": threading.Lock()})
     with entry["lock"]:   # one build per camera; the other camera builds beside it
         if "value" not in entry:
-            mx, my = cal[f"{cam}/map_x"][...], cal[f"{cam}/map_y"][...]
+            mx, my = camera_maps(_rectification_of(cal), cam)
             entry["value"] = (mx, my, rect_lookup(mx, my, raw_shape))
         return entry["value"]
+
+
+def _rectification_of(cal) -> dict:
+    """The matrices and image size of a calibrate store that its maps are built from."""
+    calib = {k: cal[k][...] for k in ("K1", "D1", "R1", "P1", "K2", "D2", "R2", "P2")}
+    calib["image_size"] = tuple(cal.attrs["image_size"])
+    return calib
 
 
 def _rectify_camera(item, decode, calibrate, ingest, tmp_store, with_frames):
@@ -84,15 +92,14 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     attrs = {"poses": poses, "failed_poses": dec.attrs.get("failed_poses", {}),
              "grid": "rectified (P1/P2 of calibrate.zarr)"}
     with output_store(outputs["store"], STAGE, params, used, attrs) as w:
-        h, wd = cal["left/map_x"].shape
+        wd, h = (int(v) for v in cal.attrs["image_size"])
         for cam in CAMERAS:
             for name in CARRIED:
                 src = dec[f"{cam}/{name}"]
-                a = w.create(f"{cam}/{name}", (len(poses), h, wd), src.dtype, ("pose", "y", "x"),
-                             src.attrs["units"], fill_value=-1 if name.endswith("index") else None,
-                             description=src.attrs.get("description", "") + " (rectified grid)")
-                if name.endswith("reason"):
-                    a.attrs["legend"] = reasons.legend()
+                w.create(f"{cam}/{name}", (len(poses), h, wd), src.dtype, ("pose", "y", "x"),
+                         src.attrs["units"], fill_value=-1 if name.endswith("index") else None,
+                         description=src.attrs.get("description", "") + " (rectified grid)",
+                         attrs={"legend": reasons.legend()} if name.endswith("reason") else None)
             if with_frames:
                 ing = open_store(inputs["ingest"], "ingest")
                 f = ing[f"{cam}/frames"]
