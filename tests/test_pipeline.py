@@ -91,6 +91,25 @@ def test_rectify_uses_the_calibrate_stores_rectification(tiny_results):
     assert not np.array_equal(camera_maps(calib, "left")[0], other[0])
 
 
+def test_decode_tasks_per_camera_or_per_pose_give_the_same_bytes(tiny_results, tmp_path, monkeypatch):
+    """Fewer poses than cores: a task per pose decodes its cameras one after the other on
+    several threads; else a task per camera on one thread. The store is the same."""
+    from slscan.steps import decode
+
+    assert decode.camera_tasks(2, 2) == ([(0, ("left",)), (0, ("right",)), (1, ("left",)),
+                                          (1, ("right",))], 1)
+    assert decode.camera_tasks(1, 2) == ([(0, ("left", "right"))], 2)
+    assert decode.camera_tasks(2, 8) == ([(0, ("left", "right")), (1, ("left", "right"))], 4)
+    ingest = tiny_results / "work" / "ingest.zarr"
+    stored = {}
+    for cores in (1, 8):
+        monkeypatch.setattr(decode, "CPU_COUNT", cores)
+        decode.run({"ingest": ingest}, {"store": tmp_path / f"d{cores}.zarr"}, {"band_rows": 64})
+        stored[cores] = zarr.open_group(str(tmp_path / f"d{cores}.zarr"), mode="r").attrs.asdict()
+    assert stored[1]["content_digest"] == stored[8]["content_digest"]
+    assert stored[1]["pose_summary"] == stored[8]["pose_summary"]
+
+
 def test_rerun_is_a_noop(tiny_results, tiny_archive):
     r = snakemake(tiny_results, tiny_archive, "--dry-run")
     assert "Nothing to be done" in r.stdout + r.stderr

@@ -7,6 +7,7 @@ from functools import partial
 
 import numpy as np
 import zarr
+from dask.system import CPU_COUNT
 
 from .. import reasons
 from ..archive import CAMERAS
@@ -51,19 +52,39 @@ def pose_verdict(reason: np.ndarray, white: np.ndarray) -> tuple:
     return True, f"{100 * valid:.2f}% of pixels decoded ({hint})"
 
 
-def _decode_camera(item, ingest, tmp_store, params):
-    """Decode one camera of one pose; one task (two per pose keep both cores busy)."""
-    index, cam = item
+def _decode_cameras(item, ingest, tmp_store, params):
+    """Decode cameras of one pose, one after the other; one task. Returns a summary each."""
+    index, cams = item
     ing = zarr.open_group(ingest, mode="r")
     out = task_output(tmp_store)
-    res = decode(ing[f"{cam}/frames"][index], from_rig(ing.attrs["rig"]), **params)
-    for name in MAPS:
-        out[f"{cam}/{name}"][index] = res[name]
-    out[f"{cam}/white"][index] = res["white"]
-    failed, why = pose_verdict(res["reason"], res["white"])
-    counts = np.bincount(res["reason"].ravel(), minlength=32)
-    return {"failed": failed, "why": why, "quality": res.get("quality"),
-            "reason_counts": {reasons.NAMES.get(i, str(i)): int(c) for i, c in enumerate(counts) if c}}
+    summaries = []
+    for cam in cams:
+        res = decode(ing[f"{cam}/frames"][index], from_rig(ing.attrs["rig"]), **params)
+        for name in MAPS:
+            out[f"{cam}/{name}"][index] = res[name]
+        out[f"{cam}/white"][index] = res["white"]
+        failed, why = pose_verdict(res["reason"], res["white"])
+        counts = np.bincount(res["reason"].ravel(), minlength=32)
+        summaries.append({"failed": failed, "why": why, "quality": res.get("quality"), "reason_counts": {
+            reasons.NAMES.get(i, str(i)): int(c) for i, c in enumerate(counts) if c}})
+        del res
+    return summaries
+
+
+def camera_tasks(n_poses: int, cores: int) -> tuple:
+    """(items, threads): the decode tasks, ``(pose index, cameras)`` each, and the threads
+    inside each task.
+
+    A task per pose and camera, on one thread each, when the poses fill the cores. Fewer
+    poses than cores (a lone pose on two cores): a task per pose, its cameras one after the
+    other on the pose's share of the cores. Two cameras at once would each first touch
+    their own ~0.5 GB of frames and maps (paper size); one after the other, the second
+    reuses the first's (one pose, 2 cores: peak 1.08 -> ~0.8 GB, ~0.15 s faster in 6 of 7
+    paired runs). The bytes are the same either way.
+    """
+    if n_poses >= cores:
+        return [(i, (cam,)) for i in range(n_poses) for cam in CAMERAS], 1
+    return [(i, CAMERAS) for i in range(n_poses)], max(1, cores // max(n_poses, 1))
 
 
 def run(inputs: dict, outputs: dict, params: dict) -> None:
@@ -71,9 +92,10 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     ing = open_store(inputs["ingest"], "ingest")
     poses = ing.attrs["poses"]
     kernel_params = {k: v for k, v in params.items() if v is not None}
-    # the stage already runs a task per pose and camera (two per pose fill two cores):
-    # threads inside a task too would only contend for the cores and the GIL
-    kernel_params.setdefault("threads", 1)
+    # threads inside a task only where the tasks alone leave cores idle: beside other
+    # tasks they would contend for the cores and the GIL
+    items, threads = camera_tasks(len(poses), CPU_COUNT)   # the threaded scheduler's workers
+    kernel_params.setdefault("threads", threads)
     with output_store(outputs["store"], STAGE, params, {"ingest": inputs["ingest"]},
                       {"poses": poses}) as w:
         for cam in CAMERAS:
@@ -86,13 +108,12 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                          attrs={"legend": reasons.legend()} if name.endswith("reason") else None)
             w.create(f"{cam}/white", shape, frames.dtype, ("pose", "y", "x"), "DN",
                      description="white frame (gray level of the points)")
-        items = [(i, cam) for i in range(len(poses)) for cam in CAMERAS]
-        cameras = map_tasks(partial(_decode_camera, ingest=inputs["ingest"],
-                                    tmp_store=str(w.root.store.root), params=kernel_params),
-                            items, what="pose cameras")
+        done = map_tasks(partial(_decode_cameras, ingest=inputs["ingest"],
+                                 tmp_store=str(w.root.store.root), params=kernel_params),
+                         items, what="pose cameras" if len(items) > len(poses) else "poses")
         summaries = [{"pose": p} for p in poses]
-        for (i, cam), s in zip(items, cameras):
-            summaries[i][cam] = s
+        for (i, cams), per_camera in zip(items, done):
+            summaries[i].update(zip(cams, per_camera))
         w.set_attrs(pose_summary=summaries)
         failed = {}
         for s in summaries:
