@@ -57,7 +57,13 @@ cores (now one thread when several poses run). Then: the kernel's time was mostl
 huge pages (clear_page under folio_zero_user: 39 % of a lone decode stage's CPU samples):
 numpy asks for transparent huge pages for large arrays, and on the bench's virtual machine
 those come from the free 2 MB blocks the host has taken back (now not asked for; the decode
-stage of one pose, run alone: system CPU ~1.2 -> ~0.65 s, wall ~2.1 -> ~1.6 s).
+stage of one pose, run alone: system CPU ~1.2 -> ~0.65 s, wall ~2.1 -> ~1.6 s). Then:
+calibrate wrote the rect -> raw lookup maps (170 MB raw, once per archive, most of a lone
+pose's calibrate stage after its check; now rectify rebuilds them from the matrices, ~20 ms
+a camera, the same bytes); every array's attributes were a second write of its zarr.json
+(~5 ms an array, in each stage's serial start; now set at creation); a lone pose's decode
+ran its two cameras side by side, each first touching its own ~0.5 GB (now one after the
+other on both cores: peak ~1.08 -> ~0.8 GB).
 
 Usage: python bench/pipeline.py [--poses 1 2 4 8] [--width 3856 --height 2764] [--repeat 3]
 Writes bench/out/pipeline.json.

@@ -65,9 +65,10 @@ def _decode_cameras(item, ingest, tmp_store, params):
         out[f"{cam}/white"][index] = res["white"]
         failed, why = pose_verdict(res["reason"], res["white"])
         counts = np.bincount(res["reason"].ravel(), minlength=32)
-        summaries.append({"failed": failed, "why": why, "quality": res.get("quality"), "reason_counts": {
-            reasons.NAMES.get(i, str(i)): int(c) for i, c in enumerate(counts) if c}})
-        del res
+        by_reason = {reasons.NAMES.get(i, str(i)): int(c) for i, c in enumerate(counts) if c}
+        summaries.append({"failed": failed, "why": why, "quality": res.get("quality"),
+                          "reason_counts": by_reason})
+        del res      # before the next camera's frames: its memory serves them
     return summaries
 
 
