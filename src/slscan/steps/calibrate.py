@@ -109,7 +109,8 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     dec = open_store(inputs["decode"], "decode")
     calib = calibration_of(ing)
     source = calib["source"]
-    # the rectification the stage writes is the one checked: built once, unless refined
+    # the rectification the stage writes is the one checked (its maps serve the check only:
+    # rectify rebuilds them from the stored matrices)
     alpha = params.get("alpha", -1.0)
     rect = rectification(calib, alpha=alpha)
     maps = rectify_maps({**calib, **rect})
@@ -122,7 +123,6 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                     "structured-light correspondences: %s", source, before.get("verdict"),
                     selfcal.get("reason"))
         rect = rectification(calib, alpha=alpha)
-        maps = rectify_maps({**calib, **rect})
     calib.update(rect)
     attrs = {k: calib.get(k) for k in ("image_size", "rms", "rms_left", "rms_right", "per_view",
                                        "left_out", "roi1", "roi2", "source")}

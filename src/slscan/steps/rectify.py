@@ -15,6 +15,7 @@ from ..errors import SlscanError
 from ..parallel import map_tasks
 from ..rectify import camera_maps, rect_lookup, remap_decoded, remap_stack
 from ..store import open_store, output_store, task_output
+from .calibrate import load_calibration
 
 log = logging.getLogger("slscan")
 STAGE = "rectify"
@@ -40,16 +41,9 @@ def _lookup(cal, calibrate: str, cam: str, raw_shape) -> tuple:
         entry = _LOOKUPS.setdefault(key, {"lock": threading.Lock()})
     with entry["lock"]:   # one build per camera; the other camera builds beside it
         if "value" not in entry:
-            mx, my = camera_maps(_rectification_of(cal), cam)
+            mx, my = camera_maps(load_calibration(calibrate), cam)
             entry["value"] = (mx, my, rect_lookup(mx, my, raw_shape))
         return entry["value"]
-
-
-def _rectification_of(cal) -> dict:
-    """The matrices and image size of a calibrate store that its maps are built from."""
-    calib = {k: cal[k][...] for k in ("K1", "D1", "R1", "P1", "K2", "D2", "R2", "P2")}
-    calib["image_size"] = tuple(cal.attrs["image_size"])
-    return calib
 
 
 def _rectify_camera(item, decode, calibrate, ingest, tmp_store, with_frames):
