@@ -21,3 +21,11 @@ def test_stage_processes_ask_for_no_huge_pages():
     # process-wide, so in a process of its own
     out = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False"]
+
+
+def test_threads_per_task_share_the_idle_cores():
+    from slscan.parallel import threads_per_task
+
+    assert [threads_per_task(n, 2) for n in (1, 2, 8)] == [2, 1, 1]
+    assert [threads_per_task(n, 8) for n in (1, 2, 3, 16)] == [8, 4, 2, 1]
+    assert threads_per_task(0, 2) == 2

@@ -10,6 +10,7 @@ import sys
 import dask
 from dask.base import named_schedulers
 from dask.callbacks import Callback
+from dask.system import CPU_COUNT
 
 log = logging.getLogger("slscan")
 
@@ -79,6 +80,16 @@ class _PoseProgress(Callback):
 #: make 6 bands a pose, enough for two cores to share a single pose evenly, and few enough
 #: that the per-band overhead (slicing, task bookkeeping) stays in the milliseconds.
 BAND_ROWS = 512
+
+
+def threads_per_task(n_tasks: int, cores: int = CPU_COUNT) -> int:
+    """Threads inside each of ``n_tasks`` tasks that run side by side: the cores the tasks
+    alone leave idle, shared out (1 where they fill the cores: beside other tasks, threads
+    inside a task would only contend for the cores and the GIL).
+
+    ``cores`` defaults to the threaded scheduler's workers (``dask.system.CPU_COUNT``).
+    """
+    return max(1, int(cores) // max(int(n_tasks), 1))
 
 
 def row_bands(n_rows: int, band_rows: int | None = None) -> list:

@@ -12,7 +12,7 @@ from dask.system import CPU_COUNT
 from .. import reasons
 from ..archive import CAMERAS
 from ..decode import decode
-from ..parallel import map_tasks
+from ..parallel import map_tasks, threads_per_task
 from ..patterns import from_rig
 from ..errors import SlscanError
 from ..store import open_store, output_store, task_output
@@ -85,7 +85,7 @@ def camera_tasks(n_poses: int, cores: int) -> tuple:
     """
     if n_poses >= cores:
         return [(i, (cam,)) for i in range(n_poses) for cam in CAMERAS], 1
-    return [(i, CAMERAS) for i in range(n_poses)], max(1, cores // max(n_poses, 1))
+    return [(i, CAMERAS) for i in range(n_poses)], threads_per_task(n_poses, cores)
 
 
 def run(inputs: dict, outputs: dict, params: dict) -> None:
@@ -93,8 +93,6 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     ing = open_store(inputs["ingest"], "ingest")
     poses = ing.attrs["poses"]
     kernel_params = {k: v for k, v in params.items() if v is not None}
-    # threads inside a task only where the tasks alone leave cores idle: beside other
-    # tasks they would contend for the cores and the GIL
     items, threads = camera_tasks(len(poses), CPU_COUNT)   # the threaded scheduler's workers
     kernel_params.setdefault("threads", threads)
     with output_store(outputs["store"], STAGE, params, {"ingest": inputs["ingest"]},

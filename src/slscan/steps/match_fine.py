@@ -8,7 +8,7 @@ import zarr
 
 from .. import reasons
 from ..match import match_fine
-from ..parallel import last_step, map_graphs, step, working_poses
+from ..parallel import last_step, map_graphs, step, threads_per_task, working_poses
 from ..store import open_store, output_store, task_output
 from .match_coarse import FINE_MAPS, read_maps
 
@@ -72,10 +72,9 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                  attrs={"legend": reasons.legend()})
         todo = working_poses(poses, attrs["failed_poses"])
         if mode == "precise":
-            # several poses fill the cores by themselves: threads inside each match would only
-            # contend (the stage alone at 4 poses, paired runs: ~10 % less time with one);
-            # a lone pose matches its row bands on two (the bands are independent: the same
-            # bytes)
-            kw["threads"] = 2 if len(todo) == 1 else 1
+            # several poses fill the cores by themselves (the stage alone at 4 poses on 2
+            # cores, paired runs: ~10 % less time with one thread each); a lone pose matches
+            # its row bands on the idle cores (the bands are independent: the same bytes)
+            kw["threads"] = threads_per_task(len(todo))
         map_graphs(partial(_pose_graph, rectify=inputs["rectify"], coarse=inputs["coarse"],
                            tmp_store=str(w.root.store.root), mode=mode, kw=kw), todo)
