@@ -26,7 +26,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import open3d as o3d
 import zarr
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,20 +35,10 @@ sys.path.insert(0, str(ROOT / "bench"))
 from common import WORK, given_calibration_copy, run_pipeline, simulated, table, write_json  # noqa: E402
 from slscan.evaluate import distances_to_mesh, nearest_distances  # noqa: E402
 from slscan.merge import merge_clouds, mesh_from_cloud, register_poses  # noqa: E402
+from slscan.steps.merge import pose_clouds  # noqa: E402
 from test_merge import pose_errors, render_truth, spoil, truth_clouds  # noqa: E402
 
 COVER_MM = 0.5
-
-
-def pipeline_clouds(results, poses):
-    """Measured points and normals (float64, mm) of results/NAME/clouds/<pose>.ply."""
-    clouds, normals = [], []
-    for pose in poses:
-        pcd = o3d.t.io.read_point_cloud(str(Path(results) / "clouds" / f"{pose}.ply"))
-        keep = pcd.point["filled"].numpy().ravel() == 0
-        clouds.append(pcd.point.positions.numpy()[keep].astype(np.float64))
-        normals.append(pcd.point.normals.numpy()[keep].astype(np.float64))
-    return clouds, normals
 
 
 def rms(d):
@@ -174,7 +163,7 @@ def case(name, args, tmp):
         truth = archive.with_name(archive.name + ".truth")
         _, p2l, meshes = truth_clouds(truth)
         poses = sorted(p.stem for p in (results / "clouds").glob("*.ply"))
-        clouds, normals = pipeline_clouds(results, poses)
+        clouds, normals = pose_clouds(Path(results) / "clouds", poses, {}, include_filled=False)
         source = f"pipeline (precise, {args.size}, {archive.name})"
         calibration = results / "calibration.yml"
     truth_pts = truth_clouds(truth, noise_mm=0.0)[0]

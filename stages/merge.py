@@ -7,5 +7,5 @@ Contract: stages/README.md.
 from slscan.steps import merge
 from slscan.steps.runner import stage_main
 
-stage_main("merge", merge.run, inputs=['triangulate', 'ingest'], outputs=['store', 'cloud', 'mesh', 'poses'],
+stage_main("merge", merge.run, inputs=['triangulate', 'clouds', 'ingest'], outputs=['store', 'cloud', 'mesh', 'poses'],
            smk=globals().get("snakemake"), doc=__doc__)

@@ -168,6 +168,7 @@ rule triangulate:
 rule merge:
     input:
         triangulate=work("triangulate"),
+        clouds=f"{RESULTS}/{{name}}/clouds",
         ingest=work("ingest"),
     output:
         store=directory(work("merge")),

@@ -70,6 +70,35 @@ def test_ply_is_in_the_left_camera_frame(tiny_results, tiny_archive):
         assert np.median(d_rect) > 5 * np.median(d), (np.median(d_rect), np.median(d))
 
 
+def test_the_organised_grid_recipe_gives_the_ply_and_merges_input(tiny_results):
+    """triangulate stores the points once, in the PLY. The recipe stages/README.md gives
+    for the organised grid (disparity_to_points of fill's disparity, point_normals of it)
+    gives the PLY's points and normals exactly, in raster order; merge reads the measured
+    ones from the PLY."""
+    from slscan.steps.merge import pose_clouds
+    from slscan.triangulate import disparity_to_points, point_normals
+
+    work = tiny_results / "work"
+    cal = zarr.open_group(str(work / "calibrate.zarr"), mode="r")
+    fill = zarr.open_group(str(work / "fill.zarr"), mode="r")
+    tri = zarr.open_group(str(work / "triangulate.zarr"), mode="r")
+    assert "points" not in tri and "normals" not in tri
+    poses = ["pose00", "pose01"]
+    clouds, normals = pose_clouds(tiny_results / "clouds", poses, {}, include_filled=False)
+    for i, pose in enumerate(poses):
+        grid = disparity_to_points(fill["disparity"][i], cal["Q"][...], cal["R1"][...])
+        nrm = point_normals(grid)
+        keep = np.isfinite(nrm).all(axis=-1)
+        c = read_ply(tiny_results / "clouds" / f"{pose}.ply")
+        np.testing.assert_array_equal(np.column_stack([c["x"], c["y"], c["z"]]), grid[keep])
+        np.testing.assert_array_equal(np.column_stack([c["nx"], c["ny"], c["nz"]]), nrm[keep])
+        np.testing.assert_array_equal(c["filled"].astype(bool), fill["filled"][i][keep])
+        np.testing.assert_array_equal(tri["depth"][i], grid[..., 2])
+        measured = keep & ~fill["filled"][i]
+        np.testing.assert_array_equal(clouds[i], grid[measured].astype(np.float64))
+        np.testing.assert_array_equal(normals[i], nrm[measured].astype(np.float64))
+
+
 def test_rectify_uses_the_calibrate_stores_rectification(tiny_results):
     """calibrate.zarr keeps no lookup maps: rectify rebuilds them from its matrices, and its
     grids are the decoded maps remapped through exactly those (pose 1, both cameras)."""

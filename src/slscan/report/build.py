@@ -12,6 +12,7 @@ from .. import __version__, reasons
 from ..evaluate_real import plane_noise
 from ..evaluate import distances_to_mesh, open_truth, pose_accuracy, read_mesh
 from ..ply import read_ply
+from ..triangulate import disparity_to_points
 from ..store import open_store
 from . import figures, render
 from .page import esc, figure, fmt, matrix, page, table
@@ -92,6 +93,8 @@ def _pose_section(i, pose, st, out: Path, truth, truth_dir, failed) -> tuple:
                                            f"{pose}: match (rectified grid)"), "why a rectified left pixel has no match"))
     disp = fill["disparity"][i]
     filled = fill["filled"][i]
+    # the organised grid of the pose's points (triangulate stores them in the PLY only)
+    pts_grid = disparity_to_points(disp, st["calibrate"]["Q"][...], st["calibrate"]["R1"][...])
     parts.append(figure(figures.scalar_map(out / f"{p}_disparity.png", disp, f"{pose}: disparity", "px"),
                         "disparity x_left - x_right (rectified px)"))
     parts.append(figure(figures.scalar_map(out / f"{p}_depth.png", tri["depth"][i], f"{pose}: depth", "mm",
@@ -110,7 +113,6 @@ def _pose_section(i, pose, st, out: Path, truth, truth_dir, failed) -> tuple:
         parts.append(figure(name, f"{pose}: point cloud ({len(pts)} points)"))
         if truth is not None:
             acc = pose_accuracy(pts, c["filled"].astype(bool), truth, truth_dir, pose, i)
-            pts_grid = tri["points"][i]
             ok = np.isfinite(pts_grid).all(axis=-1)
             err = np.full(ok.shape, np.nan, np.float32)
             verts, tris = read_mesh(truth_dir / "meshes" / f"{pose}.ply")
@@ -119,7 +121,7 @@ def _pose_section(i, pose, st, out: Path, truth, truth_dir, failed) -> tuple:
             parts.append(figure(figures.scalar_map(out / f"{p}_error.png", err, f"{pose}: distance to truth",
                                                    "mm", cmap="magma"), "measured points: distance to the true surface"))
     parts.append(table(["pixels (rectified left grid)", "count"], counts))
-    pts_measured = np.where(filled[..., None], np.nan, tri["points"][i])
+    pts_measured = np.where(filled[..., None], np.nan, pts_grid)
     noise = plane_noise(pts_measured)
     parts.append(f"<p>Local plane noise (RMS residual of planes fitted to 9 x 9 windows of measured "
                  f"points, median over {noise['n_windows']} windows): <b>{fmt(noise['median_mm'])} mm</b>.</p>")

@@ -7,6 +7,7 @@ import os
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 import yaml
 
 from ..errors import SlscanError
@@ -17,16 +18,40 @@ log = logging.getLogger("slscan")
 STAGE = "merge"
 
 
-def pose_clouds(tri, include_filled: bool) -> tuple:
-    """Per-pose (points, normals) of the measured (and optionally filled) pixels."""
+def pose_clouds(clouds_dir, poses, failed, include_filled: bool) -> tuple:
+    """Per-pose (points, normals), (N, 3) float64 mm each, of triangulate's clouds.
+
+    Parameters
+    ----------
+    clouds_dir : path-like
+        triangulate's ``clouds`` folder: ``<pose>.ply`` for every pose that did not fail.
+    poses : list of str
+    failed : dict of pose -> why
+        A failed pose has no cloud: it gets (0, 3) arrays.
+    include_filled : bool
+        Keep the filled (interpolated) points too, as far as the clouds hold them
+        (triangulate's own ``include_filled``).
+    """
     clouds, normals = [], []
-    for i in range(tri["points"].shape[0]):
-        p, n = tri["points"][i].reshape(-1, 3), tri["normals"][i].reshape(-1, 3)
-        keep = np.isfinite(p).all(axis=1) & np.isfinite(n).all(axis=1)
-        if not include_filled:
-            keep &= ~tri["filled"][i].reshape(-1)
-        clouds.append(p[keep].astype(np.float64))
-        normals.append(n[keep].astype(np.float64))
+    for pose in poses:
+        path = Path(clouds_dir) / f"{pose}.ply"
+        if pose in failed:
+            clouds.append(np.zeros((0, 3)))
+            normals.append(np.zeros((0, 3)))
+            continue
+        if not path.is_file():
+            raise SlscanError(f"{path}: pose {pose}'s cloud is missing (rerun triangulate)")
+        pcd = o3d.t.io.read_point_cloud(str(path))
+        if len(pcd.point.positions) == 0:
+            clouds.append(np.zeros((0, 3)))
+            normals.append(np.zeros((0, 3)))
+            continue
+        if "normals" not in pcd.point or "filled" not in pcd.point:
+            raise SlscanError(f"{path}: pose {pose}'s cloud has no normals or filled flags "
+                              "(not a cloud triangulate wrote)")
+        keep = slice(None) if include_filled else pcd.point["filled"].numpy().ravel() == 0
+        clouds.append(pcd.point.positions.numpy()[keep].astype(np.float64))
+        normals.append(pcd.point.normals.numpy()[keep].astype(np.float64))
     return clouds, normals
 
 
@@ -46,12 +71,13 @@ def _write_yaml(path: Path, data) -> None:
 
 
 def run(inputs: dict, outputs: dict, params: dict) -> None:
-    """inputs: ``triangulate``, ``ingest``; outputs: ``store``, ``cloud``, ``mesh``, ``poses``."""
+    """inputs: ``triangulate``, ``clouds`` (its PLY folder), ``ingest``; outputs: ``store``,
+    ``cloud``, ``mesh``, ``poses``."""
     tri = open_store(inputs["triangulate"], "triangulate")
     ing = open_store(inputs["ingest"], "ingest")
     poses = tri.attrs["poses"]
     failed = tri.attrs.get("failed_poses", {})
-    clouds, normals = pose_clouds(tri, params.get("include_filled", False))
+    clouds, normals = pose_clouds(inputs["clouds"], poses, failed, params.get("include_filled", False))
     usable = [i for i, p in enumerate(poses) if p not in failed and len(clouds[i]) > 0]
     if not usable:
         raise SlscanError(f"archive {ing.attrs['archive']}: no pose has any point to merge")

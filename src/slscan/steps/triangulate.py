@@ -1,4 +1,13 @@
-"""triangulate: disparity → 3D points in the left camera's original frame, depth, per-pose PLY."""
+"""triangulate: disparity → 3D points in the left camera's original frame, depth, per-pose PLY.
+
+The points and their normals are stored once, in the pose's PLY. The store keeps the depth
+and the filled mask on the rectified left grid; the organised (H, W, 3) grid of points is
+:func:`slscan.triangulate.disparity_to_points` of fill's disparity with calibrate's ``Q`` and
+``R1`` (the same bytes as the PLY's points), and its normals
+:func:`slscan.triangulate.point_normals` of that grid. A paper-size pose's two grids were
+54 MB of the store's 59 MB, written, compressed and hashed for every pose, and a copy of what
+the PLY holds.
+"""
 
 from __future__ import annotations
 
@@ -69,7 +78,7 @@ def _pixels(index, fill, fine, rectify) -> dict:
 
 
 def _band(disp, pix: dict, band, Q, R1, include_filled) -> dict:
-    """Points, normals and the PLY's vertices of rows ``band`` = (r0, r1) of one pose."""
+    """Depth and the PLY's vertices (points, normals, ...) of rows ``band`` = (r0, r1) of one pose."""
     r0, r1 = band
     lo, hi = max(r0 - NORMALS_HALO, 0), min(r1 + NORMALS_HALO, disp.shape[0])
     # the band's own rows and their halo, reprojected here (the same bytes as the whole grid's)
@@ -88,7 +97,8 @@ def _band(disp, pix: dict, band, Q, R1, include_filled) -> dict:
     def kept(a):
         return a.reshape((-1,) + a.shape[2:])[idx]
 
-    return {"rows": band, "points": points, "normals": normals, "n_filled": int((keep & filled).sum()),
+    return {"rows": band, "depth": np.ascontiguousarray(points[..., 2]),
+            "n_filled": int((keep & filled).sum()),
             "ply": ply_vertices(kept(points), kept(normals), kept(pix["gray"][r0:r1]), kept(filled),
                                 kept(conf))}
 
@@ -105,10 +115,7 @@ def _write_chunks(index, rows, bands, pix, tmp_store) -> None:
     side and no band waits for the whole pose."""
     c0, c1 = rows
     out = task_output(tmp_store)
-    pts = _rows_of(bands, "points", c0, c1)
-    out["points"][index, c0:c1] = pts
-    out["depth"][index, c0:c1] = pts[..., 2]
-    out["normals"][index, c0:c1] = _rows_of(bands, "normals", c0, c1)
+    out["depth"][index, c0:c1] = _rows_of(bands, "depth", c0, c1)
     out["filled"][index, c0:c1] = pix["filled"][c0:c1]
 
 
@@ -149,10 +156,6 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     with output_store(outputs["store"], STAGE, params, dict(inputs), attrs) as w, \
             output_folder(outputs["clouds"]) as tmp_clouds:
         chunks = (1, min(CHUNK_ROWS, shape[1]), shape[2])
-        w.create("points", shape + (3,), "float32", ("pose", "y", "x", "xyz"), "mm", chunks=chunks + (3,),
-                 description="3D point of each rectified left pixel, left camera frame")
-        w.create("normals", shape + (3,), "float32", ("pose", "y", "x", "xyz"), "1", chunks=chunks + (3,),
-                 description="unit normal, oriented towards the left camera")
         w.create("depth", shape, "float32", ("pose", "y", "x"), "mm", chunks=chunks,
                  description="Z of the point in the left camera frame (rectified left grid)")
         w.create("filled", shape, "bool", ("pose", "y", "x"), "1", chunks=chunks,
