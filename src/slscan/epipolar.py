@@ -163,15 +163,19 @@ def _code_blocks(maps: dict, mask: np.ndarray) -> dict:
 
     The one pass over the pixels; :func:`_blocks` groups these small arrays.
     """
-    y, x = np.nonzero(mask)
-    col = np.asarray(maps["col_index"])[mask].astype(np.int32)   # in nonzero's order
+    mask = np.asarray(mask)
+    # flat indices (a quarter of np.nonzero's time on a 2-D mask), split into x and y only
+    # once sorted: one gather instead of two
+    flat = np.flatnonzero(mask)
+    col = np.asarray(maps["col_index"])[mask].astype(np.int32)   # in raster order
     row = np.asarray(maps["row_index"])[mask].astype(np.int32)
     # the codes are few (stripes x stripes): a dense key, 16 bits where it fits, sorts by
     # radix (~2x faster than a 64-bit key)
     n_rows = int(row.max()) + 1 if row.size else 1
     key = col * n_rows + row                    # < 2**30: stripe indices are int16
     order = np.argsort(key.astype(np.uint16) if key.size and key.max() < 1 << 16 else key, kind="stable")
-    key, x, y = key[order], x[order], y[order]
+    key, flat = key[order], flat[order]
+    y, x = np.divmod(flat, mask.shape[1])
     start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
     return {"col": key[start] // n_rows, "row": key[start] % n_rows,
             "n": np.diff(np.r_[start, len(key)]),

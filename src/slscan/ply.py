@@ -56,13 +56,20 @@ def ply_vertices(points, normals, gray, filled, confidence) -> np.ndarray:
         if arr.shape != shape:
             raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
     body = np.empty(n, dtype=VERTEX)
-    for i, c in enumerate("xyz"):
-        body[c] = points[:, i]
-        body["n" + c] = cols["normals"][0][:, i]
+    # x y z and nx ny nz are adjacent floats in a vertex: one (n, 3) copy each, not six
+    # strided columns (~2x faster)
+    for first, arr in (("x", points), ("nx", cols["normals"][0])) if n else ():
+        np.copyto(_triple(body, first), arr, casting="same_kind")
     body["gray"] = cols["gray"][0]
     body["filled"] = cols["filled"][0].astype(bool)
     body["confidence"] = cols["confidence"][0]
     return body
+
+
+def _triple(body: np.ndarray, first: str) -> np.ndarray:
+    """The (n, 3) float32 view of the three adjacent fields of ``body`` from ``first``."""
+    return np.ndarray((len(body), 3), "<f4", buffer=body, offset=VERTEX.fields[first][1],
+                      strides=(VERTEX.itemsize, 4))
 
 
 def write_ply_parts(path, parts) -> Path:

@@ -90,12 +90,13 @@ def _band(disp, pix: dict, band, Q, R1, include_filled) -> dict:
     if not include_filled:
         keep &= ~filled
     conf = confidence_of(pix["cost"][r0:r1], filled, pix["scale"])
-    # raster order within the band, bands in order: the pose's raster order (flat indices:
-    # numpy's boolean gather of whole (x, y, z) points takes a slow path)
+    # raster order within the band, bands in order: the pose's raster order (flat indices
+    # and np.take: numpy's boolean gather, and its fancy indexing, of whole (x, y, z) points
+    # take slow paths, ~7x and ~4x slower)
     idx = np.flatnonzero(keep)
 
     def kept(a):
-        return a.reshape((-1,) + a.shape[2:])[idx]
+        return np.take(a.reshape((-1,) + a.shape[2:]), idx, axis=0)
 
     return {"rows": band, "depth": np.ascontiguousarray(points[..., 2]),
             "n_filled": int((keep & filled).sum()),
