@@ -86,3 +86,33 @@ def test_cannot_check_without_row_codes_or_overlap():
     left, right = _decoded_pair()
     right = {**right, "col_index": np.full((H, W), -1, np.int16)}
     assert epipolar_check(left, right)["verdict"].startswith("cannot check")
+
+
+def test_code_blocks_are_the_per_pixel_sums_and_extents():
+    """The code summary groups runs along the rows; every code's count, coordinate sums and
+    extent must be exactly those of its pixels (random maps: runs cut by the row ends,
+    by invalid pixels and by other codes, codes in several pieces)."""
+    from slscan.epipolar import _code_blocks, _valid
+
+    rng = np.random.default_rng(3)
+    for _ in range(100):
+        h, w = rng.integers(1, 16, 2)
+        maps = {"col_index": rng.integers(-1, 5, (h, w)).astype(np.int16),
+                "row_index": rng.integers(-1, 3, (h, w)).astype(np.int16),
+                "reason": (rng.random((h, w)) < 0.2).astype(np.uint8)}
+        mask = _valid(maps)
+        if not mask.any():
+            continue
+        got = _code_blocks(maps, mask)
+        y, x = np.nonzero(mask)
+        pairs = np.stack([maps["col_index"][mask], maps["row_index"][mask]], 1)
+        codes, inverse = np.unique(pairs, axis=0, return_inverse=True)
+        inverse = inverse.ravel()
+        np.testing.assert_array_equal(got["col"], codes[:, 0])
+        np.testing.assert_array_equal(got["row"], codes[:, 1])
+        for k, (c, r) in enumerate(codes):
+            sel = inverse == k
+            assert got["n"][k] == sel.sum()
+            assert got["sx"][k] == x[sel].sum() and got["sy"][k] == y[sel].sum()
+            assert (got["x0"][k], got["x1"][k]) == (x[sel].min(), x[sel].max())
+            assert (got["y0"][k], got["y1"][k]) == (y[sel].min(), y[sel].max())

@@ -161,28 +161,38 @@ def _valid(maps: dict) -> np.ndarray:
 def _code_blocks(maps: dict, mask: np.ndarray) -> dict:
     """Pixel count, coordinate sums and extent of every (column stripe, row stripe) code.
 
-    The one pass over the pixels; :func:`_blocks` groups these small arrays.
+    The one pass over the pixels; :func:`_blocks` groups these small arrays. A code's
+    pixels are its runs along the image rows (a stripe is several pixels wide), so the runs
+    are found and sorted, not the pixels: ~5x fewer to sort at paper size, half the time.
+    The sums are of integers (exact in float64 in any order): the same values as the pixels'.
     """
     mask = np.asarray(mask)
-    # flat indices (a quarter of np.nonzero's time on a 2-D mask), split into x and y only
-    # once sorted: one gather instead of two
-    flat = np.flatnonzero(mask)
-    col = np.asarray(maps["col_index"])[mask].astype(np.int32)   # in raster order
-    row = np.asarray(maps["row_index"])[mask].astype(np.int32)
+    w = mask.shape[1]
+    col, row = np.asarray(maps["col_index"]), np.asarray(maps["row_index"])
+    n_rows = int(row.max(where=mask, initial=0)) + 1
+    key = col.astype(np.int32) * np.int32(n_rows) + row   # < 2**30: stripe indices are int16
+    key[~mask] = -1
+    step = key[:, 1:] != key[:, :-1]
+    first = np.empty(mask.shape, bool)      # a run starts here ...
+    first[:, 0], first[:, 1:] = True, step
+    last = np.empty(mask.shape, bool)       # ... and ends here
+    last[:, -1], last[:, :-1] = True, step
+    first &= mask
+    last &= mask
+    start_px = np.flatnonzero(first)
+    n = np.flatnonzero(last) - start_px + 1      # runs end in the order they start
+    y, x0 = np.divmod(start_px, w)
+    key = key.ravel()[start_px]
     # the codes are few (stripes x stripes): a dense key, 16 bits where it fits, sorts by
     # radix (~2x faster than a 64-bit key)
-    n_rows = int(row.max()) + 1 if row.size else 1
-    key = col * n_rows + row                    # < 2**30: stripe indices are int16
     order = np.argsort(key.astype(np.uint16) if key.size and key.max() < 1 << 16 else key, kind="stable")
-    key, flat = key[order], flat[order]
-    y, x = np.divmod(flat, mask.shape[1])
+    key, n, y, x0 = key[order], n[order], y[order], x0[order]
     start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
     return {"col": key[start] // n_rows, "row": key[start] % n_rows,
-            "n": np.diff(np.r_[start, len(key)]),
-            # sums of integer coordinates: exact in float64, so grouped sums are too
-            "sx": np.add.reduceat(x.astype(np.float64), start),
-            "sy": np.add.reduceat(y.astype(np.float64), start),
-            "x0": np.minimum.reduceat(x, start), "x1": np.maximum.reduceat(x, start),
+            "n": np.add.reduceat(n, start),
+            "sx": np.add.reduceat(n * x0 + n * (n - 1) // 2, start).astype(np.float64),
+            "sy": np.add.reduceat(n * y, start).astype(np.float64),
+            "x0": np.minimum.reduceat(x0, start), "x1": np.maximum.reduceat(x0 + n - 1, start),
             "y0": np.minimum.reduceat(y, start), "y1": np.maximum.reduceat(y, start)}
 
 
