@@ -63,7 +63,13 @@ pose's calibrate stage after its check; now rectify rebuilds them from the matri
 a camera, the same bytes); every array's attributes were a second write of its zarr.json
 (~5 ms an array, in each stage's serial start; now set at creation); a lone pose's decode
 ran its two cameras side by side, each first touching its own ~0.5 GB (now one after the
-other on both cores: peak ~1.08 -> ~0.8 GB).
+other on both cores: peak ~1.08 -> ~0.8 GB). Then: triangulate stored every pose's points
+and normals twice, as (H, W, 3) grids in its store and in the PLY (now in the PLY only; the
+grids were 54 of the store's 59 MB a pose, and merge reads the PLYs); it gathered whole points
+with fancy indexing and filled the PLY's vertices a column at a time (now np.take and two
+(n, 3) copies: 42 -> 19 ms a band); the epipolar check's code summary sorted every valid
+pixel (now the codes' runs along the rows, ~5x fewer, with the same integer sums: about half
+the time).
 
 Usage: python bench/pipeline.py [--poses 1 2 4 8] [--width 3856 --height 2764] [--repeat 3]
 Writes bench/out/pipeline.json.
