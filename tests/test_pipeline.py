@@ -99,6 +99,40 @@ def test_the_organised_grid_recipe_gives_the_ply_and_merges_input(tiny_results):
         np.testing.assert_array_equal(normals[i], nrm[measured].astype(np.float64))
 
 
+def test_merge_refuses_damaged_clouds_and_filled_points_they_lack(tiny_results, tmp_path):
+    """merge reads the PLYs: a truncated one is an error naming it and its pose, not garbage
+    points; asking for filled points that triangulate left out is an error, not a quiet
+    merge of the measured ones."""
+    import shutil
+
+    import pytest
+    from slscan.errors import SlscanError
+    from slscan.steps import merge
+    from slscan.steps.merge import pose_clouds
+
+    clouds = tmp_path / "clouds"
+    shutil.copytree(tiny_results / "clouds", clouds)
+    ply = clouds / "pose01.ply"
+    ply.write_bytes(ply.read_bytes()[:-1000])
+    with pytest.raises(SlscanError, match="pose01.ply: pose pose01's cloud cannot be read"):
+        pose_clouds(clouds, ["pose00", "pose01"], {}, include_filled=False)
+    # a failed pose has no cloud to read
+    got, _ = pose_clouds(clouds, ["pose00", "pose01"], {"pose01": "dark"}, include_filled=False)
+    assert len(got[0]) > 5000 and got[1].shape == (0, 3)
+
+    work = tiny_results / "work"
+    tri = tmp_path / "triangulate.zarr"
+    shutil.copytree(work / "triangulate.zarr", tri)
+    g = zarr.open_group(str(tri), mode="a")
+    g.attrs["parameters"] = {**g.attrs["parameters"], "include_filled": False}
+    out = {"store": tmp_path / "merge.zarr", "cloud": tmp_path / "m.ply", "mesh": tmp_path / "mm.ply",
+           "poses": tmp_path / "poses.yaml"}
+    with pytest.raises(SlscanError, match="triangulate.include_filled is false"):
+        merge.run({"triangulate": tri, "clouds": tiny_results / "clouds", "ingest": work / "ingest.zarr"},
+                  out, {"include_filled": True})
+    assert not any(tmp_path.glob("merge.zarr*")) and not out["cloud"].exists()
+
+
 def test_rectify_uses_the_calibrate_stores_rectification(tiny_results):
     """calibrate.zarr keeps no lookup maps: rectify rebuilds them from its matrices, and its
     grids are the decoded maps remapped through exactly those (pose 1, both cameras)."""

@@ -170,7 +170,8 @@ def _code_blocks(maps: dict, mask: np.ndarray) -> dict:
     w = mask.shape[1]
     col, row = np.asarray(maps["col_index"]), np.asarray(maps["row_index"])
     n_rows = int(row.max(where=mask, initial=0)) + 1
-    key = col.astype(np.int32) * np.int32(n_rows) + row   # < 2**30: stripe indices are int16
+    key = col.astype(np.int32) * np.int32(n_rows)
+    key += row                                  # < 2**30: stripe indices are int16
     key[~mask] = -1
     step = key[:, 1:] != key[:, :-1]
     first = np.empty(mask.shape, bool)      # a run starts here ...

@@ -7,11 +7,11 @@ import os
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 import yaml
 
 from ..errors import SlscanError
 from ..merge import merge_clouds, mesh_from_cloud, register_poses, write_cloud_ply, write_mesh_ply
+from ..ply import read_ply
 from ..store import jsonable, open_store, output_store
 
 log = logging.getLogger("slscan")
@@ -31,6 +31,12 @@ def pose_clouds(clouds_dir, poses, failed, include_filled: bool) -> tuple:
     include_filled : bool
         Keep the filled (interpolated) points too, as far as the clouds hold them
         (triangulate's own ``include_filled``).
+
+    Raises
+    ------
+    SlscanError
+        A working pose's cloud is missing, damaged (a body shorter than its header says) or
+        not one triangulate wrote (no normals or filled flags).
     """
     clouds, normals = [], []
     for pose in poses:
@@ -41,17 +47,17 @@ def pose_clouds(clouds_dir, poses, failed, include_filled: bool) -> tuple:
             continue
         if not path.is_file():
             raise SlscanError(f"{path}: pose {pose}'s cloud is missing (rerun triangulate)")
-        pcd = o3d.t.io.read_point_cloud(str(path))
-        if len(pcd.point.positions) == 0:
-            clouds.append(np.zeros((0, 3)))
-            normals.append(np.zeros((0, 3)))
-            continue
-        if "normals" not in pcd.point or "filled" not in pcd.point:
+        try:   # slscan's reader: it refuses a truncated body, which open3d's fills with garbage
+            c = read_ply(path)
+        except ValueError as e:
+            why = str(e).removeprefix(f"{path}: ")
+            raise SlscanError(f"{path}: pose {pose}'s cloud cannot be read ({why}); rerun triangulate") from None
+        if not {"nx", "ny", "nz", "filled"} <= set(c):
             raise SlscanError(f"{path}: pose {pose}'s cloud has no normals or filled flags "
                               "(not a cloud triangulate wrote)")
-        keep = slice(None) if include_filled else pcd.point["filled"].numpy().ravel() == 0
-        clouds.append(pcd.point.positions.numpy()[keep].astype(np.float64))
-        normals.append(pcd.point.normals.numpy()[keep].astype(np.float64))
+        keep = slice(None) if include_filled else c["filled"] == 0
+        clouds.append(np.column_stack([c["x"], c["y"], c["z"]])[keep].astype(np.float64))
+        normals.append(np.column_stack([c["nx"], c["ny"], c["nz"]])[keep].astype(np.float64))
     return clouds, normals
 
 
@@ -77,7 +83,12 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     ing = open_store(inputs["ingest"], "ingest")
     poses = tri.attrs["poses"]
     failed = tri.attrs.get("failed_poses", {})
-    clouds, normals = pose_clouds(inputs["clouds"], poses, failed, params.get("include_filled", False))
+    include_filled = params.get("include_filled", False)
+    if include_filled and not tri.attrs["parameters"].get("include_filled", True):
+        raise SlscanError(f"archive {ing.attrs['archive']}: merge.include_filled is true but the clouds "
+                          "hold no filled points (triangulate.include_filled is false): set "
+                          "triangulate.include_filled: true, or merge.include_filled: false")
+    clouds, normals = pose_clouds(inputs["clouds"], poses, failed, include_filled)
     usable = [i for i, p in enumerate(poses) if p not in failed and len(clouds[i]) > 0]
     if not usable:
         raise SlscanError(f"archive {ing.attrs['archive']}: no pose has any point to merge")
