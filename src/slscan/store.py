@@ -131,7 +131,8 @@ class StoreWriter:
 
     def set_attrs(self, **attrs) -> None:
         """Add root attributes (made JSON-safe: lists, plain numbers, None for NaN)."""
-        self.root.attrs.update(jsonable(attrs))
+        # one metadata write: zarr's attrs.update() rewrites zarr.json once per key
+        self.root.update_attributes(jsonable(attrs))
 
     def create(self, name: str, shape, dtype, dims, units: str, chunks=None,
                fill_value=None, attrs: dict | None = None, description: str = ""):
@@ -222,7 +223,8 @@ def output_store(path, stage: str, params: dict | None = None, inputs: dict | No
         for k, p in (inputs or {}).items():
             recorded_inputs[k] = {"path": Path(p).name, "digest": input_digest(p)}
         # the digest leaves the root zarr.json out, so it can go in with the rest: one write
-        root.attrs.update(jsonable({
+        # (update_attributes; attrs.update() would write zarr.json once per key)
+        root.update_attributes(jsonable({
             "format": STORE_FORMAT, "stage": stage, "version": __version__,
             "parameters": params or {}, "inputs": recorded_inputs, **(attrs or {}),
             "content_digest": content_digest(tmp),
