@@ -13,6 +13,7 @@ from ..errors import SlscanError
 from ..merge import merge_clouds, mesh_from_cloud, register_poses, write_cloud_ply, write_mesh_ply
 from ..ply import read_ply
 from ..store import jsonable, open_store, output_store
+from .triangulate import clouds_hold_filled
 
 log = logging.getLogger("slscan")
 STAGE = "merge"
@@ -84,7 +85,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     poses = tri.attrs["poses"]
     failed = tri.attrs.get("failed_poses", {})
     include_filled = params.get("include_filled", False)
-    if include_filled and not tri.attrs["parameters"].get("include_filled", True):
+    if include_filled and not clouds_hold_filled(tri.attrs["parameters"]):
         raise SlscanError(f"archive {ing.attrs['archive']}: merge.include_filled is true but the clouds "
                           "hold no filled points (triangulate.include_filled is false): set "
                           "triangulate.include_filled: true, or merge.include_filled: false")

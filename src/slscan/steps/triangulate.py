@@ -32,6 +32,12 @@ NORMALS_HALO = 1
 CHUNK_ROWS = 256
 
 
+def clouds_hold_filled(params: dict) -> bool:
+    """Whether the clouds of a triangulate run with ``params`` hold the filled points (the
+    one place of this parameter's default: the stage and merge, which needs to know, ask here)."""
+    return bool(params.get("include_filled", True))
+
+
 def confidence_scale(cost: np.ndarray, filled: np.ndarray) -> float:
     """The median cost of the measured pixels: the scale of :func:`confidence_of`."""
     ok = np.isfinite(cost) & ~filled
@@ -164,7 +170,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         summary = map_graphs(partial(_pose_graph, fill=inputs["fill"], fine=inputs["fine"],
                                      rectify=inputs["rectify"], Q=cal["Q"][...], R1=cal["R1"][...],
                                      tmp_store=str(w.root.store.root), clouds_dir=str(tmp_clouds),
-                                     poses=poses, include_filled=params.get("include_filled", True),
+                                     poses=poses, include_filled=clouds_hold_filled(params),
                                      height=shape[1]),
                              working_poses(poses, failed))
         w.set_attrs(clouds=summary)
