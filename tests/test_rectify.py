@@ -286,3 +286,20 @@ def test_remap_decoded_beyond_int16_positions():
     assert np.isnan(out["col_coord"][:, -1]).all()       # reads beyond the last column
     same = remap_decoded(dec, x, y)
     np.testing.assert_array_equal(same["col_index"], dec["col_index"])
+
+
+def test_nearest_remap_rounds_half_to_even_and_marks_the_outside():
+    """Labels go to the raw pixel np.rint names (ties to even; cv2 builds the int16 map),
+    and the fill value outside the raw grid, NaN and infinite map entries included."""
+    rng = np.random.default_rng(3)
+    h, w = 40, 300
+    mx = (rng.integers(-6, 2 * w + 4, (30, 200)) / 2).astype(np.float32)   # halves: ties
+    my = (rng.integers(-6, 2 * h + 4, (30, 200)) / 2).astype(np.float32)
+    mx[0, :7], my[1, :7] = np.nan, np.inf
+    labels = rng.integers(0, 30000, (h, w)).astype(np.int16)
+    out = remap_decoded({"col_index": labels}, mx, my)["col_index"]
+    inside = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
+    xs = np.rint(np.where(inside, mx, 0)).astype(int)
+    ys = np.rint(np.where(inside, my, 0)).astype(int)
+    np.testing.assert_array_equal(out, np.where(inside, labels[ys, xs], -1))
+    assert (mx % 1 == 0.5).sum() > 1000 and (~inside).sum() > 100

@@ -144,7 +144,7 @@ def rect_lookup(map_x: np.ndarray, map_y: np.ndarray, raw_shape) -> "_Sampler":
 
 
 def remap_decoded(decoded: dict, map_x: np.ndarray, map_y: np.ndarray,
-                  nearest: tuple = (), lookup=None) -> dict:
+                  nearest: tuple = (), lookup=None, add_reason: bool = True) -> dict:
     """Carry one camera's decoded maps from its raw grid onto the rectified grid.
 
     Parameters
@@ -171,12 +171,14 @@ def remap_decoded(decoded: dict, map_x: np.ndarray, map_y: np.ndarray,
         Names of further unsigned-integer arrays to resample nearest (labels, not images).
     lookup : optional
         :func:`rect_lookup` of these maps and this raw grid, when the caller keeps one.
+    add_reason : bool
+        Add a ``reason`` array (VALID / OUTSIDE_VIEW) when ``decoded`` has none (default);
+        False for a caller that remaps a camera's maps a few at a time.
 
     Returns
     -------
     rectified : dict
-        The same names on the (H, W) rectified grid, same dtypes; a ``reason`` array is
-        added (VALID / OUTSIDE_VIEW) when ``decoded`` has none.
+        The same names on the (H, W) rectified grid, same dtypes (and the added ``reason``).
     """
     map_x = np.asarray(map_x, np.float32)    # cv2's map type; float64 would only be cast back
     map_y = np.asarray(map_y, np.float32)
@@ -215,7 +217,7 @@ def remap_decoded(decoded: dict, map_x: np.ndarray, map_y: np.ndarray,
             out[name] = s.image(value)
         else:
             raise ValueError(f"decoded[{name!r}] has dtype {value.dtype}, which cannot be remapped")
-    if "reason" not in out:
+    if add_reason and "reason" not in out:
         out["reason"] = np.where(s.inside, reasons.VALID, reasons.OUTSIDE_VIEW).astype(np.uint8)
     return out
 
@@ -303,15 +305,18 @@ class _Sampler:
         my = np.asarray(map_y, np.float32)
         self.inside = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
         self._outside = ~self.inside
-        x = np.where(self.inside, mx, np.float32(0))
-        y = np.where(self.inside, my, np.float32(0))
-        # cv2's integer maps (int16 pairs) where the image allows, else int32 positions
-        # for numpy's gather
-        itype = np.int16 if max(h, w) < 2 ** 15 else np.int32
-        self.nearest_map = _xy_map(np.rint(x).astype(itype), np.rint(y).astype(itype), self._outside)
-        self.map_x, self.map_y = x, y                  # for the samples at a region's edge
+        # the maps as given (not copied): every use reads them where they are inside, or
+        # masks the outside afterwards (a band's bilinear corners mask it as they go)
+        self.map_x, self.map_y = mx, my
         self.shape = mx.shape
         self.raw_shape = (h, w)
+        if max(h, w) < 2 ** 15:
+            # cv2's integer maps (int16 pairs), rounded half to even as np.rint, in one pass
+            self.nearest_map = cv2.convertMaps(mx, my, cv2.CV_16SC2, nninterpolation=True)[0]
+            self.nearest_map[self._outside] = -1
+        else:                   # beyond cv2.remap's reach: int32 positions for numpy's gather
+            self.nearest_map = _xy_map(*(np.rint(np.where(self.inside, m, np.float32(0))).astype(np.int32)
+                                         for m in (mx, my)), self._outside)
 
     def _parts(self, r0: int, r1: int) -> tuple:
         """(corners, weights) of the bilinear samples of rect rows [r0, r1).
@@ -324,7 +329,9 @@ class _Sampler:
         outside the raw image they point at pixel (0, 0) and the caller masks the result.
         """
         h, w = self.raw_shape
-        x, y = self.map_x[r0:r1], self.map_y[r0:r1]
+        inside = self.inside[r0:r1]
+        x = np.where(inside, self.map_x[r0:r1], np.float32(0))
+        y = np.where(inside, self.map_y[r0:r1], np.float32(0))
         # x, y >= 0 here; the last column/row is clipped so that x0 + 1 exists
         x0 = np.minimum(np.floor(x), np.float32(w - 2))
         y0 = np.minimum(np.floor(y), np.float32(h - 2))
@@ -345,6 +352,8 @@ class _Sampler:
         arrays = [np.asarray(a) for a in imgs]
         planes = [np.ascontiguousarray(pl, dtype=np.float32)
                   for a in arrays for pl in a.reshape((-1,) + a.shape[-2:])]
+        if not planes:          # nothing to blend: no band weights to build
+            return []
         outs = [np.zeros(self.shape, np.float32) for _ in planes]
         for r0 in range(0, self.shape[0], _BAND_ROWS):
             r1 = min(r0 + _BAND_ROWS, self.shape[0])

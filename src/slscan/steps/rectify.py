@@ -22,7 +22,9 @@ STAGE = "rectify"
 # what the later stages read on the rectified grid: the labels and coordinates the matchers
 # need, the reasons, and the white frame (the points' gray level). The contrast and the row
 # code's own reasons are read by no later stage: they stay on the raw grid (decode.zarr).
-CARRIED = ("col_index", "row_index", "col_coord", "row_coord", "reason", "white")
+# A task remaps them a group at a time (the coordinates together: one set of bilinear weights).
+REMAP_GROUPS = (("col_index",), ("row_index",), ("col_coord", "row_coord"), ("reason",), ("white",))
+CARRIED = tuple(name for group in REMAP_GROUPS for name in group)
 
 
 # (calibrate store, its digest, camera) -> (map_x, map_y, rect_lookup): built once per camera
@@ -52,16 +54,20 @@ def _rectify_camera(item, decode, calibrate, ingest, tmp_store, with_frames):
     dec = zarr.open_group(decode, mode="r")
     cal = zarr.open_group(calibrate, mode="r")
     out = task_output(tmp_store)
-    maps = {name: dec[f"{cam}/{name}"][index] for name in CARRIED}
-    mx, my, lookup = _lookup(cal, calibrate, cam, maps["reason"].shape)
-    rect = remap_decoded(maps, mx, my, lookup=lookup)
-    del maps
-    for name in CARRIED:
-        out[f"{cam}/{name}"][index] = rect[name]
-    # this camera's half of the pose's epipolar check, while its labels are at hand (the
-    # other maps dropped first: the check's temporaries would add to the task's peak)
-    labels = {k: rect[k] for k in CHECKED_MAPS}
-    del rect
+    mx, my, lookup = _lookup(cal, calibrate, cam, dec[f"{cam}/reason"].shape[1:])
+    # a group of maps at a time, read, remapped, written and dropped (the task's peak: one
+    # group's maps, not all of them twice); the coordinates go together, their bilinear
+    # weights built once for both. The labels stay for the check.
+    labels = {}
+    for group in REMAP_GROUPS:
+        rect = remap_decoded({name: dec[f"{cam}/{name}"][index] for name in group}, mx, my,
+                             lookup=lookup, add_reason=False)
+        for name in group:
+            out[f"{cam}/{name}"][index] = rect[name]
+            if name in CHECKED_MAPS:
+                labels[name] = rect[name]
+        del rect
+    # this camera's half of the pose's epipolar check, while its labels are at hand
     if with_frames:
         ing = zarr.open_group(ingest, mode="r")
         out[f"{cam}/frames"][index] = remap_stack(ing[f"{cam}/frames"][index], mx, my)
