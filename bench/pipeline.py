@@ -126,8 +126,9 @@ def worker(archive: Path, results: Path) -> dict:
                          "calibrate": s["calibrate"]}, {"store": s["triangulate"], "clouds": results / "clouds"},
                         cfg["triangulate"]),
     }
-    from slscan.parallel import reuse_freed_memory
+    from slscan.parallel import one_opencv_thread, reuse_freed_memory
     reuse_freed_memory()             # as stage_main does in each stage's own process
+    one_opencv_thread()
     times, cpu = {}, {}
     for stage in STAGES:
         mod = importlib.import_module(f"slscan.steps.{stage}")
@@ -138,6 +139,25 @@ def worker(archive: Path, results: Path) -> dict:
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return {"seconds": times, "cpu_seconds": cpu, "cpu_system_s": usage.ru_stime,
             "peak_rss_gb": usage.ru_maxrss / 2 ** 20}
+
+
+def through_snakemake(archive: Path, results: Path) -> dict:
+    """The DAG as ``slscan run`` runs it, up to the per-pose PLYs: every stage a snakemake job
+    in its own process (its start, imports and input digests included). Seconds per job, from
+    the rules' ``benchmark:`` files."""
+    from argparse import Namespace
+    from slscan.archive import archive_name
+    from slscan.cli import _snakemake_cmd
+    shutil.rmtree(results, ignore_errors=True)
+    work = results / archive_name(archive)
+    a = Namespace(archives=[str(archive)], results=str(results), config=None, cores=2,
+                  mode="precise", scheduler=None, dry_run=False, forceall=True)
+    r = subprocess.run(_snakemake_cmd(a, [str(work / "work" / "triangulate.zarr")]),
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(r.stderr[-3000:])
+    return {st: float((work / "benchmarks" / f"{st}.tsv").read_text().splitlines()[1].split("\t")[0])
+            for st in STAGES}
 
 
 def main():
@@ -171,6 +191,8 @@ def main():
                 runs[n] = run
             print(f"{n} pose(s), run {rep + 1}: {total:.1f} s in all ({run['cpu_system_s']:.1f} s of it "
                   f"system CPU), peak {run['peak_rss_gb']:.2f} GB", flush=True)
+    # once per pose count: what a user waits for, each stage in a process of its own
+    jobs = {n: through_snakemake(archives[n], WORK / f"pipeline-x{n}-snakemake") for n in a.poses}
     rows = [[st] + [runs[n]["seconds"][st] / n for n in a.poses] for st in STAGES]
     per_pose_png = {n: sum(runs[n]["seconds"].values()) / n for n in a.poses}
     per_pose_zarr = {n: sum(v for k, v in runs[n]["seconds"].items() if k != "ingest") / n for n in a.poses}
@@ -185,11 +207,21 @@ def main():
     print("\nCPU seconds per pose by stage (all threads; wall / CPU near 0.5 = both cores busy)")
     print(table([[st] + [runs[n]["cpu_seconds"][st] / n for n in a.poses] for st in STAGES],
                 ["stage"] + [f"{n} pose(s)" for n in a.poses]))
+    smk_zarr = {n: sum(v for k, v in jobs[n].items() if k != "ingest") / n for n in a.poses}
+    smk_png = {n: sum(jobs[n].values()) / n for n in a.poses}
+    print("\nThrough snakemake (slscan run's DAG up to the PLYs, one run): seconds per pose by job, "
+          "each stage's process start, imports and input digests included")
+    print(table([[st] + [jobs[n][st] / n for n in a.poses] for st in STAGES]
+                + [["from zarr (per pose)"] + [smk_zarr[n] for n in a.poses],
+                   ["from PNG (per pose)"] + [smk_png[n] for n in a.poses]],
+                ["job"] + [f"{n} pose(s)" for n in a.poses]))
     print(f"load average during the runs: {os.getloadavg()[0]:.1f} (1 min, {os.cpu_count()} cores)")
     print(f"scaling: per-pose time from zarr varies by {100 * spread:.0f} % over {a.poses} poses")
     write_json("pipeline", {"size": [a.width, a.height], "runs": runs, "per_pose_from_zarr_s": per_pose_zarr,
                             "per_pose_from_png_s": per_pose_png, "scaling_spread": spread,
                             "total_s_every_run": totals,
+                            "snakemake_job_s": jobs, "snakemake_per_pose_from_zarr_s": smk_zarr,
+                            "snakemake_per_pose_from_png_s": smk_png,
                             "load_average_1min": os.getloadavg()[0]})
 
 

@@ -29,3 +29,17 @@ def test_threads_per_task_share_the_idle_cores():
     assert [threads_per_task(n, 2) for n in (1, 2, 8)] == [2, 1, 1]
     assert [threads_per_task(n, 8) for n in (1, 2, 3, 16)] == [8, 4, 2, 1]
     assert threads_per_task(0, 2) == 2
+
+
+STAGE_PROBE = """
+import cv2
+cv2.setNumThreads(4)
+from slscan.steps.runner import stage_main
+stage_main("probe", lambda i, o, p: print("opencv threads", cv2.getNumThreads()), [], [], argv=[])
+"""
+
+
+def test_stage_processes_run_opencv_on_one_thread():
+    # the stage's tasks fill the cores; process-wide, so in a process of its own
+    out = subprocess.run([sys.executable, "-c", STAGE_PROBE], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["opencv", "threads", "1"]

@@ -303,3 +303,9 @@ def test_nearest_remap_rounds_half_to_even_and_marks_the_outside():
     ys = np.rint(np.where(inside, my, 0)).astype(int)
     np.testing.assert_array_equal(out, np.where(inside, labels[ys, xs], -1))
     assert (mx % 1 == 0.5).sum() > 1000 and (~inside).sum() > 100
+
+
+def test_rectify_stage_remaps_every_carried_map_once():
+    from slscan.steps.rectify import CARRIED, REMAP_GROUPS
+    names = [name for group in REMAP_GROUPS for name in group]
+    assert sorted(names) == sorted(CARRIED) and len(set(names)) == len(names)

@@ -49,6 +49,20 @@ def reuse_freed_memory() -> None:
     mallopt(M_TOP_PAD, 64 << 20)
 
 
+def one_opencv_thread() -> None:
+    """Turn OpenCV's own thread pool off in a stage's process.
+
+    A stage's dask tasks, and the threads a lone task starts itself
+    (:func:`threads_per_task`), already fill the cores. OpenCV would split each call again
+    over its own pool and synchronise it per call: rectify's remaps, 32 rows at a time, took
+    ~40 % more CPU time on two threads than on one, for no shorter wall time even beside an
+    idle core (the rectify stage of 8 paper-size poses: ~8 % less CPU time, ~6 % less wall
+    time with one thread). Process-wide, so only a stage's own process calls it.
+    """
+    import cv2
+    cv2.setNumThreads(1)
+
+
 def _no_numpy_huge_pages() -> None:
     # numpy's switch for what NUMPY_MADVISE_HUGEPAGE=0 does at import
     try:

@@ -22,9 +22,10 @@ STAGE = "rectify"
 # what the later stages read on the rectified grid: the labels and coordinates the matchers
 # need, the reasons, and the white frame (the points' gray level). The contrast and the row
 # code's own reasons are read by no later stage: they stay on the raw grid (decode.zarr).
-# A task remaps them a group at a time (the coordinates together: one set of bilinear weights).
-REMAP_GROUPS = (("col_index",), ("row_index",), ("col_coord", "row_coord"), ("reason",), ("white",))
-CARRIED = tuple(name for group in REMAP_GROUPS for name in group)
+CARRIED = ("col_index", "row_index", "col_coord", "row_coord", "reason", "white")
+# A task remaps them a group at a time: the coordinates first and together (one set of
+# bilinear weights, and the largest group: the labels the check keeps are not yet at hand).
+REMAP_GROUPS = (("col_coord", "row_coord"), ("col_index",), ("row_index",), ("reason",), ("white",))
 
 
 # (calibrate store, its digest, camera) -> (map_x, map_y, rect_lookup): built once per camera
