@@ -13,7 +13,12 @@ parameters and precise mode. Figures:
 * peak memory (max RSS of the process; target <= 6 GB);
 * time per pose for 1, 2, 4, 8 poses (target: within 15 % of each other);
 * CPU seconds per stage (all threads), since on a shared machine the wall clock also counts
-  other people's work.
+  other people's work;
+* the same DAG through snakemake as ``slscan run`` runs it, up to the PLYs, once per pose
+  count: every stage a job in its own process, seconds per job from the rules'
+  ``benchmark:`` files. This is what a user waits for: each job also pays its process start
+  and imports (~0.4-0.7 s, most of it zarr, dask and numpy) and its stores' opening, about
+  a second a job in all, once per archive, so a lone pose pays it in full.
 
 What the profiles of each stage showed (cProfile at paper resolution), and what was done:
 store writes/reads were zstd-3 + bitshuffle (now lz4 through blosc, byte shuffle for
@@ -69,7 +74,19 @@ grids were 54 of the store's 59 MB a pose, and merge reads the PLYs); it gathere
 with fancy indexing and filled the PLY's vertices a column at a time (now np.take and two
 (n, 3) copies: 42 -> 19 ms a band); the epipolar check's code summary sorted every valid
 pixel (now the codes' runs along the rows, ~5x fewer, with the same integer sums: about half
-the time).
+the time). Then: OpenCV split every call of a task again over its own pool of threads, on
+cores the tasks already filled (rectify's remaps, 32 rows at a time: ~40 % more CPU for no
+shorter wall time; now one OpenCV thread in a stage's process); the rect -> raw lookup kept a
+masked copy of both maps beside them and rounded its nearest-pixel map in numpy (now the
+maps as given, masked per band, and cv2.convertMaps), and calibrate's check, which remaps
+labels only, built bilinear weights for no float map (~0.05 s a camera; calibrate with one
+pose ~0.6 -> ~0.4 s); rectify read all of a camera's maps and then remapped them, holding
+both (now a group at a time: a lone pose's peak ~1.13 -> ~0.85 GB). What is left of a lone
+pose's extra time is not the first touch of memory (a second pass in the same process, its
+heap already grown, is no faster) but the work two poses or more share or overlap: a lone
+pose's serial parts (decode's frames read and maps written, triangulate's PLY written, ~0.27 s
+for 98 MB into fresh page cache) leave a core idle, and each camera's lookup, calibrate's check
+and each stage's setting-up are paid by one pose.
 
 Usage: python bench/pipeline.py [--poses 1 2 4 8] [--width 3856 --height 2764] [--repeat 3]
 Writes bench/out/pipeline.json.
