@@ -68,10 +68,10 @@ def _rectify_camera(item, decode, calibrate, ingest, tmp_store, with_frames):
             if name in CHECKED_MAPS:
                 labels[name] = rect[name]
         del rect
-    # this camera's half of the pose's epipolar check, while its labels are at hand
     if with_frames:
         ing = zarr.open_group(ingest, mode="r")
         out[f"{cam}/frames"][index] = remap_stack(ing[f"{cam}/frames"][index], mx, my)
+    # this camera's half of the pose's epipolar check, while its labels are at hand
     return code_summary(labels)
 
 
