@@ -143,9 +143,8 @@ def worker(archive: Path, results: Path) -> dict:
                          "calibrate": s["calibrate"]}, {"store": s["triangulate"], "clouds": results / "clouds"},
                         cfg["triangulate"]),
     }
-    from slscan.parallel import one_opencv_thread, reuse_freed_memory
-    reuse_freed_memory()             # as stage_main does in each stage's own process
-    one_opencv_thread()
+    from slscan.parallel import stage_process_settings
+    stage_process_settings()         # as stage_main does in each stage's own process
     times, cpu = {}, {}
     for stage in STAGES:
         mod = importlib.import_module(f"slscan.steps.{stage}")

@@ -49,6 +49,14 @@ def reuse_freed_memory() -> None:
     mallopt(M_TOP_PAD, 64 << 20)
 
 
+def stage_process_settings() -> None:
+    """What a stage's own process sets before it runs (``steps.runner.stage_main``, and the
+    pipeline bench's worker, which calls the stage functions as stage processes run them):
+    :func:`reuse_freed_memory` and :func:`one_opencv_thread`. Process-wide."""
+    reuse_freed_memory()
+    one_opencv_thread()
+
+
 def one_opencv_thread() -> None:
     """Turn OpenCV's own thread pool off in a stage's process.
 

@@ -223,12 +223,11 @@ def output_store(path, stage: str, params: dict | None = None, inputs: dict | No
         for k, p in (inputs or {}).items():
             recorded_inputs[k] = {"path": Path(p).name, "digest": input_digest(p)}
         # the digest leaves the root zarr.json out, so it can go in with the rest: one write
-        # (update_attributes; attrs.update() would write zarr.json once per key)
-        root.update_attributes(jsonable({
+        writer.set_attrs(**{
             "format": STORE_FORMAT, "stage": stage, "version": __version__,
             "parameters": params or {}, "inputs": recorded_inputs, **(attrs or {}),
             "content_digest": content_digest(tmp),
-        }))
+        })
         if path.exists():
             shutil.rmtree(path)
         os.replace(tmp, path)

@@ -12,7 +12,7 @@ from pathlib import Path
 import yaml
 
 from ..errors import SlscanError
-from ..parallel import one_opencv_thread, reuse_freed_memory
+from ..parallel import stage_process_settings
 
 log = logging.getLogger("slscan")
 
@@ -84,8 +84,7 @@ def stage_main(name: str, run, inputs, outputs, smk=None, doc: str = "", argv=No
         handlers.append(logging.FileHandler(logfile, mode="w"))
     logging.basicConfig(level=logging.INFO, format=f"%(levelname)s {name}: %(message)s",
                         handlers=handlers, force=True)
-    reuse_freed_memory()
-    one_opencv_thread()
+    stage_process_settings()
     try:
         run(ins, outs, params)
     except SlscanError as e:
