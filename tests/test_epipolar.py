@@ -10,7 +10,7 @@ F, CX, CY = 420.0, 159.5, 119.5
 BASELINE = 100.0
 
 
-def _decoded_pair(row_codes=True):
+def _decoded_pair(row_codes=True, rounding=None):
     """Rectified decoded maps of a tilted plane lit by a projector between the cameras.
 
     Ideal rectified cameras (focal F, one principal point), the right one BASELINE mm to the
@@ -22,7 +22,9 @@ def _decoded_pair(row_codes=True):
     pk = np.array([[700.0, 0, 427], [0, 700.0, 240], [0, 0, 1]])
     proj_centre = np.array([BASELINE / 2, -20.0, 0.0])
     maps = []
-    for centre in (np.zeros(3), np.array([BASELINE, 0.0, 0.0])):
+    for k, centre in enumerate((np.zeros(3), np.array([BASELINE, 0.0, 0.0]))):
+        if rounding is not None:
+            ray = np.stack([(x - CX) / F, (y + rounding[k] - CY) / F, np.ones_like(x)], -1)
         s = (d - n @ centre) / (ray @ n)
         p = centre + ray * s[..., None] - proj_centre
         uv = p @ pk.T
@@ -44,7 +46,27 @@ def test_consistent_pair_is_ok():
     assert check["disparity_sign"] == 1 and check["positive_fraction"] > 0.99
     # disparity f * b / Z at Z ~ 600 mm
     assert 55 < check["median_disparity_px"] < 85
-    assert check["threshold_px"] == 0.5         # 4-px row stripes are ~2.5 px tall here
+    assert check["threshold_px"] == 1.0         # 4-px row stripes are ~2.5 px tall here
+
+
+def test_labels_rounded_to_the_nearest_pixel_pass():
+    """Nearest-pixel labels move each camera's stripe borders by up to half a pixel, much the
+    same along a border: a correct rig then scores a few tenths of a pixel, and must pass."""
+    rng = np.random.default_rng(0)
+
+    def rounding():
+        # offsets in [-0.5, 0.5) px, constant over 40 x 8 px patches (a border rounds alike
+        # until its raw position crosses a pixel row)
+        r = np.repeat(rng.uniform(-0.5, 0.5, (H // 8 + 1, W // 40)), 40, axis=1)
+        return np.repeat(r, 8, axis=0)[:H]
+
+    left, right = _decoded_pair(rounding=(rounding(), rounding()))
+    check = epipolar_check(left, right)
+    assert 0.25 < check["rms_row_px"] < 0.6
+    # the tolerance keeps a margin over this floor (half a pixel did not: real rigs with
+    # their true calibration scored up to 0.58 px and failed)
+    assert check["ok"], check["verdict"]
+    assert check["threshold_px"] >= 1.5 * check["rms_row_px"]
 
 
 def test_rows_off_by_two_pixels():

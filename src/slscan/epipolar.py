@@ -6,14 +6,19 @@ its centroid row must agree between left and right, and its centroid column must
 further right in the left image (x_left - x_right > 0 for a point in front of the rig).
 
 How sure the centroid comparison is depends on the size of the blocks. Neighbouring codes
-are grouped until a block is at least :data:`MIN_BLOCK_PX` rectified px tall and wide, so
-that quantised block borders (+-0.5 px each) move a centroid by ~0.1 px at most. The rows
-are then said to differ when their RMS difference exceeds ``max(ROW_TOL_PX,
-ROW_TOL_FRACTION * row stripe height)``: half a pixel, or a tenth of one row stripe as the
-camera sees it, whichever is larger. A tenth of a stripe is where the match starts to lose
-pixels at every stripe border to row-code mismatches; half a pixel is 5x the centroid
-precision, so a good rig passes and a calibration from another set-up (rows off by
-pixels) does not.
+are grouped until a block is at least :data:`MIN_BLOCK_PX` rectified px tall and wide. The
+labels reach the rectified grid by nearest pixel, so each border of a block is rounded by up
+to half a pixel in each camera, and along a row boundary, which runs nearly along the
+rectified rows, the rounding is much the same all across the block: averaging over its width
+does not shrink it. Two rounded borders per camera and two cameras make ~0.3 px RMS (the
+simulated rigs with their true calibration score 0.3-0.6 px). The rows are said to differ
+when their RMS difference exceeds ``max(ROW_TOL_PX, ROW_TOL_FRACTION * row stripe height)``:
+one pixel, or a tenth of one row stripe as the camera sees it, whichever is larger. One pixel
+is the fine match's own allowance for rows that disagree (``row_err_px``) and ~3x that floor,
+so a good rig passes and a calibration from another set-up (rows off by pixels) does not; a
+tenth of a stripe is where the match starts to lose pixels at every stripe border to
+row-code mismatches. How well the rows agree to a fraction of that, self-calibration
+measures from sub-pixel correspondences (:mod:`slscan.selfcal`).
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import numpy as np
 #: group codes until a block spans at least this many rectified pixels each way
 MIN_BLOCK_PX = 8
 #: rows differ when their RMS difference exceeds max(ROW_TOL_PX, ROW_TOL_FRACTION * block height)
-ROW_TOL_PX = 0.5
+ROW_TOL_PX = 1.0
 ROW_TOL_FRACTION = 0.1
 #: fewest blocks seen by both cameras for a verdict
 MIN_CODES = 20

@@ -39,7 +39,7 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 
-from .epipolar import CHECKED_MAPS, ROW_TOL_PX, code_summary, compare_codes
+from .epipolar import CHECKED_MAPS, code_summary, compare_codes
 from .rectify import rect_lookup, rectification, rectify_maps, remap_decoded
 
 log = logging.getLogger("slscan")
@@ -61,6 +61,9 @@ OUTLIER_SIGMAS = 4.0
 MIN_OUTLIER_PX = 0.25
 #: the row measure leaves out pairs this far off the median (like the epipolar check)
 ROW_OUTLIER_PX = 5.0
+#: rows of sub-pixel pairs that agree to this (px RMS) need no refinement: the pairs are
+#: far more precise than the epipolar check's rounded labels (slscan.epipolar.ROW_TOL_PX)
+PAIR_ROW_TOL_PX = 0.5
 #: intrinsics are inconsistent when the essential fit's median residual exceeds the
 #: fundamental fit's by this factor and this many px
 E_OVER_F_FACTOR = 1.5
@@ -332,7 +335,7 @@ def refine_extrinsics(calib: dict, pts_left, pts_right, intrinsics: str = "keep"
         'keep': K1 D1 K2 D2 unchanged. 'auto': the distortion and principal-point tests of
         the module docstring may drop the distortion and move cx1, cx2.
     force : bool
-        Refine even when the rectified rows already agree (to ``ROW_TOL_PX``).
+        Refine even when the rectified rows already agree (to :data:`PAIR_ROW_TOL_PX`).
 
     Returns
     -------
@@ -365,9 +368,9 @@ def refine_extrinsics(calib: dict, pts_left, pts_right, intrinsics: str = "keep"
         report["reason"] = (f"only {len(pl)} stereo correspondences (need {MIN_POINTS}): the "
                             "calibration is left as it is")
         return calib, report
-    if not force and before["rms_px"] <= ROW_TOL_PX:
+    if not force and before["rms_px"] <= PAIR_ROW_TOL_PX:
         report.update(status="not needed", reason=f"rectified rows already agree to "
-                      f"{before['rms_px']:.3f} px RMS (tolerance {ROW_TOL_PX} px)")
+                      f"{before['rms_px']:.3f} px RMS (tolerance {PAIR_ROW_TOL_PX} px)")
         return calib, report
 
     K1, K2 = np.asarray(calib["K1"], np.float64), np.asarray(calib["K2"], np.float64)
