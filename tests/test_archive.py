@@ -63,6 +63,23 @@ def test_non_image_file(arch):
     _one(archive_problems(arch), "not a readable image")
 
 
+def test_hidden_files_of_a_mac_copy_are_ignored(arch):
+    """.DS_Store and AppleDouble ``._*`` files (a copy made on macOS) are not frames, views or
+    poses; a file the user put there still is a problem."""
+    appledouble = b"\x00\x05\x16\x07" + bytes(60)          # not an image
+    for folder in ("", "poses", "poses/pose00", "poses/pose00/left", "calib/left"):
+        (arch / folder / ".DS_Store").write_bytes(bytes(16))
+    (arch / "poses/pose00/left/._000.png").write_bytes(appledouble)
+    (arch / "calib/left/._v00.png").write_bytes(appledouble)
+    (arch / "poses/.Trashes").mkdir()
+    assert archive_problems(arch) == []
+    a = open_archive(arch)
+    assert a.poses == ["pose00", "pose01"] and list(a.calib_views["left"]) == ["v00"]
+    assert len(a.frame_paths("pose00", "left")) == 30
+    (arch / "poses/pose00/left/notes.txt").write_text("exposure 20 ms")
+    _one(archive_problems(arch), "notes.txt: not a frame")
+
+
 def test_16bit_and_colour_frames_accepted(tmp_path):
     p16 = tmp_path / "a.png"
     cv2.imwrite(str(p16), (np.arange(64 * 48).reshape(48, 64) * 20).astype(np.uint16))

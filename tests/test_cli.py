@@ -52,6 +52,18 @@ def test_user_error_is_one_line_without_traceback(tmp_path):
     assert r.stderr.strip().count("\n") == 0 and "no such archive" in r.stderr
 
 
+def test_simulate_with_a_scene_that_cannot_be_rendered_is_one_line(tmp_path):
+    scene = tmp_path / "big_board.yaml"
+    scene.write_text("width: 160\nheight: 120\nposes: 1\nboard_views: 1\n"
+                     "board: {inner_corners: [9, 6], square_mm: 60.0}\n")
+    r = subprocess.run([sys.executable, "-m", "slscan.cli", "simulate", "--scene", str(scene),
+                        "--out", str(tmp_path / "a")], capture_output=True, text=True)
+    assert r.returncode == 1
+    assert "Traceback" not in r.stderr
+    assert r.stderr.strip().count("\n") == 0 and "too big for the field" in r.stderr
+    assert not (tmp_path / "a").exists()
+
+
 def test_config_defaults_and_errors(tmp_path):
     cfg = load_config()
     assert cfg["mode"] == "precise" and cfg["fill"]["lanczos_a"] == 2

@@ -248,7 +248,9 @@ def test_sixteen_bit_and_fewer_bits(tmp_path):
 
 
 def test_failed_simulation_leaves_nothing(tmp_path):
-    with pytest.raises(ValueError, match="too big"):
+    # the scene's board does not fit the field: the user's to change, so a SlscanError (one
+    # line from the command, no traceback)
+    with pytest.raises(SlscanError, match="too big"):
         simulate(tmp_path / "a", {"width": 160, "height": 120, "poses": 1, "board_views": 1,
                                   "board": {"inner_corners": [9, 6], "square_mm": 60.0}})
     assert list(tmp_path.iterdir()) == []

@@ -60,17 +60,29 @@ class Archive:
         return _frames(self.root / "poses" / pose / camera)
 
 
+def _entries(folder: Path) -> list:
+    """What a folder of an archive holds, hidden entries left out: a copy made on macOS adds
+    .DS_Store and AppleDouble ``._000.png`` files that are not the user's data."""
+    return [p for p in folder.iterdir() if not p.name.startswith(".")]
+
+
+def _pose_folders(poses_dir: Path) -> list:
+    if not poses_dir.is_dir():
+        return []
+    return sorted((p for p in _entries(poses_dir) if p.is_dir()), key=lambda p: _natural_key(p.name))
+
+
 def _frames(folder: Path) -> list:
     if not folder.is_dir():
         return []
-    files = [p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.stem.isdigit()]
+    files = [p for p in _entries(folder) if p.suffix.lower() in IMAGE_SUFFIXES and p.stem.isdigit()]
     return sorted(files, key=lambda p: int(p.stem))
 
 
 def _views(folder: Path) -> dict:
     if not folder.is_dir():
         return {}
-    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
+    files = [p for p in _entries(folder) if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
     return {p.stem: p for p in sorted(files, key=lambda p: _natural_key(p.stem))}
 
 
@@ -95,9 +107,7 @@ def open_archive(path, extract_to=None) -> Archive:
         raise SlscanError(f"{path}: not an archive (expected a folder, .zip or .tar)")
     rig = load_rig(root / "rig.yaml")
     pset = pattern_set(rig)
-    poses_dir = root / "poses"
-    poses = sorted((p.name for p in poses_dir.iterdir() if p.is_dir()), key=_natural_key) \
-        if poses_dir.is_dir() else []
+    poses = [p.name for p in _pose_folders(root / "poses")]
     calib_file = root / "calib" / "calibration.yml"
     return Archive(root=root, name=archive_name(path), rig=rig, pset=pset, poses=poses,
                    calib_views={c: _views(root / "calib" / c) for c in CAMERAS},
@@ -262,8 +272,7 @@ def _folder_problems(root: Path, read_images: bool) -> list:
     n_seq = len(pset.sequence)
     problems += _calib_problems(root, rig, read_images)
     poses_dir = root / "poses"
-    poses = sorted((p for p in poses_dir.iterdir() if p.is_dir()), key=lambda p: _natural_key(p.name)) \
-        if poses_dir.is_dir() else []
+    poses = _pose_folders(poses_dir)
     if not poses:
         problems.append(f"{poses_dir}: no pose folders")
     sizes = {}
@@ -274,7 +283,7 @@ def _folder_problems(root: Path, read_images: bool) -> list:
                 problems.append(f"{folder}: camera folder missing (pose {pose.name})")
                 continue
             files = _frames(folder)
-            stray = [p.name for p in folder.iterdir() if p not in files]
+            stray = [p.name for p in _entries(folder) if p not in files]
             for s in stray:
                 problems.append(f"{folder / s}: not a frame (expected NNN.png); pose {pose.name}, {cam} camera")
             numbers = [int(p.stem) for p in files]

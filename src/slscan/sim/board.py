@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import SlscanError
 from .rig import in_image, left_to_right, pixel_rays, rigid, rotation, transform
 from .sensor import expose
 
@@ -195,7 +196,9 @@ def board_poses(geom: dict, n: int, inner_corners, square_mm: float, rng: np.ran
         if ok:
             out.append(M)
     if len(out) < n:
-        raise ValueError(f"found only {len(out)} of {n} board poses that both cameras see whole: "
-                         f"the board ({cols} x {rows} inner corners, {square_mm} mm) is too big "
-                         f"for the field")
+        # the scene's choice (board, working distance, baseline), so the user's to change
+        raise SlscanError(f"found only {len(out)} of {n} board poses that both cameras see whole: "
+                          f"the board ({cols} x {rows} inner corners, {square_mm} mm) is too big "
+                          f"for the field; make the scene's board smaller (board: square_mm) or "
+                          f"its working_distance longer")
     return out
