@@ -195,6 +195,24 @@ def test_opencv_pattern_set():
     assert d["quality"]["x"]["stripes"] == 1280
 
 
+def test_stripes_narrower_than_a_projector_pixel_are_noted():
+    from slscan.decode import _Plan
+    notes = " ".join(_Plan(make_pattern_set(854, 480, 10, 10)).notes)
+    assert "x: stripes of 0.834 projector px are narrower than a projector pixel" in notes
+    assert "y: stripes of 0.469" in notes
+    assert "narrower" not in " ".join(_Plan(OPENCV).notes)      # 1 px stripes: fine
+    assert _Plan(PAPER).notes == []
+
+
+def test_the_stage_says_each_decoding_note_once():
+    from slscan.steps.decode import decode_notes
+    q = {"quality": {"notes": ["no row code: ...", "no white frame: ..."]}}
+    summaries = [{"pose": "p0", "left": q, "right": q},
+                 {"pose": "p1", "left": {"quality": {"notes": ["no white frame: ...", "x: ..."]}},
+                  "right": {"failed": True, "quality": None}}]
+    assert decode_notes(summaries) == ["no row code: ...", "no white frame: ...", "x: ..."]
+
+
 def test_uint16_frames_match_uint8():
     view = _view(PAPER, dtype=np.uint16)
     d = decode(view["frames"], PAPER)

@@ -83,6 +83,25 @@ def test_refuses_too_few_points():
     assert out is bad
 
 
+def test_without_row_codes_says_why_the_images_cannot_tell():
+    """No row code: neither the epipolar check nor the pairs exist; the report says so
+    instead of 'only 0 stereo correspondences'."""
+    true = _rig()
+    rng = np.random.default_rng(0)
+    col = np.tile((np.arange(W) // 5).astype(np.int16), (H, 1))
+
+    def maps():
+        return {"col_index": col, "row_index": np.full((H, W), -1, np.int16),
+                "col_coord": (col * 5.0 + rng.uniform(0, 5, (H, W))).astype(np.float32),
+                "row_coord": np.full((H, W), np.nan, np.float32),
+                "reason": np.zeros((H, W), np.uint8)}
+
+    pset = make_pattern_set(bits_y=0, sequence=["white", "black"] + [f"x{k}{i}" for k in range(6, -1, -1) for i in ("", "i")])
+    out, rep = selfcal.refine_if_needed(true, [(maps(), maps())], pset)
+    assert out is true and rep["status"] == "refused"
+    assert "no row code" in rep["reason"] and "0 stereo correspondences" not in rep["reason"]
+
+
 def test_refuses_implausible_change():
     true = _rig()
     pl, pr = _pairs(true)

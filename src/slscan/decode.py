@@ -315,6 +315,13 @@ class _Plan:
             self.edge_bits[ax] = edge_bits
             n_inv = int(np.count_nonzero(self.inv[ax] >= 0))
             self.mode[ax] = MODE_INVERSE if n_inv == bits else MODE_THRESHOLD if n_inv == 0 else MODE_MIXED
+            px = pset.stripe_px(ax)
+            if px < 1.0 - 1e-9:
+                self.notes.append(
+                    f"{ax}: stripes of {px:.3g} projector px are narrower than a projector pixel: "
+                    f"no projector shows the finest pattern faithfully, so most of its pixels "
+                    f"will not decode (OpenCV's layout codes 2**bits_{ax} >= the "
+                    f"{'width' if ax == 'x' else 'height'} with stripe_px_{ax}: 1)")
             if self.mode[ax] != MODE_INVERSE:
                 self.notes.append(f"{ax}: {self.mode[ax]}: bits without inverse are read against "
                                   f"(white + black) / 2")

@@ -106,6 +106,8 @@ def stereo_correspondences(left: dict, right: dict, pset, cell_px=None) -> tuple
         for k in ("col_coord", "row_coord", "reason"):
             if k not in d:
                 raise ValueError(f"{name} decoded maps lack {k!r}")
+    if not all(np.isfinite(d["row_coord"]).any() for d in maps):   # no row code: no pairs
+        return np.empty((0, 2)), np.empty((0, 2))
     if cell_px is None:
         du = np.nanmedian(np.concatenate([np.abs(np.diff(d["col_coord"], axis=1)).ravel() for d in maps]))
         dv = np.nanmedian(np.concatenate([np.abs(np.diff(d["row_coord"], axis=0)).ravel() for d in maps]))
@@ -517,8 +519,13 @@ def refine_if_needed(calib: dict, decoded_poses, pset, mode: str = "auto", recti
     refined, rep = refine_extrinsics(base, pl, pr, intrinsics="auto", force=True)
     report["refinement"] = rep
     if rep["status"] != "refined":
-        report.update(status="refused", reason=rep["reason"])
-        log.warning("calibration not refined: %s", rep["reason"])
+        reason = rep["reason"]
+        if len(pl) == 0 and before and all(c["verdict"].startswith("cannot check") for c in before):
+            # e.g. no row code: say why the images cannot tell, not that 0 pairs are too few
+            reason = (f"the images cannot test the calibration ({before[0]['verdict']}); "
+                      "self-calibration needs the same: the calibration is used as it is")
+        report.update(status="refused", reason=reason)
+        log.warning("calibration not refined: %s", reason)
         return calib, report
     after = _checks(refined, decoded_poses)
     report["check_after"] = [_summary(c) for c in after]

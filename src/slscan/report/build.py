@@ -182,9 +182,14 @@ def build_report(stores: dict, archive, out_dir: Path, results_dir: Path) -> Pat
     poses = ing.attrs["poses"]
     failed = st["decode"].attrs.get("failed_poses") or {}
     truth, truth_dir = open_truth(archive)
-    sections = [("summary", "Summary", f"<p>slscan {esc(__version__)}; archive <b>{esc(name)}</b>; "
-                 f"{len(poses)} poses; matching mode <b>{esc(st['fine'].attrs.get('mode'))}</b>; "
-                 f"{len(failed)} failed pose(s).</p>")]
+    summary = (f"<p>slscan {esc(__version__)}; archive <b>{esc(name)}</b>; "
+               f"{len(poses)} poses; matching mode <b>{esc(st['fine'].attrs.get('mode'))}</b>; "
+               f"{len(failed)} failed pose(s).</p>")
+    notes = st["decode"].attrs.get("decode_notes") or []
+    if notes:
+        summary += ("<p class=bad>Decoding made do without part of the patterns:</p><ul>" +
+                    "".join(f"<li>{esc(n)}</li>" for n in notes) + "</ul>")
+    sections = [("summary", "Summary", summary)]
     sections.append(("calibration", "Calibration", _calibration_section(st["calibrate"], st["rectify"], out_dir)))
     accuracy = {}
     for i, pose in enumerate(poses):

@@ -72,6 +72,17 @@ def _decode_cameras(item, ingest, tmp_store, params):
     return summaries
 
 
+def decode_notes(summaries) -> list:
+    """What decoding had to make do without (no inverses, no white frame, no row code, ...):
+    the decoder's notes of every pose and camera, each once, in the order first met."""
+    notes = {}
+    for s in summaries:
+        for cam in CAMERAS:
+            for note in ((s.get(cam) or {}).get("quality") or {}).get("notes") or []:
+                notes.setdefault(note, None)
+    return list(notes)
+
+
 def camera_tasks(n_poses: int, cores: int) -> tuple:
     """(items, threads): the decode tasks, ``(pose index, cameras)`` each, and the threads
     inside each task.
@@ -114,6 +125,10 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         for (i, cams), per_camera in zip(items, done):
             summaries[i].update(zip(cams, per_camera))
         w.set_attrs(pose_summary=summaries)
+        notes = decode_notes(summaries)
+        w.set_attrs(decode_notes=notes)
+        for note in notes:      # what the pattern set lacks holds for every pose: said once
+            log.warning("archive %s: %s", ing.attrs["archive"], note)
         failed = {}
         for s in summaries:
             for cam in CAMERAS:
