@@ -195,6 +195,17 @@ def test_opencv_pattern_set():
     assert d["quality"]["x"]["stripes"] == 1280
 
 
+def test_dim_light_keeps_its_coordinates():
+    """At ~30 DN of modulation the noise alone moves W - B between neighbours by a third:
+    the amplitude-step test must not take that for edges (it took ~45 % of the coordinates)."""
+    view = render_views(PAPER, H, W, gain=30.0, ambient=30.0, noise_dn=2.0, seed=1)
+    d = decode(view["frames"], PAPER)
+    sc = _scores(view, d, PAPER)
+    for ax in "xy":
+        assert sc[ax]["index"] >= 0.99 and sc[ax]["coord_fraction"] >= 0.9, sc
+        assert sc[ax]["rms"] <= 0.3, sc       # 0.24 and 0.18 projector px at this noise
+
+
 def test_stripes_narrower_than_a_projector_pixel_are_noted():
     from slscan.decode import _Plan
     notes = " ".join(_Plan(make_pattern_set(854, 480, 10, 10)).notes)

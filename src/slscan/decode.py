@@ -16,8 +16,9 @@ boundary edge ``stripe_edges(pset, axis)[s + 1]``. A pixel's u is then linear in
 the two crossings of its own stripe along its row. Rows likewise along image columns.
 Crossings where ``W - B`` changes by more than ``max_amplitude_change`` over the 4 pixels
 around them (shadow or depth edges) are not used, and pixels whose ``W - B`` differs by
-more than ``max_amplitude_step`` from a neighbour along the axis (mixed pixels at depth
-and shading edges) get no coordinate (their index stays). A stripe with only one located boundary
+more than ``max_amplitude_step`` from a neighbour along the axis, and by more than the
+noise makes it differ (``n_sigma`` times 2 sigma), (mixed pixels at depth and shading
+edges) get no coordinate (their index stays). A stripe with only one located boundary
 (cut by a silhouette, a shadow, a mixed pixel or a rejected crossing) gets, with
 ``extrapolate`` (the default), the parabola through that boundary and the two beyond it:
 over the stripe's own run of pixels (up to its first other pixel), within
@@ -115,7 +116,7 @@ DEFAULTS = {
     "min_extrapolation_stripe_px": 3.0,  # ... from stripes at least this wide (camera px)
     "linearize_edges": True,  # locate crossings on atanh of the signal (blurred-step model)
     "max_amplitude_change": 0.5,  # skip crossings where W - B changes more (relative)
-    "max_amplitude_step": 0.3,    # no coordinate where W - B steps more to a neighbour
+    "max_amplitude_step": 0.3,    # no coordinate where W - B steps more to a neighbour (and beyond its noise)
     "max_jump": 2,            # locate the boundaries between neighbours up to this many stripes apart
     "both_edges_unsure": None,  # both boundary bits of a stripe may be unsure; None: stripes < 2 px
 }
@@ -491,7 +492,7 @@ def _decode_band(ctx: _Context, band, out) -> dict:
     """
     r0, r1 = band
     a0, a1 = max(r0 - HALO, 0), min(r1 + HALO, ctx.frames.shape[1])
-    s, r, white, amp = _decode_rows(ctx, a0, a1)
+    s, r, white, amp, step_floor = _decode_rows(ctx, a0, a1)
     keep = slice(r0 - a0, r1 - a0)
     out["white"][r0:r1] = white[keep]
     out["contrast"][r0:r1] = amp[keep]
@@ -501,9 +502,9 @@ def _decode_band(ctx: _Context, band, out) -> dict:
     s_x = out["sx"][r0:r1]
     if ctx.p["max_amplitude_step"] is not None:
         s_x = s_x.copy()
-        s_x[_amplitude_steps(amp, ctx.p["max_amplitude_step"], 1)[keep] > 0] = -1
+        s_x[_amplitude_steps(amp, ctx.p["max_amplitude_step"], 1, step_floor)[keep] > 0] = -1
         if "y" in ctx.plan.axes:
-            out["step_y"][r0:r1] = _amplitude_steps(amp, ctx.p["max_amplitude_step"], 0)[keep]
+            out["step_y"][r0:r1] = _amplitude_steps(amp, ctx.p["max_amplitude_step"], 0, step_floor)[keep]
     coord, counts = line_coords(
         s_x, ctx.plan.edges["x"], ctx.plan.trans["x"],
         lambda li, pi, bit: _signal(ctx, out, "x", li + r0, pi, bit),
@@ -512,12 +513,15 @@ def _decode_band(ctx: _Context, band, out) -> dict:
     return counts
 
 
-def _amplitude_steps(amp, step, axis) -> np.ndarray:
-    """255 where W - B changes by more than ``step`` (relative) to a neighbour along ``axis``.
+def _amplitude_steps(amp, step, axis, floor) -> np.ndarray:
+    """255 where W - B changes by more than ``step`` (relative) to a neighbour along ``axis``,
+    and by more than ``floor`` (DN, per pixel: what the noise alone makes it change by).
 
     Such a pixel straddles a depth, shading or albedo edge: its light mixes two surfaces, so
     the coordinate interpolated through its stripe is not its own (on the simulated shiny
-    bracket these pixels had ~0.9 projector px RMS error, the others 0.04).
+    bracket these pixels had ~0.9 projector px RMS error, the others 0.04). Where the light
+    is weak the noise alone changes W - B by a third between neighbours; without the floor a
+    dim scene lost the coordinates of ~40 % of its decoded pixels to noise, not edges.
     """
     a, b = (amp[:, 1:], amp[:, :-1]) if axis == 1 else (amp[1:], amp[:-1])
     d = cv2.absdiff(a, b)
@@ -528,7 +532,7 @@ def _amplitude_steps(amp, step, axis) -> np.ndarray:
     else:
         most[1:] = d
         np.maximum(most[:-1], d, out=most[:-1])
-    return cv2.compare(most, _scale(amp, step), cv2.CMP_GT)
+    return cv2.compare(most, cv2.max(_scale(amp, step), floor), cv2.CMP_GT)
 
 
 def _edge_params(p) -> dict:
@@ -543,7 +547,9 @@ def _edge_params(p) -> dict:
 
 
 def _decode_rows(ctx: _Context, a0, a1):
-    """Stripe indices (int16, -1 invalid) and reasons of rows [a0, a1), per axis.
+    """Stripe indices (int16, -1 invalid) and reasons of rows [a0, a1), per axis; the white
+    frame, W - B, and the noise floor of W - B's step to a neighbour (DN; None without
+    ``max_amplitude_step``).
 
     The 5 x 5 and 3 x 3 neighbourhood tests are exact from 3 rows inside the band on.
     """
@@ -629,7 +635,10 @@ def _decode_rows(ctx: _Context, a0, a1):
         s16 = s.astype(np.int16)
         np.copyto(s16, -1, where=r > 0)
         s_out[ax], r_out[ax] = s16, r
-    return s_out, r_out, white, amp
+    # W - B, a difference of two frames, has noise sqrt(2) sigma, and two neighbours' differ
+    # by sqrt(2) times that: a step within n_sigma of 2 sigma is no edge
+    step_floor = dn(2.0 * p["n_sigma"] * sigma) if p["max_amplitude_step"] is not None else None
+    return s_out, r_out, white, amp, step_floor
 
 
 def _unsure_beyond_edges(s, weak, edge_bits, both: bool) -> np.ndarray:
@@ -718,7 +727,7 @@ def _neighbour_tols(ctx: _Context) -> tuple:
     a0 = max(h // 2 - 32, 0)
     ctx.tol = {ax: 1 << 15 for ax in ctx.plan.axes}     # i.e. no neighbour test
     ctx.both_edges = {ax: False for ax in ctx.plan.axes}
-    s, _, _, _ = _decode_rows(ctx, a0, min(a0 + 64, h))
+    s = _decode_rows(ctx, a0, min(a0 + 64, h))[0]
     tols, both_edges = {}, {}
     for ax in ctx.plan.axes:
         sa = s[ax].astype(np.int32)
