@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from slscan.calibrate import (blurred_views, board_points, calibrate_from_corners,
-                              calibrate_stereo, detect_board, outlier_views)
+                              calibrate_stereo, detect_board, field_coverage, outlier_views)
 from slscan.errors import SlscanError
 
 INNER = (9, 6)
@@ -99,6 +99,33 @@ def test_recovers_rig_from_projected_corners():
                                tx @ out["R"] / np.linalg.norm(tx @ out["R"]), atol=1e-6)
     cams = {(r["camera"], r["name"]) for r in out["per_view"]}
     assert len(cams) == 36 and ("stereo", "v0") in cams
+
+
+def test_field_coverage_counts_the_cells_corners_reach():
+    corners = [np.array([[0, 0], [639, 0], [0, 479], [639.9, 479.9]])]
+    assert field_coverage(corners, SIZE) == pytest.approx(4 / 80)        # 10 x 8 cells
+    y, x = np.mgrid[0:8, 0:10]
+    grid = np.column_stack([(x.ravel() + 0.5) * 64, (y.ravel() + 0.5) * 60])
+    assert field_coverage([grid[:40], grid[40:]], SIZE) == 1.0
+
+
+def test_calibration_says_how_well_the_views_fix_the_intrinsics(caplog):
+    """A dozen views spread over the image: the principal point to under a pixel, quietly;
+    three views: corners in a quarter of the image and a vaguer principal point, said."""
+    rig, left, right = _corners(12)
+    with caplog.at_level(logging.WARNING, logger="slscan"):
+        out = calibrate_from_corners(left, right, INNER, SQUARE, SIZE, fix_k3=True)
+    assert caplog.records == []
+    for cam in ("left", "right"):
+        assert 0.45 < out["field_coverage"][cam] < 0.7
+        std = out["intrinsics_std_px"][cam]
+        assert 0.3 < std["cx"] < 1.0 and 0.2 < std["fx"] < 0.8
+    rig, left, right = _corners(3)
+    with caplog.at_level(logging.WARNING, logger="slscan"):
+        few = calibrate_from_corners(left, right, INNER, SQUARE, SIZE, fix_k3=True)
+    text = caplog.text
+    assert few["field_coverage"]["left"] < 0.35 and "cover only 28% of the image" in text
+    assert few["intrinsics_std_px"]["left"]["cx"] > 1.0 and "principal point to +-1.8 px" in text
 
 
 def test_outlier_view_is_left_out_and_named():

@@ -37,6 +37,13 @@ BLUR_FACTOR = 2.0
 #: median error AND more than OUTLIER_SIGMAS robust standard deviations above it.
 OUTLIER_FACTOR = 3.0
 OUTLIER_SIGMAS = 5.0
+#: below this share of the image reached by corners (:func:`field_coverage`) the lens
+#: distortion is mostly extrapolated: a warning
+MIN_FIELD_COVERAGE = 0.5
+#: a principal point known to worse than this (OpenCV's standard deviation, px): a warning
+MAX_PRINCIPAL_POINT_STD_PX = 1.0
+#: ... and a focal length known to worse than this share of itself
+MAX_FOCAL_STD_SHARE = 1e-3
 
 _CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-10)
 # a quick pass first; the exhaustive, accurate pass only for views the quick one misses
@@ -380,6 +387,8 @@ def calibrate_from_corners(left_corners: dict, right_corners: dict, inner_corner
         "image_size": (w, h),
         "rms": float(rms),
         "rms_left": intr["left"]["rms"], "rms_right": intr["right"]["rms"],
+        "field_coverage": {c: intr[c]["coverage"] for c in ("left", "right")},
+        "intrinsics_std_px": {c: intr[c]["std_px"] for c in ("left", "right")},
         "refined": bool(refined),
         "per_view": per_view,
         "left_out": [f"{r['camera']}/{r['name']}" for r in per_view if not r["used"]],
@@ -393,7 +402,7 @@ def _calibrate_camera(camera: str, views: dict, obj: np.ndarray, size, flags: in
         raise SlscanError(f"calib/{camera}: only {len(names)} usable board view(s) "
                           f"({', '.join(map(str, names)) or 'none'}); need at least {MIN_VIEWS} "
                           "(board poses at different angles) for the intrinsics")
-    rms, K, D, err = _mono(obj, views, names, size, flags)
+    rms, K, D, err, std = _mono(obj, views, names, size, flags)
     bad = outlier_views(dict(zip(names, err)))
     errors = dict(zip(names, err))
     good = [n for n in names if n not in bad]
@@ -402,21 +411,62 @@ def _calibrate_camera(camera: str, views: dict, obj: np.ndarray, size, flags: in
         if len(good) < MIN_VIEWS:
             raise SlscanError(f"calib/{camera}: only {len(good)} view(s) left after dropping "
                               f"outliers {sorted(bad)}; need at least {MIN_VIEWS}")
-        rms, K, D, err = _mono(obj, views, good, size, flags)
+        rms, K, D, err, std = _mono(obj, views, good, size, flags)
         errors.update(zip(good, err))
     per_view = [{"name": str(n), "camera": camera, "rms_px": float(errors[n]), "used": n not in bad,
                  "reason": bad.get(n)} for n in names]
-    return {"K": K, "D": D.ravel(), "rms": float(rms), "used": good, "per_view": per_view}
+    coverage = field_coverage([views[n] for n in good], size)
+    # OpenCV's standard deviations of fx fy cx cy (the first four of its list), px
+    std_px = {k: float(v) for k, v in zip(("fx", "fy", "cx", "cy"), std[:4])}
+    if coverage < MIN_FIELD_COVERAGE:
+        log.warning("calib/%s: the board's corners cover only %.0f%% of the image: the lens "
+                    "distortion is extrapolated beyond them; add views with the board near the "
+                    "image's corners and edges", camera, 100 * coverage)
+    vague = []
+    if max(std_px["cx"], std_px["cy"]) > MAX_PRINCIPAL_POINT_STD_PX:
+        vague.append(f"the principal point to +-{std_px['cx']:.1f} px (cx), +-{std_px['cy']:.1f} px (cy)")
+    f_share = max(std_px["fx"] / K[0, 0], std_px["fy"] / K[1, 1])
+    if f_share > MAX_FOCAL_STD_SHARE:
+        vague.append(f"the focal length to +-{100 * f_share:.2f} % (distances scale with it)")
+    if vague:
+        log.warning("calib/%s: the board views fix %s only: add views with the board tilted "
+                    "more and nearer the image's edges", camera, " and ".join(vague))
+    return {"K": K, "D": D.ravel(), "rms": float(rms), "used": good, "per_view": per_view,
+            "coverage": coverage, "std_px": std_px}
+
+
+def field_coverage(corner_sets, image_size, cells: int = 10) -> float:
+    """Share of the image that board corners reach: of a grid of ``cells`` cells across (and
+    as many of the same size down), the share holding at least one corner of some view.
+
+    A calibration fits its distortion to where the corners are and extrapolates it beyond;
+    a board that never came near the image's corners leaves them to the polynomial.
+
+    Parameters
+    ----------
+    corner_sets : list of (N, 2) float arrays
+        Corner positions (px) of the views used.
+    image_size : (w, h)
+    """
+    w, h = (float(v) for v in image_size)
+    rows = max(1, int(round(cells * h / w)))
+    hit = np.zeros((rows, cells), bool)
+    for pts in corner_sets:
+        p = np.asarray(pts, np.float64).reshape(-1, 2)
+        cx = np.clip((p[:, 0] / w * cells).astype(int), 0, cells - 1)
+        cy = np.clip((p[:, 1] / h * rows).astype(int), 0, rows - 1)
+        hit[cy, cx] = True
+    return float(hit.mean())
 
 
 def _mono(obj, views, names, size, flags):
     try:
-        rms, K, D, _, _, _, _, err = cv2.calibrateCameraExtended(
+        rms, K, D, _, _, std, _, err = cv2.calibrateCameraExtended(
             [obj] * len(names), [np.asarray(views[n], np.float32).reshape(-1, 1, 2) for n in names],
             tuple(size), None, None, flags=flags, criteria=_CRITERIA)
     except cv2.error as e:
         raise SlscanError(f"camera calibration failed on views {names}: {e.err}")
-    return rms, K, D, err.ravel()
+    return rms, K, D, err.ravel(), np.asarray(std, np.float64).ravel()
 
 
 def _stereo(obj, left, right, names, K1, D1, K2, D2, size, flags):

@@ -10,6 +10,7 @@ import numpy as np
 
 from .. import __version__, reasons
 from ..evaluate_real import plane_noise
+from ..calibrate import MIN_FIELD_COVERAGE
 from ..evaluate import distances_to_mesh, open_truth, pose_accuracy, read_mesh
 from ..ply import read_ply
 from ..triangulate import disparity_to_points
@@ -31,6 +32,15 @@ def _calibration_section(cal, rect, out: Path) -> str:
         k, d = cal[K][...], cal[D][...]
         rows.append([cam, k[0, 0], k[1, 1], k[0, 2], k[1, 2], ", ".join(f"{v:.4g}" for v in d)])
     parts.append(table(["camera", "fx (px)", "fy (px)", "cx (px)", "cy (px)", "distortion (k1 k2 p1 p2 k3 ...)"], rows))
+    cover, std = a.get("field_coverage"), a.get("intrinsics_std_px")
+    if cover and std:
+        low = min(cover.values()) < MIN_FIELD_COVERAGE
+        parts.append(f'<p class="{"bad" if low else "note"}">The board\'s corners reach '
+                     f'{fmt(100 * cover["left"], 0)} % (left) and {fmt(100 * cover["right"], 0)} % (right) '
+                     f'of the image; beyond them the distortion is extrapolated.</p>')
+        parts.append(table(["camera", "± fx (px)", "± fy (px)", "± cx (px)", "± cy (px)"],
+                           [[c, std[c]["fx"], std[c]["fy"], std[c]["cx"], std[c]["cy"]] for c in ("left", "right")]) +
+                     "<p class=note>Standard deviations of the single-camera fit (OpenCV).</p>")
     angle = float(np.degrees(np.arccos(np.clip((np.trace(cal["R"][...]) - 1) / 2, -1, 1))))
     parts.append(f"<p>Right camera: rotated {fmt(angle, 3)}° from the left; T = "
                  f"{esc(np.round(cal['T'][...], 3).tolist())} mm (left camera frame into the right).</p>")

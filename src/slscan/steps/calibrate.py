@@ -125,7 +125,8 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         rect = rectification(calib, alpha=alpha)
     calib.update(rect)
     attrs = {k: calib.get(k) for k in ("image_size", "rms", "rms_left", "rms_right", "per_view",
-                                       "left_out", "roi1", "roi2", "source")}
+                                       "left_out", "roi1", "roi2", "source", "field_coverage",
+                                       "intrinsics_std_px")}
     attrs["poses"] = ing.attrs["poses"]
     attrs["self_calibration"] = jsonable(selfcal)
     attrs["baseline_mm"] = float(np.linalg.norm(calib["T"]))
