@@ -15,7 +15,7 @@ import zarr
 
 import slscan.sim
 from slscan.evaluate import distances_to_mesh, read_mesh
-from slscan.merge import merge_clouds, mesh_from_cloud, register_poses, write_mesh_ply
+from slscan.merge import hint_disagreement, merge_clouds, mesh_from_cloud, register_poses, write_mesh_ply
 
 REPO = Path(__file__).resolve().parents[1]
 NOISE_MM = 0.05
@@ -102,6 +102,21 @@ def test_poses_match_truth_without_hint(vessel, registered):
     tt = registered["turntable"]
     assert abs(tt["step_deg"] - 60.0) < 0.1
     assert tt["loop_closure_deg"] is not None and tt["loop_closure_deg"] < 0.2
+
+
+def test_a_motion_far_from_the_turntable_hint_is_said(registered):
+    """The vessel's six poses, registered without a hint, turn 60 deg about the camera's y
+    axis (the simulated table's, the camera pitched down): the rig's hint agrees; a hint of
+    another axis or step does not, and says what was found."""
+    tt = registered["turntable"]
+    assert hint_disagreement(tt, {"axis": "y", "step_deg": 60}) is None
+    flipped = {"axis": [-v for v in tt["axis"]], "step_deg": -tt["step_deg"]}   # the same motion
+    assert hint_disagreement(flipped, {"axis": "y", "step_deg": 60}) is None
+    why = hint_disagreement(tt, {"axis": "z", "step_deg": 60})
+    assert why and "from the rig's turntable hint (z, 60 deg a step)" in why
+    why = hint_disagreement(tt, {"axis": "y", "step_deg": 90})
+    assert why and "turns of 60.0 deg" in why
+    assert hint_disagreement(tt, None) is None and hint_disagreement(None, {"step_deg": 60}) is None
 
 
 def test_registration_is_bit_identical(vessel, registered):

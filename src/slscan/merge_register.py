@@ -311,6 +311,46 @@ def _axis_vector(axis):
     return v / np.linalg.norm(v)
 
 
+#: a registration contradicts the rig's turntable hint when its axis is further from the
+#: hinted one than this (a hint is a rough direction: "y" for a table the camera looks down
+#: on at an angle) ...
+HINT_AXIS_TOL_DEG = 30.0
+#: ... or its step differs by more than this share of the hinted step (and 5 deg)
+HINT_STEP_TOL = 0.25
+
+
+def hint_disagreement(turntable, hint) -> str | None:
+    """Why the registered turntable motion contradicts the rig's hint, or None.
+
+    Registration does not need the hint, so it can find another motion: a part that is
+    nearly symmetric (a cylinder) matches itself turned about another axis, and poses far
+    apart can then be put together wrongly with a high overlap. The hint cannot say which
+    motion is right, but a motion far from it is worth the user's look.
+
+    Parameters
+    ----------
+    turntable : dict or None
+        :func:`register_poses`' ``turntable`` (``axis`` (3,), ``step_deg``).
+    hint : dict or None
+        ``{'axis': 'x'|'y'|'z' or 3-vector, 'step_deg': float}`` (rig.yaml's turntable).
+    """
+    if not turntable or not hint or turntable.get("step_deg") is None or "step_deg" not in hint:
+        return None
+    axis = np.asarray(turntable["axis"], np.float64)
+    axis = axis / np.linalg.norm(axis)
+    want = _axis_vector(hint.get("axis", "y"))
+    # an axis and its opposite with the step's sign flipped are one motion
+    off_deg = float(np.degrees(np.arccos(min(1.0, abs(float(axis @ want))))))
+    step, want_step = abs(float(turntable["step_deg"])), abs(float(hint["step_deg"]))
+    if off_deg <= HINT_AXIS_TOL_DEG and abs(step - want_step) <= max(5.0, HINT_STEP_TOL * want_step):
+        return None
+    return (f"the poses registered as turns of {step:.1f} deg about axis "
+            f"({axis[0]:.2f}, {axis[1]:.2f}, {axis[2]:.2f}) (camera frame), {off_deg:.0f} deg from "
+            f"the rig's turntable hint ({hint.get('axis', 'y')}, {want_step:g} deg a step): a nearly "
+            "symmetric part can match itself turned the wrong way; check the merged model, or scan "
+            "with smaller steps")
+
+
 def _kabsch(a, b):
     """Batched least-squares rigid transforms b ~ R a + t; a, b (K, n, 3) -> (K, 4, 4)."""
     ca, cb = a.mean(axis=1, keepdims=True), b.mean(axis=1, keepdims=True)

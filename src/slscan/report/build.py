@@ -148,6 +148,8 @@ def _merge_section(mrg, st, out: Path, truth, truth_dir) -> str:
     rows = [[r["pose"], "yes" if r["registered"] else '<span class="bad">no</span>', r.get("fitness"),
              r.get("rmse_mm"), esc(r.get("reason") or "")] for r in mrg.attrs["per_pose"]]
     parts.append(table(["pose", "registered", "fitness", "inlier RMSE (mm)", "note"], rows))
+    if mrg.attrs.get("turntable_hint_check"):
+        parts.append(f'<p class="bad">{esc(mrg.attrs["turntable_hint_check"])}</p>')
     if truth is not None:
         ref = next((i for i, r in enumerate(mrg.attrs["per_pose"]) if r["registered"]), 0)
         verts, tris = read_mesh(truth_dir / "meshes" / f"{mrg.attrs['poses'][ref]}.ply")

@@ -10,7 +10,8 @@ import numpy as np
 import yaml
 
 from ..errors import SlscanError
-from ..merge import merge_clouds, mesh_from_cloud, register_poses, write_cloud_ply, write_mesh_ply
+from ..merge import (hint_disagreement, merge_clouds, mesh_from_cloud, register_poses,
+                     write_cloud_ply, write_mesh_ply)
 from ..ply import read_ply
 from ..store import jsonable, open_store, output_store
 from .triangulate import clouds_hold_filled
@@ -122,9 +123,9 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         else:
             rec["reason"] = failed.get(pose, "no points")
         if not rec["registered"]:
-            hint = ("; poses register on the surface they share: a smaller turntable step (more "
-                    "poses) gives them more" if "overlap" in str(rec["reason"]) else "")
-            log.warning("pose %s left out of the merged model: %s%s", pose, rec["reason"], hint)
+            advice = ("; poses register on the surface they share: a smaller turntable step (more "
+                      "poses) gives them more" if "overlap" in str(rec["reason"]) else "")
+            log.warning("pose %s left out of the merged model: %s%s", pose, rec["reason"], advice)
         per_pose.append(rec)
     idx = [i for i in range(n) if registered[i]]
     # the model keeps the scan's detail: a voxel of about two point spacings
@@ -136,8 +137,11 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     if turntable is not None:  # angles keyed by pose id (register_poses counts usable poses)
         turntable = {**turntable, "angles_deg": {
             poses[usable[k]]: a for k, a in (turntable.get("angles_deg") or {}).items()}}
+    hint_check = hint_disagreement(turntable, hint) if len(idx) > 1 else None
+    if hint_check:
+        log.warning("archive %s: %s", ing.attrs["archive"], hint_check)
     attrs = {"poses": poses, "per_pose": per_pose, "voxel_mm": reg["voxel_mm"], "cloud_voxel_mm": cloud_voxel,
-             "turntable": turntable,
+             "turntable": turntable, "turntable_hint_check": hint_check,
              "edges": reg.get("edges", []), "frame": "left camera of the first registered pose, mm"}
     with output_store(outputs["store"], STAGE, params, dict(inputs), attrs) as w:
         w.write("poses", transforms, ("pose", "row", "col"), "mm",
