@@ -6,7 +6,8 @@ measured against the ground-truth mesh of its pose (left camera frame):
 
 * measured points (not filled): RMS (target <= 0.10 mm precise) and 99th percentile;
 * coverage: share of the true surface that both cameras and the projector see with a
-  measured point within 0.5 mm (target >= 95 %);
+  measured point within 0.5 mm, or 0.75 point spacings where the scan samples coarser
+  (``slscan.evaluate.COVERAGE_SPACINGS``; at this size 0.5 mm holds) (target >= 95 %);
 * filled points, reported separately: RMS and share of all points.
 
 Usage: python bench/accuracy.py [--width W --height H --poses N] [--results NAME] [--reuse]
@@ -73,7 +74,7 @@ def main():
             rows.append([scene, mode, f["measured_rms_mm"], f["measured_p99_mm"], f["coverage"],
                          f["filled_rms_mm"] if f["filled_rms_mm"] is not None else "-", f["filled_share"], f["points"]])
     print(f"{a.width} x {a.height}, {a.poses} poses per scene: distance of every point to the true surface")
-    print(table(rows, ["scene", "mode", "measured RMS (mm)", "p99 (mm)", "coverage <= 0.5 mm",
+    print(table(rows, ["scene", "mode", "measured RMS (mm)", "p99 (mm)", "coverage",
                        "filled RMS (mm)", "filled share", "points"]))
     write_json("accuracy", out)
 

@@ -9,7 +9,13 @@ import numpy as np
 import open3d as o3d
 import zarr
 
+#: a true surface point is covered by a measured point within this distance (mm) ...
 COVERAGE_MM = 0.5
+#: ... or within this many point spacings where the scan samples coarser: the true points
+#: (raw pixel centres) and the measured ones (rectified pixel centres) lie up to ~0.7 of a
+#: spacing apart on an exact scan (a 640-px camera at 1 m: 0.84 mm spacing, and an exact
+#: scan "covered" 70 % at 0.5 mm)
+COVERAGE_SPACINGS = 0.75
 
 
 def truth_path(archive) -> Path | None:
@@ -27,8 +33,19 @@ def open_truth(archive):
 
 
 def read_mesh(path) -> tuple:
-    """(vertices (V, 3) float64 mm, triangles (T, 3) int32) of a PLY mesh."""
+    """(vertices (V, 3) float64 mm, triangles (T, 3) int32) of a PLY mesh.
+
+    Raises
+    ------
+    ValueError
+        The file is missing or holds no triangles (open3d would give an empty mesh, and
+        every distance to it would be infinite or garbage).
+    """
+    if not Path(path).is_file():
+        raise ValueError(f"{path}: ground-truth mesh missing")
     m = o3d.io.read_triangle_mesh(str(path))
+    if len(m.triangles) == 0:
+        raise ValueError(f"{path}: not a triangle mesh (no triangles read)")
     return np.asarray(m.vertices), np.asarray(m.triangles)
 
 
@@ -104,14 +121,32 @@ def pose_accuracy(points: np.ndarray, filled: np.ndarray, truth, truth_dir: Path
     Returns
     -------
     dict with ``measured`` and ``filled`` distance summaries, ``filled_share`` (of all points),
-    and ``coverage`` (share of the GT surface seen by both cameras and the projector that has
-    a measured point within 0.5 mm).
+    ``coverage`` (share of the GT surface seen by both cameras and the projector that has
+    a measured point within ``coverage_mm``: :data:`COVERAGE_MM`, or
+    :data:`COVERAGE_SPACINGS` median point spacings where that is more).
     """
     verts, tris = read_mesh(truth_dir / "meshes" / f"{pose}.ply")
     d = distances_to_mesh(points, verts, tris)
     gt = truth_surface_points(truth, pose_index)
-    near = nearest_distances(gt, points[~filled])
+    measured = points[~filled]
+    near = nearest_distances(gt, measured)
+    radius = coverage_radius(measured)
     return {"measured": summary(d[~filled]), "filled": summary(d[filled]),
             "filled_share": float(filled.mean()) if len(filled) else 0.0,
-            "coverage": float(np.mean(near <= COVERAGE_MM)) if len(gt) else None,
-            "gt_points": int(len(gt))}
+            "coverage": float(np.mean(near <= radius)) if len(gt) else None,
+            "coverage_mm": float(radius), "gt_points": int(len(gt))}
+
+
+def coverage_radius(points: np.ndarray) -> float:
+    """The coverage radius (mm) for a cloud: :data:`COVERAGE_MM`, or
+    :data:`COVERAGE_SPACINGS` times its median nearest-neighbour distance where that is more.
+
+    Parameters
+    ----------
+    points : (N, 3) float, mm
+    """
+    if len(points) < 2:
+        return COVERAGE_MM
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    spacing = float(np.median(np.asarray(pcd.compute_nearest_neighbor_distance())))
+    return max(COVERAGE_MM, COVERAGE_SPACINGS * spacing)

@@ -210,12 +210,15 @@ def build_report(stores: dict, archive, out_dir: Path, results_dir: Path) -> Pat
         sections.append((f"pose-{pose}", f"Pose {pose}", body))
     sections.append(("merged", "Merged model", _merge_section(st["merge"], st, out_dir, truth, truth_dir)))
     if truth is not None:
-        rows = [[p, a["measured"]["rms_mm"], a["measured"]["p99_mm"], a["coverage"], a["filled"]["rms_mm"],
-                 a["filled_share"]] for p, a in accuracy.items() if a]
+        rows = [[p, a["measured"]["rms_mm"], a["measured"]["p99_mm"], a["coverage"], a["coverage_mm"],
+                 a["filled"]["rms_mm"], a["filled_share"]] for p, a in accuracy.items() if a]
         sections.append(("truth", "Accuracy against ground truth",
-                         "<p class=note>Distance of every point to the true surface (simulated archive).</p>" +
-                         table(["pose", "measured RMS (mm)", "measured p99 (mm)", "coverage ≤ 0.5 mm",
-                                "filled RMS (mm)", "filled share"], rows)))
+                         "<p class=note>Distance of every point to the true surface (simulated archive); "
+                         "coverage: share of the surface both cameras and the projector see with a "
+                         "measured point within the radius (0.5 mm, or 0.75 point spacings where the "
+                         "scan samples coarser).</p>" +
+                         table(["pose", "measured RMS (mm)", "measured p99 (mm)", "coverage",
+                                "coverage radius (mm)", "filled RMS (mm)", "filled share"], rows)))
     sections.append(("timings", "Stage timings", _timings(results_dir / "benchmarks")))
     html_path = out_dir / "index.html"
     html_path.write_text(page(f"slscan report: {name}", sections))
