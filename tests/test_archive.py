@@ -124,6 +124,16 @@ def test_zip_and_tar_roundtrip(arch, tmp_path):
         assert archive_problems(packed) == []
         a = open_archive(packed, extract_to=tmp_path / f"x-{packed.name}")
         assert a.name == "scan" and a.poses == ["pose00", "pose01"]
+    # macOS's "Compress" adds __MACOSX/ (AppleDouble files) and .DS_Store beside the folder
+    mac = tmp_path / "mac.zip"
+    with zipfile.ZipFile(mac, "w") as zf:
+        for p in arch.rglob("*"):
+            zf.write(p, "scan/" + str(p.relative_to(arch)))
+        zf.writestr("__MACOSX/scan/._rig.yaml", b"\x00\x05\x16\x07" + bytes(60))
+        zf.writestr(".DS_Store", bytes(16))
+    assert archive_problems(mac) == []
+    a = open_archive(mac, extract_to=tmp_path / "x-mac")
+    assert a.root.name == "scan" and a.poses == ["pose00", "pose01"]
 
 
 def _zip_with(tmp_path, name, data=b"x"):

@@ -210,7 +210,9 @@ def safe_extract(path, dest) -> Path:
         raise
     shutil.rmtree(dest, ignore_errors=True)
     tmp.rename(dest)
+    # a .zip made on macOS adds a __MACOSX folder (resource forks) beside the archive's own
     tops = {PurePosixPath(n).parts[0] for n, _, _ in members if PurePosixPath(n).parts}
+    tops = {t for t in tops if t != "__MACOSX" and not t.startswith(".")}
     if not (dest / "rig.yaml").exists() and len(tops) == 1 and (dest / next(iter(tops))).is_dir():
         return dest / next(iter(tops))
     return dest
