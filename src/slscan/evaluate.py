@@ -9,6 +9,8 @@ import numpy as np
 import open3d as o3d
 import zarr
 
+from .merge_register import point_spacing
+
 #: a true surface point is covered by a measured point within this distance (mm) ...
 COVERAGE_MM = 0.5
 #: ... or within this many point spacings where the scan samples coarser: the true points
@@ -145,8 +147,5 @@ def coverage_radius(points: np.ndarray) -> float:
     ----------
     points : (N, 3) float, mm
     """
-    if len(points) < 2:
-        return COVERAGE_MM
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
-    spacing = float(np.median(np.asarray(pcd.compute_nearest_neighbor_distance())))
-    return max(COVERAGE_MM, COVERAGE_SPACINGS * spacing)
+    spacing = point_spacing(points)
+    return max(COVERAGE_MM, COVERAGE_SPACINGS * spacing) if np.isfinite(spacing) else COVERAGE_MM

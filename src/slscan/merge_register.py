@@ -1199,6 +1199,9 @@ def _result(n, poses, edges, data, spacing, ref, tt, p, loop_deg=None):
             reasons[k] = "no accepted registration to any other pose"
         elif not registered[k]:
             reasons[k] = "after optimisation: " + data.reject_reason(fitness[k], rmse[k])
+            if fitness[k] < p["min_fitness"]:
+                reasons[k] += ("; poses register on the surface they share: a smaller turntable "
+                               "step (more poses) gives them more")
     if sum(registered) == 1:  # a lone reference registered nothing
         registered = [False] * n
         reasons = [r or "no other pose registered" for r in reasons]

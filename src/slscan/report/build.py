@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__, reasons
-from ..evaluate_real import plane_noise
 from ..calibrate import MIN_FIELD_COVERAGE
+from ..evaluate_real import plane_noise
 from ..evaluate import distances_to_mesh, open_truth, pose_accuracy, read_mesh
 from ..ply import read_ply
 from ..triangulate import disparity_to_points

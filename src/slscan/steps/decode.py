@@ -124,9 +124,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         summaries = [{"pose": p} for p in poses]
         for (i, cams), per_camera in zip(items, done):
             summaries[i].update(zip(cams, per_camera))
-        w.set_attrs(pose_summary=summaries)
         notes = decode_notes(summaries)
-        w.set_attrs(decode_notes=notes)
         for note in notes:      # what the pattern set lacks holds for every pose: said once
             log.warning("archive %s: %s", ing.attrs["archive"], note)
         failed = {}
@@ -134,7 +132,8 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
             for cam in CAMERAS:
                 if s[cam]["failed"]:
                     failed.setdefault(s["pose"], []).append(f"{cam} camera: {s[cam]['why']}")
-        w.set_attrs(failed_poses={p: "; ".join(v) for p, v in failed.items()})
+        w.set_attrs(pose_summary=summaries, decode_notes=notes,
+                    failed_poses={p: "; ".join(v) for p, v in failed.items()})
         for pose, why in failed.items():
             log.warning("archive %s, pose %s failed: %s; the other poses go on",
                         ing.attrs["archive"], pose, "; ".join(why))

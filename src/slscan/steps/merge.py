@@ -123,9 +123,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         else:
             rec["reason"] = failed.get(pose, "no points")
         if not rec["registered"]:
-            advice = ("; poses register on the surface they share: a smaller turntable step (more "
-                      "poses) gives them more" if "overlap" in str(rec["reason"]) else "")
-            log.warning("pose %s left out of the merged model: %s%s", pose, rec["reason"], advice)
+            log.warning("pose %s left out of the merged model: %s", pose, rec["reason"])
         per_pose.append(rec)
     idx = [i for i in range(n) if registered[i]]
     # the model keeps the scan's detail: a voxel of about two point spacings
