@@ -193,6 +193,8 @@ def synthetic_part() -> list:
         ("paper, ~4 cam px / proj px", make_pattern_set(), {"u_range": (300, 380), "v_range": (200, 260)}),
         ("paper, no inverses", make_pattern_set(inverses=False), {}),
         ("paper, noise 4, blur 1.5", make_pattern_set(), {"noise_dn": 4.0, "blur_px": 1.5}),
+        ("paper, sharp stripes (no blur)", make_pattern_set(), {"blur_px": 0.0}),
+        ("paper, sharp stripes, noise 4", make_pattern_set(), {"blur_px": 0.0, "noise_dn": 4.0}),
         ("opencv 11+10, ~3 cam px / proj px", OPENCV, {"u_range": (500, 600), "v_range": (300, 380)}),
     ]
     rows = []

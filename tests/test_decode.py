@@ -195,6 +195,48 @@ def test_opencv_pattern_set():
     assert d["quality"]["x"]["stripes"] == 1280
 
 
+def test_sharp_stripes_are_placed_from_the_mixed_pixel():
+    """A focused projector: stripes sharper than a pixel. Only the pixel a boundary cuts is
+    mixed; the blurred-step fit on atanh, which needs both pixels on the slope, put such
+    boundaries ~0.2 projector px off here (RMS 0.22 / 0.13), worse than the plain linear
+    crossing (0.14 / 0.09); placed from the mixed pixel: 0.05 / 0.05. Blurred views must not
+    move (the paper view's 0.8 px blur, above)."""
+    view = render_views(PAPER, H, W, blur_px=0.0, noise_dn=1.5, seed=2)
+    sc = _scores(view, decode(view["frames"], PAPER), PAPER)
+    plain = _scores(view, decode(view["frames"], PAPER, linearize_edges=False), PAPER)
+    for ax in "xy":
+        assert sc[ax]["index"] >= 0.995 and sc[ax]["rms"] <= 0.07, sc
+        assert sc[ax]["rms"] <= 0.75 * plain[ax]["rms"], (sc, plain)
+
+
+def test_a_sharp_step_is_located_exactly_from_its_area_coverage():
+    """A line area-sampled through sharp stripes: the mixed pixel's signal is linear in
+    where the boundary cuts it, so the crossings, and the coordinates between them, are
+    exact; without the noise to tell a plateau (the atanh fit only) they are not."""
+    n_stripes, period, slope, u0 = 16, 6.0, 0.7, 3.3
+    edges = np.arange(n_stripes + 1) * period
+    trans = transition_bits(n_stripes)
+    x = np.arange(120, dtype=np.float64)
+    u = u0 + slope * x
+    s = np.floor(u / period).astype(np.int16)[None, :]
+    sub = (np.arange(2000) + 0.5) / 2000 - 0.5          # area samples across a pixel
+
+    def signal(li, pi, bit):
+        m = np.floor((u0 + slope * (pi[:, None] + sub[None, :])) / period).astype(np.int64)
+        value = (gray_encode(m) >> np.asarray(bit)[:, None]) & 1
+        return (2.0 * value - 1.0).mean(axis=1).astype(np.float32)
+
+    def noise(li, pi):
+        return np.full(pi.shape, 0.01, np.float32)
+
+    got, _ = line_coords(s, edges, trans, signal, signal_noise=noise)
+    atanh, _ = line_coords(s, edges, trans, signal)
+    ok = np.isfinite(got[0])
+    assert ok.sum() >= 100
+    assert np.abs(got[0, ok] - u[ok]).max() < 2e-3
+    assert np.abs(atanh[0, ok] - u[ok]).max() > 0.05
+
+
 def test_dim_light_keeps_its_coordinates():
     """At ~30 DN of modulation the noise alone moves W - B between neighbours by a third:
     the amplitude-step test must not take that for edges (it took ~45 % of the coordinates)."""

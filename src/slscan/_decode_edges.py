@@ -44,6 +44,7 @@ def transition_bits(n_stripes: int) -> np.ndarray:
 
 def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal, *,
                 extrapolate: bool = False, linearize: bool = True, amplitude=None,
+                signal_noise=None, plateau_sigmas: float = 3.0,
                 max_amplitude_change: float | None = 0.5, max_jump: int = 2,
                 max_extrapolation_px: float | None = 2.0, max_extrapolation_curvature: float = 0.1,
                 max_extrapolation_reach: float | None = None,
@@ -70,6 +71,14 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     linearize : bool
         Interpolate atanh of the signal rather than the signal itself: a blurred step is
         close to an erf (~ tanh), and atanh makes it nearly straight between the two pixels.
+        With ``signal_noise``, a step sharper than a pixel (one of the two pixels already
+        on its plateau) is instead placed from the other pixel's area coverage
+        (:func:`_sharp_steps`).
+    signal_noise : callable ``(line, pos) -> float32``, optional
+        Noise sigma of ``signal`` at the pixels: tells a plateau from a slope.
+    plateau_sigmas : float
+        A pixel is on its plateau where the next pixel out reads no more than it by this
+        many sigmas of the pair's difference.
     max_jump : int
         Largest stripe difference between neighbours whose boundaries are located (1: only
         adjacent stripes; 2 also locates both boundaries of a stripe that falls between two
@@ -110,7 +119,6 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     coord = np.full_like(s, np.nan, dtype=np.float32)   # full_like: keeps a transposed layout
     if int(max_jump) < 1:
         raise ValueError(f"max_jump must be at least 1, got {max_jump}")
-    a, b = s[:, :-1], s[:, 1:]
     li, pi = _steps(s, int(max_jump))                # sorted by line, then position
     k_count = li.size
     counts = {"crossings": int(k_count), "crossings_rejected": 0, "interpolated": 0,
@@ -130,8 +138,8 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
         counts["crossings_rejected"] = int(np.count_nonzero(~steady))
         if k_count == 0:
             return coord, counts
-    li, pi, sl, sr, first = _boundaries(li, pi, a[li, pi].astype(np.int32),
-                                        b[li, pi].astype(np.int32))
+    li, pi, sl, sr, first = _boundaries(li, pi, _gather(s, li, pi).astype(np.int32),
+                                        _gather(s, li, pi + 1).astype(np.int32))
     k_count = li.size
     counts["crossings"] = int(k_count)
     lo = np.minimum(sl, sr)
@@ -141,13 +149,20 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     # f0 and f1 have opposite signs by construction (bit ``bit`` is the only one that differs
     # between stripes lo and lo + 1, and it keeps its value over the stripes beyond): the zero
     # crossing of the linear interpolant.
-    if linearize:
+    sharp = None
+    if linearize and signal_noise is not None:
+        single = first & np.append(first[1:], True)     # the only boundary of its pair
+        sharp, frac_sharp = _sharp_steps(s, li, pi, bit, f0, f1, np.where(single, sl, -1), sr,
+                                         signal, signal_noise,
+                                           plateau_sigmas)
         # A blurred step is close to an erf (~ tanh); atanh makes it close to a straight
         # line, so that the linear interpolation's bias towards the midpoint of the two
         # pixels drops (by ~3.5x for blur sigma 0.5-3 px).
         f0 = np.arctanh(np.clip(f0, -0.999, 0.999))
         f1 = np.arctanh(np.clip(f1, -0.999, 0.999))
     frac = np.clip(f0 / np.where(f0 == f1, -1.0, f0 - f1), 0.0, 1.0)
+    if sharp is not None:
+        frac[sharp] = frac_sharp[sharp]
     if k_count and not first.all():
         # the boundaries between one pair of pixels lie in the order of the stripes: noise may
         # swap the located ones, so give them their positions in order
@@ -252,7 +267,7 @@ def _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr, seg_ok, wid
     near = (np.abs(dx) <= limit[which]) & (xx >= 0) & (xx < n)
     which, xx, dx, offset = which[near], xx[near], dx[near], offset[near]
     yy = li[e][which]
-    inside = s[yy, xx] == cut[e][which]
+    inside = _gather(s, yy, xx) == cut[e][which]
     # the stripe's run ends at its first other pixel from offset 1 on (offset 0 may be the
     # other side's pixel): beyond a gap (an invalid pixel) the same stripe may be another
     # surface's, so only the run itself
@@ -263,7 +278,7 @@ def _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr, seg_ok, wid
     which, yy, xx, dx = which[near], yy[near], xx[near], dx[near]
     bend = c[which] * dx * (xx - x1[which])
     u = u0[which] + dx * d01[which] + bend
-    st = s[yy, xx]
+    st = _gather(s, yy, xx)
     ok = ((np.abs(bend) <= max_curvature) & (u >= edges[st] - _ROUNDING)
           & (u <= edges[st + 1] + _ROUNDING))
     coord[yy[ok], xx[ok]] = np.clip(u[ok], edges[st[ok]], edges[st[ok] + 1])
@@ -286,6 +301,63 @@ def _steps(s, max_jump: int):
         return np.zeros(0, np.intp), np.zeros(0, np.intp)
     pts = pts.reshape(-1, 2)
     return pts[:, 1].astype(np.intp), pts[:, 0].astype(np.intp)
+
+
+_MAX_PLATEAU_TOL = 0.25   # normalised signal (plateau ~1)
+
+
+def _sharp_steps(s, li, pi, bit, f0, f1, sa, sb, signal, signal_noise, n_sigma):
+    """Crossings whose step is sharper than a pixel, and their position on the pixel ramp.
+
+    A step narrower than a pixel leaves one of the two pixels beside it at the plateau: the
+    next pixel out (same stripe) reads no more than it, to within the noise. Then only the
+    other pixel is mixed, and its signal is linear in where the step cuts it (area
+    coverage): ``|f_mixed| = 2 d |f_plateau|`` for a step ``d`` px from its centre. The
+    two-sample fit on atanh, which needs both pixels on the slope, would put such a step
+    by up to ~0.2 px off (towards the pixel grid).
+
+    ``sa``, ``sb`` are the stripes at ``pi`` and ``pi + 1``, ``sa`` -1 where the pixels hold
+    more than this one boundary between them (not a single ramp).
+
+    Returns
+    -------
+    sharp : (k,) bool
+    frac : (k,) float64
+        Position of the step from pixel ``pi`` (0..1), meaningful where ``sharp``.
+    """
+    n = s.shape[1]
+    a0, a1 = np.abs(f0), np.abs(f1)
+    # the plateau candidate is the pixel that reads more; the other is the mixed one
+    right = a1 >= a0
+    out = np.where(right, pi + 2, pi - 1)
+    inside = (out >= 0) & (out <= n - 1)
+    out = np.clip(out, 0, n - 1)
+    # each comparison is of two pixels' signals: sqrt(2) noise sigmas of the pair
+    tol = n_sigma * np.sqrt(2.0) * signal_noise(li, pi).astype(np.float64)
+    # Where the noise allows more than a step blurred by ~0.8 px shows at least (its next
+    # pixel out reads >= 0.22 more: box pixel * Gaussian), the test cannot tell a plateau
+    # from a slope: keep the blurred-step fit there (dim light).
+    tol[tol > _MAX_PLATEAU_TOL] = -np.inf
+    with np.errstate(invalid="ignore"):
+        sharp = (inside & (sa >= 0) & (_gather(s, li, out) == np.where(right, sb, sa))
+                 & (np.maximum(a0, a1) >= np.abs(signal(li, out, bit)) - tol))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = np.where(right, np.clip(a0 / (2.0 * a1), 0.0, 0.5),     # pixel pi mixed
+                        1.0 - np.clip(a1 / (2.0 * a0), 0.0, 0.5))      # pixel pi + 1 mixed
+    return sharp & np.isfinite(frac), frac
+
+
+def flat_index(shape, y, x) -> np.ndarray:
+    """Flat indices (intp) of pixels (y, x) of a C-contiguous array of ``shape`` (..., H, W)."""
+    return np.add(np.multiply(y, shape[-1], dtype=np.intp), x, dtype=np.intp)
+
+
+def _gather(s: np.ndarray, li, pi) -> np.ndarray:
+    """``s[li, pi]``; on a C-contiguous ``s`` with np.take on its flat view: ~5x faster than
+    fancy indexing, which the crossings' lookups (millions per camera) spend their time in."""
+    if not s.flags.c_contiguous:
+        return s[li, pi]
+    return np.take(s.reshape(-1), flat_index(s.shape, li, pi))
 
 
 def _boundaries(li, pi, sa, sb):

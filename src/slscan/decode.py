@@ -11,7 +11,11 @@ stripes differ by one, the Gray bit that changes there is the lowest set bit of 
 stripe index; its signal ``(P - I) / (W - B)`` (albedo and ambient free) crosses zero at the
 boundary, located by linear interpolation of ``atanh`` of the signal between the two pixels
 (a blurred step is close to an erf ~ tanh, so this removes most of the interpolation bias;
-``linearize_edges=False`` gives the plain linear crossing). The crossing's coordinate is the
+``linearize_edges=False`` gives the plain linear crossing). A step sharper than a pixel (a
+focused projector: the pixel beyond one of the two already reads as much, within
+``n_sigma`` of the noise) leaves only the other pixel mixed, and is placed from that pixel's
+area coverage instead (on synthetic views without blur 0.11 -> 0.026 projector px RMS;
+blurred ones do not change). The crossing's coordinate is the
 boundary edge ``stripe_edges(pset, axis)[s + 1]``. A pixel's u is then linear in x between
 the two crossings of its own stripe along its row. Rows likewise along image columns.
 Crossings where ``W - B`` changes by more than ``max_amplitude_change`` over the 4 pixels
@@ -96,7 +100,7 @@ import cv2
 import numpy as np
 
 from . import reasons
-from ._decode_edges import line_coords, transition_bits
+from ._decode_edges import flat_index, line_coords, transition_bits
 from .patterns import PatternSet, gray_decode, stripe_edges
 
 DEFAULTS = {
@@ -491,7 +495,8 @@ def _decode_band(ctx: _Context, band, out) -> dict:
     the same pixels as on the whole image: the result does not depend on ``band_rows``.
     """
     r0, r1 = band
-    a0, a1 = max(r0 - HALO, 0), min(r1 + HALO, ctx.frames.shape[1])
+    h, w = ctx.frames.shape[1:]
+    a0, a1 = max(r0 - HALO, 0), min(r1 + HALO, h)
     s, r, white, amp, step_floor = _decode_rows(ctx, a0, a1)
     keep = slice(r0 - a0, r1 - a0)
     out["white"][r0:r1] = white[keep]
@@ -508,7 +513,9 @@ def _decode_band(ctx: _Context, band, out) -> dict:
     coord, counts = line_coords(
         s_x, ctx.plan.edges["x"], ctx.plan.trans["x"],
         lambda li, pi, bit: _signal(ctx, out, "x", li + r0, pi, bit),
-        amplitude=lambda li, pi: out["contrast"][li + r0, pi], **_edge_params(ctx.p))
+        amplitude=lambda li, pi: _at(out["contrast"], flat_index((h, w), li + r0, pi)),
+        signal_noise=lambda li, pi: _signal_noise(ctx, out, "x", li + r0, pi),
+        **_edge_params(ctx.p))
     out["coord_x"][r0:r1] = coord
     return counts
 
@@ -537,6 +544,7 @@ def _amplitude_steps(amp, step, axis, floor) -> np.ndarray:
 
 def _edge_params(p) -> dict:
     return {"extrapolate": p["extrapolate"], "linearize": p["linearize_edges"],
+            "plateau_sigmas": float(p["n_sigma"]),
             "max_extrapolation_px": (None if p["max_extrapolation_px"] is None
                                      else float(p["max_extrapolation_px"])),
             "max_extrapolation_curvature": float(p["max_extrapolation_curvature"]),
@@ -681,21 +689,29 @@ def _reduce(op, arrays):
     return acc
 
 
+def _at(image: np.ndarray, pix) -> np.ndarray:
+    """``image`` (H, W, C-contiguous) at flat pixel indices ``pix`` (:func:`flat_index`):
+    np.take on the flat view, ~5x faster than fancy indexing with (y, x) arrays."""
+    return np.take(image.reshape(-1), pix)
+
+
 def _signal(ctx: _Context, out, ax, y, x, bit):
     """Normalised pattern-minus-reference signal of Gray bit ``bit`` at pixels (y, x).
 
     (P - I) / (W - B) with the inverse, (P - (W + B) / 2) / ((W - B) / 2) without: about
     +-1 on the plateaus, 0 at the boundary, free of the albedo and the ambient light.
     """
-    plan, frames = ctx.plan, ctx.frames
+    plan, frames = ctx.plan, ctx.frames.reshape(-1)    # contiguous (_check_frames): a view
+    plane = ctx.frames.shape[1] * ctx.frames.shape[2]
+    pix = flat_index(ctx.frames.shape, y, x)
     pos, inv = plan.pos[ax][bit], plan.inv[ax][bit]
-    fp = frames[pos, y, x].astype(np.float32)
-    a = out["contrast"][y, x].astype(np.float32)
+    fp = np.take(frames, pos * plane + pix).astype(np.float32)
+    a = _at(out["contrast"], pix).astype(np.float32)
     has = inv >= 0
     if has.all():
-        fi = frames[inv, y, x]
+        fi = np.take(frames, inv * plane + pix)
         sig = (fp - fi) / a
-        white = out["white"][y, x]
+        white = _at(out["white"], pix)
         hot = white >= ctx.sat
         if hot.any():
             # a clipped white understates W - B; P + I = W + B holds where neither is
@@ -705,9 +721,22 @@ def _signal(ctx: _Context, out, ax, y, x, bit):
             sig[hot] = np.where((h_p < ctx.sat) & (h_i < ctx.sat),
                                 (h_p - h_i) / (h_p + h_i - 2.0 * black), np.nan)
         return sig
-    ref = np.where(has, frames[np.where(has, inv, pos), y, x].astype(np.float32),
-                   out["white"][y, x].astype(np.float32) - 0.5 * a)
+    ref = np.where(has, np.take(frames, np.where(has, inv, pos) * plane + pix).astype(np.float32),
+                   _at(out["white"], pix).astype(np.float32) - 0.5 * a)
     return (fp - ref) / np.where(has, a, 0.5 * a)
+
+
+def _signal_noise(ctx: _Context, out, ax, y, x):
+    """Noise sigma of :func:`_signal` at pixels (y, x), from the frames' noise model.
+
+    P - I (or P - (W + B) / 2) holds two frames' noise, about ``sqrt(2) sigma((W + B) / 2)``
+    (the variance is linear in the level), over (W - B) or its half.
+    """
+    pix = flat_index(out["contrast"].shape, y, x)
+    a = _at(out["contrast"], pix).astype(np.float32)
+    level = _at(out["white"], pix).astype(np.float32) - 0.5 * a
+    scale = 1.0 if (ctx.plan.inv[ax] >= 0).all() else 2.0
+    return np.float32(np.sqrt(2.0) * scale) * ctx.model.sigma(level) / np.maximum(a, 1.0)
 
 
 # -- neighbour consistency ---------------------------------------------------------------
@@ -775,7 +804,9 @@ def _coords_y(ctx: _Context, out):
         c_t, counts = line_coords(
             s_t, ctx.plan.edges["y"], ctx.plan.trans["y"],
             lambda li, pi, bit: _signal(ctx, out, "y", pi, li + c0, bit),
-            amplitude=lambda li, pi: out["contrast"][pi, li + c0], **_edge_params(ctx.p))
+            amplitude=lambda li, pi: _at(out["contrast"], flat_index((h, w), pi, li + c0)),
+            signal_noise=lambda li, pi: _signal_noise(ctx, out, "y", pi, li + c0),
+            **_edge_params(ctx.p))
         coord[:, c0:c1] = cv2.transpose(c_t)
         return counts
 
