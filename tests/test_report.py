@@ -19,3 +19,26 @@ def test_report_shows_counts_and_accuracy(tiny_results):
     for text in ("reprojection error", "Epipolar check", "measured", "filled", "rejected: shadow",
                  "Local plane noise", "registered", "measured RMS (mm)", "wall time (s)", "mm</"):
         assert text in html, text
+
+
+def test_a_damaged_ground_truth_costs_the_accuracy_sections_not_the_report(
+        tiny_archive, tiny_results, tmp_path, caplog):
+    """The truth beside a simulated archive is an extra: with a mesh missing the report is
+    still written, says why the accuracy is not there, and the log says it too."""
+    import shutil
+
+    from slscan.report.build import build_report
+
+    archive = tmp_path / "tiny"
+    archive.symlink_to(tiny_archive)
+    truth = tmp_path / "tiny.truth"
+    shutil.copytree(str(tiny_archive) + ".truth", truth)
+    (truth / "meshes" / "pose01.ply").unlink()
+    stage = {"ingest": "ingest", "calibrate": "calibrate", "decode": "decode", "rectify": "rectify",
+             "fine": "match_fine", "fill": "fill", "triangulate": "triangulate", "merge": "merge"}
+    stores = {k: tiny_results / "work" / f"{v}.zarr" for k, v in stage.items()}
+    with caplog.at_level("WARNING", logger="slscan"):
+        html = build_report(stores, archive, tmp_path / "report", tiny_results).read_text()
+    assert "ground truth beside the archive is unusable" in html and "pose01.ply" in html
+    assert "Accuracy against ground truth" not in html and "Local plane noise" in html
+    assert any("pose01.ply" in r.getMessage() for r in caplog.records)

@@ -112,13 +112,15 @@ def summary(d: np.ndarray) -> dict:
 
 
 def pose_accuracy(points: np.ndarray, filled: np.ndarray, truth, truth_dir: Path, pose: str,
-                  pose_index: int) -> dict:
+                  pose_index: int, mesh: tuple | None = None) -> dict:
     """Accuracy of one pose's cloud against its GT mesh.
 
     Parameters
     ----------
     points : (N, 3) float32, mm, left camera frame
     filled : (N,) bool, True for filled (interpolated) points
+    mesh : (vertices, triangles), optional
+        The pose's GT mesh if already read (:func:`read_mesh`); else read from ``truth_dir``.
 
     Returns
     -------
@@ -127,7 +129,7 @@ def pose_accuracy(points: np.ndarray, filled: np.ndarray, truth, truth_dir: Path
     a measured point within ``coverage_mm``: :data:`COVERAGE_MM`, or
     :data:`COVERAGE_SPACINGS` median point spacings where that is more).
     """
-    verts, tris = read_mesh(truth_dir / "meshes" / f"{pose}.ply")
+    verts, tris = mesh if mesh is not None else read_mesh(truth_dir / "meshes" / f"{pose}.ply")
     d = distances_to_mesh(points, verts, tris)
     gt = truth_surface_points(truth, pose_index)
     measured = points[~filled]

@@ -89,7 +89,7 @@ def _counts(reason: np.ndarray, filled: np.ndarray, measured: np.ndarray) -> lis
     return rows
 
 
-def _pose_section(i, pose, st, out: Path, truth, truth_dir, failed) -> tuple:
+def _pose_section(i, pose, st, out: Path, truth, truth_dir, meshes, failed) -> tuple:
     dec, fine, fill, tri = st["decode"], st["fine"], st["fill"], st["triangulate"]
     p = f"pose_{pose}"
     parts = []
@@ -122,11 +122,11 @@ def _pose_section(i, pose, st, out: Path, truth, truth_dir, failed) -> tuple:
         name = render.render_cloud_png(out / f"{p}_cloud.png", pts, nrm)[0]
         parts.append(figure(name, f"{pose}: point cloud ({len(pts)} points)"))
         if truth is not None:
-            acc = pose_accuracy(pts, c["filled"].astype(bool), truth, truth_dir, pose, i)
+            acc = pose_accuracy(pts, c["filled"].astype(bool), truth, truth_dir, pose, i,
+                                mesh=meshes[pose])
             ok = np.isfinite(pts_grid).all(axis=-1)
             err = np.full(ok.shape, np.nan, np.float32)
-            verts, tris = read_mesh(truth_dir / "meshes" / f"{pose}.ply")
-            err[ok] = distances_to_mesh(pts_grid[ok], verts, tris)
+            err[ok] = distances_to_mesh(pts_grid[ok], *meshes[pose])
             err[filled] = np.nan
             parts.append(figure(figures.scalar_map(out / f"{p}_error.png", err, f"{pose}: distance to truth",
                                                    "mm", cmap="magma"), "measured points: distance to the true surface"))
@@ -138,7 +138,7 @@ def _pose_section(i, pose, st, out: Path, truth, truth_dir, failed) -> tuple:
     return "".join(parts), acc
 
 
-def _merge_section(mrg, st, out: Path, truth, truth_dir) -> str:
+def _merge_section(mrg, st, out: Path, truth, meshes) -> str:
     parts = []
     merged = read_ply(st["merged"])
     pts = np.column_stack([merged["x"], merged["y"], merged["z"]])
@@ -152,8 +152,7 @@ def _merge_section(mrg, st, out: Path, truth, truth_dir) -> str:
         parts.append(f'<p class="bad">{esc(mrg.attrs["turntable_hint_check"])}</p>')
     if truth is not None:
         ref = next((i for i, r in enumerate(mrg.attrs["per_pose"]) if r["registered"]), 0)
-        verts, tris = read_mesh(truth_dir / "meshes" / f"{mrg.attrs['poses'][ref]}.ply")
-        d = distances_to_mesh(pts, verts, tris)
+        d = distances_to_mesh(pts, *meshes[mrg.attrs["poses"][ref]])
         parts.append(f"<p>Merged cloud vs truth: RMS {fmt(float(np.sqrt(np.mean(d ** 2))))} mm, "
                      f"99th percentile {fmt(float(np.percentile(d, 99)))} mm over {len(d)} points.</p>")
     return "".join(parts)
@@ -194,6 +193,17 @@ def build_report(stores: dict, archive, out_dir: Path, results_dir: Path) -> Pat
     poses = ing.attrs["poses"]
     failed = st["decode"].attrs.get("failed_poses") or {}
     truth, truth_dir = open_truth(archive)
+    meshes, truth_note = {}, ""
+    if truth is not None:
+        try:
+            meshes = {pose: read_mesh(truth_dir / "meshes" / f"{pose}.ply") for pose in poses}
+        except ValueError as e:
+            # the ground truth is an extra beside a simulated archive: a damaged one costs
+            # the accuracy sections, not the report
+            log.warning("report: %s: the ground-truth sections are left out", e)
+            truth_note = (f"<p class=bad>The ground truth beside the archive is unusable ({esc(str(e))}): "
+                          "the accuracy sections are left out.</p>")
+            truth, truth_dir = None, None
     summary = (f"<p>slscan {esc(__version__)}; archive <b>{esc(name)}</b>; "
                f"{len(poses)} poses; matching mode <b>{esc(st['fine'].attrs.get('mode'))}</b>; "
                f"{len(failed)} failed pose(s).</p>")
@@ -201,14 +211,15 @@ def build_report(stores: dict, archive, out_dir: Path, results_dir: Path) -> Pat
     if notes:
         summary += ("<p class=bad>Decoding made do without part of the patterns:</p><ul>" +
                     "".join(f"<li>{esc(n)}</li>" for n in notes) + "</ul>")
+    summary += truth_note
     sections = [("summary", "Summary", summary)]
     sections.append(("calibration", "Calibration", _calibration_section(st["calibrate"], st["rectify"], out_dir)))
     accuracy = {}
     for i, pose in enumerate(poses):
-        body, acc = _pose_section(i, pose, st, out_dir, truth, truth_dir, failed)
+        body, acc = _pose_section(i, pose, st, out_dir, truth, truth_dir, meshes, failed)
         accuracy[pose] = acc
         sections.append((f"pose-{pose}", f"Pose {pose}", body))
-    sections.append(("merged", "Merged model", _merge_section(st["merge"], st, out_dir, truth, truth_dir)))
+    sections.append(("merged", "Merged model", _merge_section(st["merge"], st, out_dir, truth, meshes)))
     if truth is not None:
         rows = [[p, a["measured"]["rms_mm"], a["measured"]["p99_mm"], a["coverage"], a["coverage_mm"],
                  a["filled"]["rms_mm"], a["filled_share"]] for p, a in accuracy.items() if a]
