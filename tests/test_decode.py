@@ -502,3 +502,18 @@ def test_noise_model_follows_the_level():
     assert model.sigma(100.0) == pytest.approx(np.sqrt(a + 100 * b), rel=0.05)
     flat = _fit_noise(2.0 * rng.normal(0, 1.5, level.size), level, 2.0)
     assert flat.sigma(5.0) == pytest.approx(1.5, rel=0.05) and flat.sigma(190.0) == pytest.approx(1.5, rel=0.05)
+
+
+def test_a_camera_turned_by_90_degrees_decodes_the_same_maps(paper_view, paper_decoded):
+    """Portrait mounting: the column code's stripes run along the image rows, so along rows
+    there are no boundaries to find. Decode sees it and decodes the transposed frames: the
+    maps are exactly the transposed ones, and the quality notes say so."""
+    from slscan.decode import TURNED_NOTE
+
+    turned = np.ascontiguousarray(paper_view["frames"].transpose(0, 2, 1))
+    d = decode(turned, PAPER)
+    for k in ("col_index", "row_index", "reason", "row_reason", "white", "contrast",
+              "col_coord", "row_coord"):
+        np.testing.assert_array_equal(d[k], paper_decoded[k].T, err_msg=k)
+    assert TURNED_NOTE in d["quality"]["notes"]
+    assert TURNED_NOTE not in paper_decoded["quality"]["notes"]

@@ -70,6 +70,58 @@ def test_ply_is_in_the_left_camera_frame(tiny_results, tiny_archive):
         assert np.median(d_rect) > 5 * np.median(d), (np.median(d_rect), np.median(d))
 
 
+def _turned_to_upright_projector(archive: Path) -> None:
+    """Relabel an archive's patterns as a projector turned by 90 deg (x codes <-> y codes)."""
+    rig_path = archive / "rig.yaml"
+    rig = yaml.safe_load(rig_path.read_text())
+    proj, pat = rig["projector"], rig["patterns"]
+    proj["width"], proj["height"] = proj["height"], proj["width"]
+    for a, b in (("bits_x", "bits_y"), ("stripe_px_x", "stripe_px_y")):
+        pat[a], pat[b] = pat[b], pat[a]
+    swap = {"x": "y", "y": "x"}
+    pat["sequence"] = [swap.get(n[0], n[0]) + n[1:] for n in pat["sequence"]]
+    rig_path.write_text(yaml.safe_dump(rig, sort_keys=False))
+
+
+def test_cameras_turned_by_90_degrees_measure_the_same_part(tiny_results, tiny_archive, tmp_path):
+    """Every image of the tiny archive turned by 90 deg: the baseline runs down the images
+    (slscan once refused such rigs). Two rigs see that:
+    * "portrait": cameras mounted turned, the column code down their columns too: decode
+      turns the frames, rectify the grid, the matchers follow the column code;
+    * "above": the patterns relabelled as a projector turned by 90 deg, i.e. cameras above
+      each other with an upright projector: the column code runs across the baseline, the
+      row code along it, and the matchers follow the row code.
+    Their clouds, in the turned left camera's frame, lie on the true surface about as well
+    as the unturned archive's (0.25 / 0.37 mm RMS; 0.30 / 0.38 for both when written)."""
+    import shutil
+
+    import cv2
+
+    portrait = tmp_path / "portrait"
+    shutil.copytree(tiny_archive, portrait)
+    for png in portrait.rglob("*.png"):
+        cv2.imwrite(str(png), np.ascontiguousarray(np.rot90(cv2.imread(str(png), cv2.IMREAD_UNCHANGED))))
+    above = tmp_path / "above"
+    shutil.copytree(portrait, above)
+    _turned_to_upright_projector(above)
+    # np.rot90 (counter-clockwise): x' = y, y' = -x in the camera frame, so p_old = p_new @ M
+    M = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    for archive, code in ((portrait, "column"), (above, "row")):
+        slscan("run", archive, "--results", tmp_path / "results", "--cores", "2")
+        res = tmp_path / "results" / archive.name
+        cal = zarr.open_group(str(res / "work" / "calibrate.zarr"), mode="r")
+        assert cal.attrs["matching_code"] == code
+        for pose in ("pose00", "pose01"):
+            rms = {}
+            for name, run, to_old in (("unturned", tiny_results, np.eye(3)), ("turned", res, M)):
+                c = read_ply(run / "clouds" / f"{pose}.ply")
+                pts = (np.column_stack([c["x"], c["y"], c["z"]]) @ to_old)[c["filled"] == 0]
+                verts, tris = read_mesh(Path(str(tiny_archive) + ".truth") / "meshes" / f"{pose}.ply")
+                rms[name] = (float(np.sqrt(np.mean(distances_to_mesh(pts, verts, tris) ** 2))), len(pts))
+            assert rms["turned"][0] < max(0.5, 1.3 * rms["unturned"][0]), (archive.name, rms)
+            assert rms["turned"][1] > 0.9 * rms["unturned"][1], (archive.name, rms)
+
+
 def test_the_organised_grid_recipe_gives_the_ply_and_merges_input(tiny_results):
     """triangulate stores the points once, in the PLY. The recipe stages/README.md gives
     for the organised grid (disparity_to_points of fill's disparity, point_normals of it)

@@ -171,9 +171,39 @@ def test_converging_rig_keeps_both_views_on_the_grid():
     np.testing.assert_allclose(-rect["P2"][0, 3] / (left[:, 0] - right[:, 0] - offset), z_rect, rtol=1e-6)
 
 
-def test_vertical_rig_is_refused():
-    with pytest.raises(SlscanError, match="above each other"):
-        rectification({**_calib(), "T": np.array([2.0, -120.0, 0.0])})
+@pytest.mark.parametrize("sense", [1, -1])
+def test_cameras_above_each_other_are_rectified_onto_rows(sense):
+    """Both cameras of the side-by-side rig turned by 90 deg (portrait mounting): their
+    baseline runs down the images, OpenCV rectifies onto common columns, slscan turns that
+    onto rows. The rectified pixels and disparities are those of the unturned rig, the grid
+    turned (w and h swapped), and Q with R1 gives the points in the turned left frame."""
+    calib = _calib()
+    turn = np.array([[0.0, -sense, 0.0], [sense, 0.0, 0.0], [0.0, 0.0, 1.0]])   # old -> turned frame
+    w, h = calib["image_size"]
+
+    def turned_k(K):
+        # the turned image's pixel axes: x' along the old -y (or y), y' along the old x (or -x)
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        c = (h - 1 - cy, cx) if sense > 0 else (cy, w - 1 - cx)
+        return np.array([[fy, 0, c[0]], [0, fx, c[1]], [0, 0, 1.0]])
+
+    zero = np.zeros(5)
+    flat = {**calib, "D1": zero, "D2": zero}
+    vert = {**flat, "K1": turned_k(calib["K1"]), "K2": turned_k(calib["K2"]),
+            "R": turn @ calib["R"] @ turn.T, "T": turn @ calib["T"], "image_size": (h, w)}
+    assert abs(vert["T"][1]) > abs(vert["T"][0])
+    rect, ref = rectification(vert), rectification(flat)
+    assert rect["rect_size"] == (w, h) and abs(rect["P2"][1, 3]) < 1e-9 and rect["P2"][0, 3] < 0
+    rng = np.random.default_rng(2)
+    pts = np.column_stack([rng.uniform(-60, 60, 50), rng.uniform(-40, 40, 50), rng.uniform(400, 700, 50)])
+    left, right = _rect_rows(vert, rect, pts @ turn.T)
+    np.testing.assert_allclose(left[:, 1], right[:, 1], atol=1e-4)
+    ref_left, ref_right = _rect_rows(flat, ref, pts)
+    np.testing.assert_allclose(left[:, 0] - right[:, 0], ref_left[:, 0] - ref_right[:, 0], atol=1e-3)
+    xyz = cv2.perspectiveTransform(np.column_stack([left, left[:, 0] - right[:, 0]])[None], rect["Q"])[0]
+    np.testing.assert_allclose(xyz @ rect["R1"], pts @ turn.T, atol=1e-3)
+    maps = rectify_maps({**vert, **rect})
+    assert maps[0].shape == (h, w)        # rows of the turned grid: the raw width
 
 
 def test_truth_disparity_of_a_plane():
@@ -309,3 +339,23 @@ def test_rectify_stage_remaps_every_carried_map_once():
     from slscan.steps.rectify import CARRIED, REMAP_GROUPS
     names = [name for group in REMAP_GROUPS for name in group]
     assert sorted(names) == sorted(CARRIED) and len(set(names)) == len(names)
+
+
+def test_the_matchers_follow_the_code_that_runs_along_the_baseline():
+    """Side-by-side upright cameras, or portrait-mounted ones (decode turned the frames), match
+    the column code; cameras above each other with an upright projector have the column code
+    across the baseline and the row code along it: the row code, and without a row code one
+    clear error (a side-by-side pair whose column code runs down the images likewise)."""
+    from slscan.decode import TURNED_NOTE
+    from slscan.steps.calibrate import matching_code
+
+    side = _calib()
+    above = {**side, "T": np.array([2.0, -120.0, 0.0])}
+    for calib, notes, code in ((side, [], "column"), (above, [TURNED_NOTE], "column"),
+                               (above, [], "row"), (side, [TURNED_NOTE], "row")):
+        assert matching_code("scan", calib, rectification(calib), notes, True) == code
+    for calib, notes, baseline, code in ((above, [], "down", "across"),
+                                         (side, [TURNED_NOTE], "across", "down")):
+        with pytest.raises(SlscanError, match=f"archive scan: the baseline runs {baseline} the images "
+                           rf".* column code runs {code} the images and there is no row code"):
+            matching_code("scan", calib, rectification(calib), notes, False)

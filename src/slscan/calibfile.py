@@ -100,7 +100,7 @@ def write_calibration_file(path, calib: dict) -> Path:
     from .rectify import rectification   # rectify imports nothing from here; late to stay light
 
     path = Path(path)
-    rect = {k: calib[k] for k in ("R1", "R2", "P1", "P2", "Q") if k in calib}
+    rect = {k: calib[k] for k in ("R1", "R2", "P1", "P2", "Q", "rect_size") if k in calib}
     if len(rect) < 5:
         rect = rectification(calib)
     tmp = path.with_name(f"{path.stem}.tmp-{os.getpid()}{path.suffix}")
@@ -120,6 +120,11 @@ def write_calibration_file(path, calib: dict) -> Path:
         w, h = (int(v) for v in calib["image_size"])
         fs.write("image_width", w)
         fs.write("image_height", h)
+        rw, rh = (int(v) for v in rect.get("rect_size") or (w, h))
+        if (rw, rh) != (w, h):
+            # a vertical rig's rectified grid is turned (slscan.rectify._turn_upright)
+            fs.write("rectified_width", rw)
+            fs.write("rectified_height", rh)
         if calib.get("rms") is not None:
             fs.write("rms", float(calib["rms"]))
     finally:

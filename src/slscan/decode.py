@@ -178,6 +178,8 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
     p = _params(params)
     frames = _check_frames(frames, pset)
     plan = _Plan(pset)
+    if _codes_run_down_the_image(frames, plan):
+        return _decode_turned(frames, pset, params)
     h, w = frames.shape[1:]
     sat = _saturation_level(frames, p["saturation"])
     if p["noise"] is not None:
@@ -251,6 +253,41 @@ def _params(params: dict) -> dict:
         raise ValueError("band_rows and threads must be at least 1")
     p["band_rows"], p["threads"] = int(p["band_rows"]), int(p["threads"])
     return p
+
+
+TURNED_NOTE = ("the column code runs down the image (a camera turned by 90 deg): "
+               "decoded on the transposed frames")
+
+
+def _codes_run_down_the_image(frames: np.ndarray, plan: "_Plan") -> bool:
+    """True where the column code's stripes change mostly down the image's columns.
+
+    The coordinates are located along image rows for u and along columns for v; a camera
+    mounted turned by 90 deg (portrait) sees u change down the columns, and along its rows
+    would find almost no boundaries. Told from the pattern frames' intensity steps along
+    both axes (a few mid-weight bits, every 4th pixel: ~ms at paper size).
+    """
+    bits = plan.pos["x"]
+    picks = [bits[k] for k in range(min(2, len(bits) - 1), min(5, len(bits)))] or list(bits[:1])
+    along_rows = along_cols = 0.0
+    for i in picks:
+        f = frames[i, ::4, ::4]
+        along_rows += float(cv2.sumElems(cv2.absdiff(f[:, 1:], f[:, :-1]))[0])
+        along_cols += float(cv2.sumElems(cv2.absdiff(f[1:], f[:-1]))[0])
+    return along_cols > along_rows
+
+
+def _decode_turned(frames: np.ndarray, pset: PatternSet, params: dict) -> dict:
+    """:func:`decode` of the transposed frames (the codes then run along rows), transposed
+    back: the same maps, on the camera's own grid."""
+    turned = np.empty((frames.shape[0], frames.shape[2], frames.shape[1]), frames.dtype)
+    for i in range(frames.shape[0]):
+        cv2.transpose(frames[i], dst=turned[i])
+    res = decode(turned, pset, **params)
+    del turned
+    out = {k: (cv2.transpose(v) if isinstance(v, np.ndarray) else v) for k, v in res.items()}
+    out["quality"]["notes"] = [*out["quality"].get("notes", []), TURNED_NOTE]
+    return out
 
 
 def _check_frames(frames, pset: PatternSet) -> np.ndarray:

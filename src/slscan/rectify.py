@@ -20,7 +20,6 @@ import cv2
 import numpy as np
 
 from . import reasons
-from .errors import SlscanError
 
 _RECT_KEYS = ("R1", "R2", "P1", "P2", "Q")
 
@@ -51,17 +50,12 @@ def rectification(calib: dict, alpha: float = -1.0, zero_disparity: bool | None 
     -------
     rect : dict
         ``R1 R2`` (3, 3) float64, ``P1 P2`` (3, 4) float64 px, ``Q`` (4, 4) float64,
-        ``roi1 roi2`` (x, y, w, h) int: the all-valid part of each rectified image.
-
-    Raises
-    ------
-    SlscanError
-        For a rig whose cameras are stacked vertically (slscan matches along rows).
+        ``roi1 roi2`` (x, y, w, h) int: the all-valid part of each rectified image,
+        ``rect_size`` (w, h): the rectified grid, the raw size or, for a rig whose cameras
+        stand above each other, the raw size turned (see :func:`_turn_upright`).
     """
     T = np.asarray(calib["T"], np.float64).ravel()
-    if abs(T[1]) > abs(T[0]):
-        raise SlscanError(f"the cameras are above each other (T = {np.round(T, 2).tolist()} mm, "
-                          "|Ty| > |Tx|): slscan matches along image rows and needs a side-by-side rig")
+    vertical = abs(T[1]) > abs(T[0])
     size = tuple(int(v) for v in calib["image_size"])
     K1, D1, K2, D2 = (_f64(calib[k]) for k in ("K1", "D1", "K2", "D2"))
 
@@ -72,14 +66,57 @@ def rectification(calib: dict, alpha: float = -1.0, zero_disparity: bool | None 
     res = rectify(cv2.CALIB_ZERO_DISPARITY)
     if zero_disparity is None:
         centre = np.array([[[(size[0] - 1) / 2, (size[1] - 1) / 2]]])
-        xl = cv2.undistortPoints(centre, K1, D1, R=res[0], P=res[2]).ravel()[0]
-        xr = cv2.undistortPoints(centre, K2, D2, R=res[1], P=res[3]).ravel()[0]
-        zero_disparity = abs(xl - xr) <= 0.05 * size[0]
+        along = 1 if vertical else 0          # the baseline's image axis
+        xl = cv2.undistortPoints(centre, K1, D1, R=res[0], P=res[2]).ravel()[along]
+        xr = cv2.undistortPoints(centre, K2, D2, R=res[1], P=res[3]).ravel()[along]
+        zero_disparity = abs(xl - xr) <= 0.05 * size[along]
     if not zero_disparity:
         res = rectify(0)
     R1, R2, P1, P2, Q, roi1, roi2 = res
-    return {"R1": R1, "R2": R2, "P1": P1, "P2": P2, "Q": Q,
-            "roi1": tuple(int(v) for v in roi1), "roi2": tuple(int(v) for v in roi2)}
+    rect = {"R1": R1, "R2": R2, "P1": P1, "P2": P2, "Q": Q,
+            "roi1": tuple(int(v) for v in roi1), "roi2": tuple(int(v) for v in roi2),
+            "rect_size": size}
+    return _turn_upright(rect) if vertical else rect
+
+
+def _turn_upright(rect: dict) -> dict:
+    """A vertical rig's rectification turned by 90 deg about the optical axis.
+
+    OpenCV rectifies cameras that stand above each other onto common *columns*
+    (``P2[1, 3] != 0``); slscan matches along rows. Turning both rectified views by 90 deg
+    (the sense that puts the second camera on the right: ``P2[0, 3] < 0``) makes the columns
+    rows, with the same focal length and pixels; the grid's width and height swap. ``R1``
+    and ``R2`` carry the turn, so points still come back into each camera's own frame, and
+    every later stage sees a side-by-side rig.
+    """
+    w, h = rect["rect_size"]
+    s = -1.0 if rect["P2"][1, 3] > 0 else 1.0
+    turn = np.array([[0.0, s, 0.0], [-s, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+    def principal(P):
+        cx, cy = P[0, 2], P[1, 2]
+        return (cy, (w - 1) - cx) if s > 0 else ((h - 1) - cy, cx)
+
+    def roi(r):
+        x, y, rw, rh = r
+        return (y, w - (x + rw), rh, rw) if s > 0 else (h - (y + rh), x, rh, rw)
+
+    f = float(rect["P1"][0, 0])
+    out = {"R1": turn @ rect["R1"], "R2": turn @ rect["R2"], "rect_size": (h, w),
+           "roi1": tuple(int(v) for v in roi(rect["roi1"])),
+           "roi2": tuple(int(v) for v in roi(rect["roi2"]))}
+    for k in ("P1", "P2"):
+        cx, cy = principal(rect[k])
+        P = np.zeros((3, 4))
+        P[0, 0] = P[1, 1] = f
+        P[:, 2] = (cx, cy, 1.0)
+        P[0, 3] = s * rect[k][1, 3]
+        out[k] = P
+    tx = out["P2"][0, 3] / f
+    cx1, cy1, cx2 = out["P1"][0, 2], out["P1"][1, 2], out["P2"][0, 2]
+    out["Q"] = np.array([[1.0, 0.0, 0.0, -cx1], [0.0, 1.0, 0.0, -cy1], [0.0, 0.0, 0.0, f],
+                         [0.0, 0.0, -1.0 / tx, (cx1 - cx2) / tx]])
+    return out
 
 
 def rectify_maps(calib: dict) -> tuple:
@@ -107,7 +144,7 @@ def camera_maps(calib: dict, camera: str) -> tuple:
     ----------
     calib : dict
         A calibration with its rectification: ``K1 D1 R1 P1`` (left) or ``K2 D2 R2 P2``
-        (right), and ``image_size`` (w, h).
+        (right), and ``image_size`` (w, h) (or the rectified ``rect_size``, where given).
     camera : {'left', 'right'}
 
     Returns
@@ -120,7 +157,7 @@ def camera_maps(calib: dict, camera: str) -> tuple:
     if camera not in ("left", "right"):
         raise ValueError(f"camera must be 'left' or 'right', got {camera!r}")
     k = "1" if camera == "left" else "2"
-    size = tuple(int(v) for v in calib["image_size"])
+    size = tuple(int(v) for v in calib.get("rect_size") or calib["image_size"])
     return tuple(cv2.initUndistortRectifyMap(_f64(calib["K" + k]), _f64(calib["D" + k]),
                                              _f64(calib["R" + k]), _f64(calib["P" + k]),
                                              size, cv2.CV_32FC1))

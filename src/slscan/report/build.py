@@ -209,7 +209,7 @@ def build_report(stores: dict, archive, out_dir: Path, results_dir: Path) -> Pat
                f"{len(failed)} failed pose(s).</p>")
     notes = st["decode"].attrs.get("decode_notes") or []
     if notes:
-        summary += ("<p class=bad>Decoding made do without part of the patterns:</p><ul>" +
+        summary += ("<p class=bad>What decoding had to work around:</p><ul>" +
                     "".join(f"<li>{esc(n)}</li>" for n in notes) + "</ul>")
     summary += truth_note
     sections = [("summary", "Summary", summary)]

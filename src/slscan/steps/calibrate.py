@@ -11,6 +11,7 @@ import numpy as np
 
 from ..calibfile import read_calibration_file, write_calibration_file
 from ..calibrate import calibrate_stereo
+from ..decode import TURNED_NOTE
 from ..errors import SlscanError
 from ..parallel import working_poses
 from ..patterns import from_rig
@@ -113,8 +114,11 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     # rectify rebuilds them from the stored matrices)
     alpha = params.get("alpha", -1.0)
     rect = rectification(calib, alpha=alpha)
+    pset = from_rig(ing.attrs["rig"])
+    code = matching_code(ing.attrs["archive"], calib, rect, dec.attrs.get("decode_notes") or [],
+                         has_row_code=pset.bits_y > 0 and pset.index("y0") is not None)
     maps = rectify_maps({**calib, **rect})
-    calib, selfcal = refine_if_needed(calib, decoded_poses(dec), from_rig(ing.attrs["rig"]),
+    calib, selfcal = refine_if_needed(calib, decoded_poses(dec), pset,
                                       params.get("refine_extrinsics", "auto"), rectified=(rect, maps))
     calib["source"] = source + (" + self-calibration" if selfcal.get("status") == "refined" else "")
     if selfcal.get("status") == "refined":
@@ -125,11 +129,15 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         rect = rectification(calib, alpha=alpha)
     calib.update(rect)
     attrs = {k: calib.get(k) for k in ("image_size", "rms", "rms_left", "rms_right", "per_view",
-                                       "left_out", "roi1", "roi2", "source", "field_coverage",
+                                       "left_out", "roi1", "roi2", "rect_size", "source", "field_coverage",
                                        "intrinsics_std_px")}
     attrs["poses"] = ing.attrs["poses"]
     attrs["self_calibration"] = jsonable(selfcal)
     attrs["baseline_mm"] = float(np.linalg.norm(calib["T"]))
+    attrs["matching_code"] = code
+    if code == "row":
+        log.info("archive %s: the cameras stand above each other: matching follows the row code, "
+                 "which runs along the baseline", ing.attrs["archive"])
     with output_store(outputs["store"], STAGE, params, dict(inputs), attrs) as w:
         for k, dims in _MATRICES.items():
             w.write(k, np.asarray(calib[k], np.float64).reshape(-1) if len(dims) == 1
@@ -138,6 +146,35 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     rms = calib.get("rms")
     log.info("calibration from %s: baseline %.2f mm%s", calib["source"], attrs["baseline_mm"],
              f", RMS {rms:.3f} px" if rms is not None else "")
+
+
+def matching_code(archive, calib, rect, notes, has_row_code: bool) -> str:
+    """The code that changes along the baseline, which the matchers follow: "column" or "row".
+
+    The baseline runs down the images (cameras above each other, or turned by 90 deg) where
+    the rectification had to be turned; the column code runs down them where decode had to
+    turn the frames. A side-by-side pair of upright cameras has neither, portrait-mounted
+    cameras both: the column code. One without the other (cameras above each other with an
+    upright projector) leaves the column code across the baseline: the row code runs along it.
+
+    Raises
+    ------
+    SlscanError
+        The row code is needed and the patterns have none.
+    """
+    baseline_down = tuple(rect["rect_size"]) != tuple(calib["image_size"])
+    code_down = TURNED_NOTE in notes
+    if baseline_down == code_down:
+        return "column"
+    if has_row_code:
+        return "row"
+    runs = {True: "down the images", False: "across the images"}
+    raise SlscanError(
+        f"archive {archive}: the baseline runs {runs[baseline_down]} (T = "
+        f"{np.round(calib['T'], 1).tolist()} mm) but the projector's column code runs "
+        f"{runs[code_down]} and there is no row code: slscan matches a code that changes along "
+        "the baseline; turn the projector so that its stripes cross the baseline, or project "
+        "the row code too")
 
 
 def load_calibration(path) -> dict:

@@ -23,6 +23,10 @@ STAGE = "rectify"
 # need, the reasons, and the white frame (the points' gray level). The contrast and the row
 # code's own reasons are read by no later stage: they stay on the raw grid (decode.zarr).
 CARRIED = ("col_index", "row_index", "col_coord", "row_coord", "reason", "white")
+# Cameras above each other with an upright projector: the row code runs along the baseline
+# (calibrate's matching_code) and the matchers follow it, so it is carried as the column code.
+SWAPPED = {"col_index": "row_index", "row_index": "col_index", "col_coord": "row_coord",
+           "row_coord": "col_coord"}
 # A task remaps them a group at a time: the coordinates first and together (one set of
 # bilinear weights, and the largest group: the labels the check keeps are not yet at hand).
 REMAP_GROUPS = (("col_coord", "row_coord"), ("col_index",), ("row_index",), ("reason",), ("white",))
@@ -60,9 +64,10 @@ def _rectify_camera(item, decode, calibrate, ingest, tmp_store, with_frames):
     # group's maps, not all of them twice); the coordinates go together, their bilinear
     # weights built once for both. The labels stay for the check.
     labels = {}
+    source = SWAPPED if cal.attrs.get("matching_code") == "row" else {}
     for group in REMAP_GROUPS:
-        rect = remap_decoded({name: dec[f"{cam}/{name}"][index] for name in group}, mx, my,
-                             lookup=lookup, add_reason=False)
+        rect = remap_decoded({name: dec[f"{cam}/{source.get(name, name)}"][index] for name in group},
+                             mx, my, lookup=lookup, add_reason=False)
         for name in group:
             out[f"{cam}/{name}"][index] = rect[name]
             if name in CHECKED_MAPS:
@@ -91,15 +96,18 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     if with_frames:
         used["ingest"] = inputs["ingest"]
     attrs = {"poses": poses, "failed_poses": dec.attrs.get("failed_poses", {}),
-             "grid": "rectified (P1/P2 of calibrate.zarr)"}
+             "grid": "rectified (P1/P2 of calibrate.zarr)",
+             "matching_code": cal.attrs.get("matching_code", "column")}
     with output_store(outputs["store"], STAGE, params, used, attrs) as w:
-        wd, h = (int(v) for v in cal.attrs["image_size"])
+        wd, h = (int(v) for v in cal.attrs.get("rect_size") or cal.attrs["image_size"])
+        source = SWAPPED if attrs["matching_code"] == "row" else {}
         for cam in CAMERAS:
             for name in CARRIED:
-                src = dec[f"{cam}/{name}"]
+                src = dec[f"{cam}/{source.get(name, name)}"]
+                note = f" (rectified grid; decode's {source[name]})" if name in source else " (rectified grid)"
                 w.create(f"{cam}/{name}", (len(poses), h, wd), src.dtype, ("pose", "y", "x"),
                          src.attrs["units"], fill_value=-1 if name.endswith("index") else None,
-                         description=src.attrs.get("description", "") + " (rectified grid)",
+                         description=src.attrs.get("description", "") + note,
                          attrs={"legend": reasons.legend()} if name.endswith("reason") else None)
             if with_frames:
                 ing = open_store(inputs["ingest"], "ingest")
