@@ -265,16 +265,26 @@ def _codes_run_down_the_image(frames: np.ndarray, plan: "_Plan") -> bool:
     The coordinates are located along image rows for u and along columns for v; a camera
     mounted turned by 90 deg (portrait) sees u change down the columns, and along its rows
     would find almost no boundaries. Told from the pattern frames' intensity steps along
-    both axes (a few mid-weight bits, every 4th pixel: ~ms at paper size).
+    both axes (a few mid-weight bits, every 4th pixel: ~ms at paper size); with a row code,
+    it must change mostly along the rows too, else the frames stay as they are.
     """
-    bits = plan.pos["x"]
-    picks = [bits[k] for k in range(min(2, len(bits) - 1), min(5, len(bits)))] or list(bits[:1])
-    along_rows = along_cols = 0.0
-    for i in picks:
-        f = frames[i, ::4, ::4]
-        along_rows += float(cv2.sumElems(cv2.absdiff(f[:, 1:], f[:, :-1]))[0])
-        along_cols += float(cv2.sumElems(cv2.absdiff(f[1:], f[:-1]))[0])
-    return along_cols > along_rows
+    def steps(ax):
+        bits = plan.pos[ax]
+        picks = [bits[k] for k in range(min(2, len(bits) - 1), min(5, len(bits)))] or list(bits[:1])
+        along_rows = along_cols = 0.0
+        for i in picks:
+            f = frames[i, ::4, ::4]
+            along_rows += float(cv2.sumElems(cv2.absdiff(f[:, 1:], f[:, :-1]))[0])
+            along_cols += float(cv2.sumElems(cv2.absdiff(f[1:], f[:-1]))[0])
+        return along_rows, along_cols
+
+    rows_x, cols_x = steps("x")
+    if cols_x <= rows_x:
+        return False
+    if "y" not in plan.axes:
+        return True
+    rows_y, cols_y = steps("y")
+    return rows_y > cols_y
 
 
 def _decode_turned(frames: np.ndarray, pset: PatternSet, params: dict) -> dict:
