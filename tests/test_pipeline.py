@@ -111,6 +111,7 @@ def test_cameras_turned_by_90_degrees_measure_the_same_part(tiny_results, tiny_a
         res = tmp_path / "results" / archive.name
         cal = zarr.open_group(str(res / "work" / "calibrate.zarr"), mode="r")
         assert cal.attrs["matching_code"] == code
+        assert f"matching follows the <b>{code} code</b>" in (res / "report" / "index.html").read_text()
         for pose in ("pose00", "pose01"):
             rms = {}
             for name, run, to_old in (("unturned", tiny_results, np.eye(3)), ("turned", res, M)):

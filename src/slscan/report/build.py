@@ -27,6 +27,12 @@ def _calibration_section(cal, rect, out: Path) -> str:
              f"{esc(a['image_size'][1])} px; baseline {fmt(a.get('baseline_mm'), 2)} mm; stereo RMS "
              f"reprojection error {fmt(a.get('rms'))} px (left {fmt(a.get('rms_left'))}, right "
              f"{fmt(a.get('rms_right'))}).</p>"]
+    rect_size = a.get("rect_size")
+    if rect_size and list(rect_size) != list(a["image_size"]):
+        code = a.get("matching_code", "column")
+        parts.append(f"<p>The baseline runs down the images: the rectified grid is turned by 90° "
+                     f"({esc(rect_size[0])} x {esc(rect_size[1])} px) and matching follows the "
+                     f"<b>{esc(code)} code</b>, which runs along the baseline.</p>")
     rows = []
     for cam, K, D in (("left", "K1", "D1"), ("right", "K2", "D2")):
         k, d = cal[K][...], cal[D][...]
