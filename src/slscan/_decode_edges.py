@@ -153,8 +153,7 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     if linearize and signal_noise is not None:
         single = first & np.append(first[1:], True)     # the only boundary of its pair
         sharp, frac_sharp = _sharp_steps(s, li, pi, bit, f0, f1, np.where(single, sl, -1), sr,
-                                         signal, signal_noise,
-                                           plateau_sigmas)
+                                         signal, signal_noise, plateau_sigmas)
         # A blurred step is close to an erf (~ tanh); atanh makes it close to a straight
         # line, so that the linear interpolation's bias towards the midpoint of the two
         # pixels drops (by ~3.5x for blur sigma 0.5-3 px).
@@ -352,12 +351,18 @@ def flat_index(shape, y, x) -> np.ndarray:
     return np.add(np.multiply(y, shape[-1], dtype=np.intp), x, dtype=np.intp)
 
 
+def take_at(image: np.ndarray, pix) -> np.ndarray:
+    """``image`` (C-contiguous) at flat pixel indices ``pix`` (:func:`flat_index`): np.take
+    on the flat view, ~5x faster than fancy indexing with (y, x) arrays, which the crossings'
+    lookups (millions per camera) spend their time in."""
+    return np.take(image.reshape(-1), pix)
+
+
 def _gather(s: np.ndarray, li, pi) -> np.ndarray:
-    """``s[li, pi]``; on a C-contiguous ``s`` with np.take on its flat view: ~5x faster than
-    fancy indexing, which the crossings' lookups (millions per camera) spend their time in."""
+    """``s[li, pi]``, through :func:`take_at` where ``s`` is C-contiguous."""
     if not s.flags.c_contiguous:
         return s[li, pi]
-    return np.take(s.reshape(-1), flat_index(s.shape, li, pi))
+    return take_at(s, flat_index(s.shape, li, pi))
 
 
 def _boundaries(li, pi, sa, sb):

@@ -97,11 +97,13 @@ def write_calibration_file(path, calib: dict) -> Path:
     -------
     path : Path
     """
-    from .rectify import rectification   # rectify imports nothing from here; late to stay light
+    # rectify imports nothing from here; late to stay light
+    from .rectify import _RECT_KEYS, rectification
 
     path = Path(path)
-    rect = {k: calib[k] for k in ("R1", "R2", "P1", "P2", "Q", "rect_size") if k in calib}
-    if len(rect) < 5:
+    if all(k in calib for k in _RECT_KEYS):
+        rect = {k: calib[k] for k in (*_RECT_KEYS, "rect_size") if k in calib}
+    else:
         rect = rectification(calib)
     tmp = path.with_name(f"{path.stem}.tmp-{os.getpid()}{path.suffix}")
     fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)

@@ -100,7 +100,7 @@ import cv2
 import numpy as np
 
 from . import reasons
-from ._decode_edges import flat_index, line_coords, transition_bits
+from ._decode_edges import flat_index, line_coords, take_at, transition_bits
 from .patterns import PatternSet, gray_decode, stripe_edges
 
 DEFAULTS = {
@@ -560,7 +560,7 @@ def _decode_band(ctx: _Context, band, out) -> dict:
     coord, counts = line_coords(
         s_x, ctx.plan.edges["x"], ctx.plan.trans["x"],
         lambda li, pi, bit: _signal(ctx, out, "x", li + r0, pi, bit),
-        amplitude=lambda li, pi: _at(out["contrast"], flat_index((h, w), li + r0, pi)),
+        amplitude=lambda li, pi: take_at(out["contrast"], flat_index((h, w), li + r0, pi)),
         signal_noise=lambda li, pi: _signal_noise(ctx, out, "x", li + r0, pi),
         **_edge_params(ctx.p))
     out["coord_x"][r0:r1] = coord
@@ -736,29 +736,23 @@ def _reduce(op, arrays):
     return acc
 
 
-def _at(image: np.ndarray, pix) -> np.ndarray:
-    """``image`` (H, W, C-contiguous) at flat pixel indices ``pix`` (:func:`flat_index`):
-    np.take on the flat view, ~5x faster than fancy indexing with (y, x) arrays."""
-    return np.take(image.reshape(-1), pix)
-
-
 def _signal(ctx: _Context, out, ax, y, x, bit):
     """Normalised pattern-minus-reference signal of Gray bit ``bit`` at pixels (y, x).
 
     (P - I) / (W - B) with the inverse, (P - (W + B) / 2) / ((W - B) / 2) without: about
     +-1 on the plateaus, 0 at the boundary, free of the albedo and the ambient light.
     """
-    plan, frames = ctx.plan, ctx.frames.reshape(-1)    # contiguous (_check_frames): a view
-    plane = ctx.frames.shape[1] * ctx.frames.shape[2]
-    pix = flat_index(ctx.frames.shape, y, x)
+    plan, frames = ctx.plan, ctx.frames                # contiguous (_check_frames)
+    plane = frames.shape[1] * frames.shape[2]
+    pix = flat_index(frames.shape, y, x)
     pos, inv = plan.pos[ax][bit], plan.inv[ax][bit]
-    fp = np.take(frames, pos * plane + pix).astype(np.float32)
-    a = _at(out["contrast"], pix).astype(np.float32)
+    fp = take_at(frames, pos * plane + pix).astype(np.float32)
+    a = take_at(out["contrast"], pix).astype(np.float32)
     has = inv >= 0
     if has.all():
-        fi = np.take(frames, inv * plane + pix)
+        fi = take_at(frames, inv * plane + pix)
         sig = (fp - fi) / a
-        white = _at(out["white"], pix)
+        white = take_at(out["white"], pix)
         hot = white >= ctx.sat
         if hot.any():
             # a clipped white understates W - B; P + I = W + B holds where neither is
@@ -768,8 +762,8 @@ def _signal(ctx: _Context, out, ax, y, x, bit):
             sig[hot] = np.where((h_p < ctx.sat) & (h_i < ctx.sat),
                                 (h_p - h_i) / (h_p + h_i - 2.0 * black), np.nan)
         return sig
-    ref = np.where(has, np.take(frames, np.where(has, inv, pos) * plane + pix).astype(np.float32),
-                   _at(out["white"], pix).astype(np.float32) - 0.5 * a)
+    ref = np.where(has, take_at(frames, np.where(has, inv, pos) * plane + pix).astype(np.float32),
+                   take_at(out["white"], pix).astype(np.float32) - 0.5 * a)
     return (fp - ref) / np.where(has, a, 0.5 * a)
 
 
@@ -780,8 +774,8 @@ def _signal_noise(ctx: _Context, out, ax, y, x):
     (the variance is linear in the level), over (W - B) or its half.
     """
     pix = flat_index(out["contrast"].shape, y, x)
-    a = _at(out["contrast"], pix).astype(np.float32)
-    level = _at(out["white"], pix).astype(np.float32) - 0.5 * a
+    a = take_at(out["contrast"], pix).astype(np.float32)
+    level = take_at(out["white"], pix).astype(np.float32) - 0.5 * a
     scale = 1.0 if (ctx.plan.inv[ax] >= 0).all() else 2.0
     return np.float32(np.sqrt(2.0) * scale) * ctx.model.sigma(level) / np.maximum(a, 1.0)
 
@@ -851,7 +845,7 @@ def _coords_y(ctx: _Context, out):
         c_t, counts = line_coords(
             s_t, ctx.plan.edges["y"], ctx.plan.trans["y"],
             lambda li, pi, bit: _signal(ctx, out, "y", pi, li + c0, bit),
-            amplitude=lambda li, pi: _at(out["contrast"], flat_index((h, w), pi, li + c0)),
+            amplitude=lambda li, pi: take_at(out["contrast"], flat_index((h, w), pi, li + c0)),
             signal_noise=lambda li, pi: _signal_noise(ctx, out, "y", pi, li + c0),
             **_edge_params(ctx.p))
         coord[:, c0:c1] = cv2.transpose(c_t)

@@ -53,7 +53,7 @@ def _lookup(cal, calibrate: str, cam: str, raw_shape) -> tuple:
         return entry["value"]
 
 
-def _rectify_camera(item, decode, calibrate, ingest, tmp_store, with_frames):
+def _rectify_camera(item, decode, calibrate, ingest, tmp_store, with_frames, source):
     """Remap one camera of one pose; one task (two per pose keep both cores busy)."""
     index, cam = item
     dec = zarr.open_group(decode, mode="r")
@@ -64,7 +64,6 @@ def _rectify_camera(item, decode, calibrate, ingest, tmp_store, with_frames):
     # group's maps, not all of them twice); the coordinates go together, their bilinear
     # weights built once for both. The labels stay for the check.
     labels = {}
-    source = SWAPPED if cal.attrs.get("matching_code") == "row" else {}
     for group in REMAP_GROUPS:
         rect = remap_decoded({name: dec[f"{cam}/{source.get(name, name)}"][index] for name in group},
                              mx, my, lookup=lookup, add_reason=False)
@@ -119,7 +118,8 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         items = [(i, cam) for i in range(len(poses)) for cam in CAMERAS]
         try:
             codes = map_tasks(partial(_rectify_camera, decode=inputs["decode"], calibrate=inputs["calibrate"],
-                                      ingest=inputs["ingest"], tmp_store=tmp, with_frames=with_frames),
+                                      ingest=inputs["ingest"], tmp_store=tmp, with_frames=with_frames,
+                                      source=source),
                               items, what="pose cameras")
         finally:
             with _LOOKUPS_LOCK:
