@@ -359,3 +359,15 @@ def test_the_matchers_follow_the_code_that_runs_along_the_baseline():
         with pytest.raises(SlscanError, match=f"archive scan: the baseline runs {baseline} the images "
                            rf".* column code runs {code} the images and there is no row code"):
             matching_code("scan", calib, rectification(calib), notes, False)
+
+
+def test_a_row_code_counts_only_where_decode_decodes_it():
+    """matching_code's row code is decode's: an incomplete one is not decoded (row_index
+    all -1), so it must not count, nor must a set with row bits but no row frames."""
+    from slscan.decode import decodes_row_code
+    from slscan.patterns import make_pattern_set, paper_sequence
+
+    assert decodes_row_code(make_pattern_set())
+    seq = [n for n in paper_sequence(7, 7, True) if n not in ("y3", "y3i")]
+    assert not decodes_row_code(make_pattern_set(sequence=seq))
+    assert not decodes_row_code(make_pattern_set(sequence=[n for n in seq if not n.startswith("y")]))

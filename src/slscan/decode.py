@@ -255,6 +255,12 @@ def _params(params: dict) -> dict:
     return p
 
 
+def decodes_row_code(pset: PatternSet) -> bool:
+    """Whether :func:`decode` decodes a row code from ``pset`` (a complete one: an
+    incomplete row code is noted and not decoded)."""
+    return "y" in _Plan(pset).axes
+
+
 TURNED_NOTE = ("the column code runs down the image (a camera turned by 90 deg): "
                "decoded on the transposed frames")
 

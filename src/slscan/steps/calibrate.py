@@ -11,7 +11,7 @@ import numpy as np
 
 from ..calibfile import read_calibration_file, write_calibration_file
 from ..calibrate import calibrate_stereo
-from ..decode import TURNED_NOTE
+from ..decode import TURNED_NOTE, decodes_row_code
 from ..errors import SlscanError
 from ..parallel import working_poses
 from ..patterns import from_rig
@@ -116,7 +116,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     rect = rectification(calib, alpha=alpha)
     pset = from_rig(ing.attrs["rig"])
     code = matching_code(ing.attrs["archive"], calib, rect, dec.attrs.get("decode_notes") or [],
-                         has_row_code=pset.bits_y > 0 and pset.index("y0") is not None)
+                         has_row_code=decodes_row_code(pset))
     maps = rectify_maps({**calib, **rect})
     calib, selfcal = refine_if_needed(calib, decoded_poses(dec), pset,
                                       params.get("refine_extrinsics", "auto"), rectified=(rect, maps))
