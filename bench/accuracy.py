@@ -10,7 +10,9 @@ measured against the ground-truth mesh of its pose (left camera frame):
   (``slscan.evaluate.COVERAGE_SPACINGS``; at this size 0.5 mm holds) (target >= 95 %);
 * filled points, reported separately: RMS and share of all points.
 
-Usage: python bench/accuracy.py [--width W --height H --poses N] [--results NAME] [--reuse]
+Usage: python bench/accuracy.py [--width W --height H --poses N] [--scenes ...]
+[--set KEY=VALUE ...] [--modes precise paper] [--results NAME] [--reuse]
+(``--set`` changes the scenes' specs, e.g. ``--set specular=1.0`` for a shinier part.)
 (``--results results-x --reuse`` reads the board-calibration runs ``bench/match.py --results
 results-x`` just made: the same archives.)
 Writes bench/out/accuracy.json.
@@ -21,6 +23,7 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
+import yaml
 import zarr
 
 from common import WORK, run_pipeline, simulated, table, write_json
@@ -60,20 +63,31 @@ def main():
     ap.add_argument("--height", type=int, default=960)
     ap.add_argument("--poses", type=int, default=2)
     ap.add_argument("--scenes", nargs="+", default=["vessel", "bracket"])
+    ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="scene spec overrides (YAML values), e.g. specular=1.0")
+    ap.add_argument("--modes", nargs="+", default=["precise", "paper"], choices=["precise", "paper"])
     ap.add_argument("--results", default="results",
                     help="runs go to WORK/NAME-<mode>")
     ap.add_argument("--reuse", action="store_true", help="read the runs already there (no rerun)")
     a = ap.parse_args()
-    rows, out = [], {"size": [a.width, a.height], "results": {}}
+    overrides = {}
+    for kv in a.set:
+        key, sep, value = kv.partition("=")
+        if not sep:
+            raise SystemExit(f"--set {kv}: expected KEY=VALUE")
+        overrides[key] = yaml.safe_load(value)
+    rows, out = [], {"size": [a.width, a.height], "scene_overrides": overrides, "results": {}}
     for scene in a.scenes:
-        archive = simulated(scene, width=a.width, height=a.height, poses=a.poses, board_views=40)
-        for mode in ("precise", "paper"):
+        archive = simulated(scene, **{"width": a.width, "height": a.height, "poses": a.poses,
+                                      "board_views": 40, **overrides})
+        for mode in a.modes:
             res = run_pipeline(archive, WORK / f"{a.results}-{mode}", mode, fresh=not a.reuse)
             f = cloud_figures(res, archive)
             out["results"][f"{scene}/{mode}"] = f
             rows.append([scene, mode, f["measured_rms_mm"], f["measured_p99_mm"], f["coverage"],
                          f["filled_rms_mm"] if f["filled_rms_mm"] is not None else "-", f["filled_share"], f["points"]])
-    print(f"{a.width} x {a.height}, {a.poses} poses per scene: distance of every point to the true surface")
+    print(f"{a.width} x {a.height}, {a.poses} poses per scene"
+          f"{' (' + ', '.join(a.set) + ')' if a.set else ''}: distance of every point to the true surface")
     print(table(rows, ["scene", "mode", "measured RMS (mm)", "p99 (mm)", "coverage",
                        "filled RMS (mm)", "filled share", "points"]))
     write_json("accuracy", out)

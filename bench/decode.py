@@ -114,10 +114,16 @@ def cut_by(dec, missing) -> dict:
     """What ends the run of the stripe of each ``missing`` pixel (no column coordinate) on the
     side with no located boundary: counts per cause (both sides unbounded: 'both sides';
     the pixel itself masked by the amplitude-step test: counted apart)."""
-    from slscan.decode import DEFAULTS, _amplitude_steps
+    from slscan.decode import DEFAULTS, NoiseModel, _amplitude_steps
     s = dec["col_index"].astype(np.int32)
     amp = dec["contrast"]                        # W - B as decode had it (integer DN)
-    step = _amplitude_steps(amp, DEFAULTS["max_amplitude_step"], 1) > 0
+    # the step's noise floor as decode computes it: 2 n_sigma sigma at the level (W + B) / 2
+    model = NoiseModel(**{k: dec["quality"]["noise_model"][k + s_]
+                          for k, s_ in (("a", "_dn2"), ("b", "_dn"), ("level", "_dn"))})
+    level = dec["white"].astype(np.float32) - 0.5 * amp.astype(np.float32)
+    floor = np.minimum(np.ceil(2.0 * DEFAULTS["n_sigma"] * model.sigma(level)),
+                       np.iinfo(amp.dtype).max).astype(amp.dtype)
+    step = _amplitude_steps(amp, DEFAULTS["max_amplitude_step"], 1, floor) > 0
     s = np.where(step, -1, s)                    # as the coordinate pass sees the line
     first, last = _run_ends(s)
     y, x = np.nonzero(missing & (s >= 0))

@@ -104,14 +104,18 @@ def test_reasons_in_shadow_and_saturated_patch(paper_view, paper_decoded):
     # all rejected; the odd pixel whose noise passes the shadow test fails its bits instead
     assert np.all(inside != reasons.VALID) and np.mean(inside == reasons.SHADOW) >= 0.99
     # the bright patch saturates the white and every lit pattern, but against its inverse
-    # each bit is still decided (the unlit one is not clipped): right stripes, no
-    # coordinate (its crossings are clipped)
+    # each bit is still decided (the unlit one is not clipped): right stripes; so bright
+    # (the lit level ~2 x the sensor's maximum) that nearly every crossing has a clipped
+    # pixel beside it: few coordinates, and those right (test_clipped_crossings_...)
     y0, y1, x0, x1 = BRIGHT
     patch = (slice(y0, y1), slice(x0, x1))
     assert np.mean(r[patch] == reasons.VALID) >= 0.99
     true_s = stripe_index(np.floor(paper_view["u"][patch]), PAPER.stripe_px_x)
     assert np.mean(paper_decoded["col_index"][patch] == true_s) >= 0.99
-    assert np.isnan(paper_decoded["col_coord"][y0 + 2:y1 - 2, x0 + 2:x1 - 2]).all()
+    inner = (slice(y0 + 2, y1 - 2), slice(x0 + 2, x1 - 2))
+    coord = paper_decoded["col_coord"][inner]
+    assert np.isfinite(coord).mean() <= 0.2
+    assert np.nanmax(np.abs(coord - paper_view["u"][inner]), initial=0.0) <= 0.2
     # the shadow mask agrees with the truth almost everywhere (penumbra pixels differ)
     assert ((r == reasons.SHADOW) == ~paper_view["lit"]).mean() >= 0.99
     assert np.count_nonzero(r == reasons.VALID) / r.size >= 0.93
@@ -294,6 +298,26 @@ def test_saturated_only_where_a_bit_is_undecidable(paper_view):
     d = decode(view["frames"], pset)
     y0, y1, x0, x1 = BRIGHT
     assert np.all(d["reason"][y0:y1, x0:x1] == reasons.SATURATED)
+
+
+@pytest.mark.parametrize("albedo, share", [(1.7, 0.95), (2.0, 0.35)])
+def test_clipped_crossings_are_located_from_the_unclipped_neighbour(albedo, share):
+    """A highlight clips the white and the lit one of pattern / inverse beside a boundary.
+    The clipped value is P + I of the unclipped pixel next to it, less the other: the
+    crossings are located as on an unclipped surface (before, albedo 1.7 gave 22 % of the
+    patch a column coordinate, 2.0 none)."""
+    box = (60, 180, 60, 260)
+    view = render_views(PAPER, H, W, noise_dn=1.5, bright_box=box, bright_albedo=albedo)
+    d = decode(view["frames"], PAPER)
+    y0, y1, x0, x1 = box
+    inner = (slice(y0 + 2, y1 - 2), slice(x0 + 2, x1 - 2))
+    assert (view["frames"][PAPER.index("white")][inner] == 255).all()
+    for name, true in (("col_coord", view["u"]), ("row_coord", view["v"])):
+        coord = d[name][inner]
+        got = np.isfinite(coord)
+        err = np.abs(coord - true[inner])[got]
+        assert got.mean() >= share, (name, got.mean())
+        assert np.sqrt(np.mean(err ** 2)) <= 0.05 and np.percentile(err, 99) <= 0.12, name
 
 
 def test_bands_and_threads_do_not_change_the_result(paper_view, paper_decoded):

@@ -38,7 +38,7 @@ def projector_map(h: int, w: int, u_range=(40.0, 800.0), v_range=(30.0, 450.0),
 def render_views(pset: PatternSet, h: int = 240, w: int = 320, *, supersample: int = 4,
                  blur_px: float = 0.8, gain: float = 180.0, ambient: float = 12.0,
                  noise_dn: float = 1.5, shadow_box=None, bright_box=None,
-                 u_range=(40.0, 800.0), v_range=(30.0, 450.0), dtype=np.uint8,
+                 bright_albedo: float = 2.5, u_range=(40.0, 800.0), v_range=(30.0, 450.0), dtype=np.uint8,
                  seed: int = 0) -> dict:
     """Render every frame of ``pset.sequence`` as a camera would see it.
 
@@ -55,6 +55,8 @@ def render_views(pset: PatternSet, h: int = 240, w: int = 320, *, supersample: i
         Lit white level (DN, before albedo), ambient light (DN) and noise sigma (DN).
     shadow_box, bright_box : (y0, y1, x0, x1) or None
         A region the projector does not light, and one whose albedo saturates the sensor.
+    bright_albedo : float
+        The albedo of ``bright_box`` (elsewhere ~0.75; 1 is lit at ``ambient + gain``).
     dtype : numpy dtype
         uint8 or uint16 (uint16 images are scaled by 16: a 12-bit sensor).
 
@@ -85,7 +87,7 @@ def render_views(pset: PatternSet, h: int = 240, w: int = 320, *, supersample: i
     albedo = cv2.GaussianBlur(albedo, (0, 0), 0.7)
     if bright_box is not None:
         y0, y1, x0, x1 = bright_box
-        albedo[y0:y1, x0:x1] = 2.5
+        albedo[y0:y1, x0:x1] = bright_albedo
     scale = 16.0 if np.dtype(dtype) == np.uint16 else 1.0
     top = 4095.0 if np.dtype(dtype) == np.uint16 else 255.0
     frames = []

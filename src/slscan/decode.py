@@ -54,7 +54,12 @@ Validity, per pixel (codes of :mod:`slscan.reasons`):
   saturated white alone is not: the lit one of P / I clips, the other does not, and
   ``P > I`` still holds (on the simulated shiny bracket all 30 801 such pixels far from a
   boundary had the right stripe; before, they were all rejected). Their crossings use
-  ``P + I - 2 B`` (= W - B) to normalise the signal, and none where P or I is clipped.
+  ``P + I - 2 B`` (= W - B) to normalise the signal. Where the lit one of P / I is clipped
+  too, it is rebuilt as ``S - other``, ``S`` the unclipped ``P + I`` of the pixels beside it
+  along the code (:func:`_clipped_signal`): on the simulated shiny bracket (640 x 480) the
+  share of its first pose's decoded pixels with a column coordinate rose from 0.89 / 0.91
+  to 0.99 / 0.97 (left / right camera), at 0.021 / 0.031 projector px RMS (0.020 / 0.033
+  before); none where both are clipped.
 * LOW_CONTRAST: a bit is *unsure* where ``|P - reference| < max(n_sigma * noise_d,
   min_modulation * amplitude)``, the amplitude being the pixel's own ``W - B`` (half of it
   against the (W + B) / 2 reference). A pixel next to a stripe boundary always has one
@@ -761,16 +766,57 @@ def _signal(ctx: _Context, out, ax, y, x, bit):
         white = take_at(out["white"], pix)
         hot = white >= ctx.sat
         if hot.any():
-            # a clipped white understates W - B; P + I = W + B holds where neither is
-            # clipped (else the crossing moves: no signal, NaN)
-            h_p, h_i = fp[hot], fi[hot].astype(np.float32)
-            black = white[hot].astype(np.float32) - a[hot]
-            sig[hot] = np.where((h_p < ctx.sat) & (h_i < ctx.sat),
-                                (h_p - h_i) / (h_p + h_i - 2.0 * black), np.nan)
+            sig[hot] = _clipped_signal(ctx, ax, y[hot], x[hot], pos[hot], inv[hot], fp[hot],
+                                       fi[hot].astype(np.float32),
+                                       white[hot].astype(np.float32) - a[hot])
         return sig
     ref = np.where(has, take_at(frames, np.where(has, inv, pos) * plane + pix).astype(np.float32),
                    take_at(out["white"], pix).astype(np.float32) - 0.5 * a)
     return (fp - ref) / np.where(has, a, 0.5 * a)
+
+
+def _clipped_signal(ctx: _Context, ax, y, x, pos, inv, p, i, black) -> np.ndarray:
+    """:func:`_signal` at pixels whose white is clipped (float32, NaN where unknown).
+
+    A clipped white understates W - B, so the signal is normalised by ``P + I - 2 B``: P + I
+    = W + B holds whatever the blur. Where one of P / I is clipped as well (the lit side of
+    a boundary on a highlight), its value is ``S - other``, ``S`` the unclipped P + I of the
+    pixels beside it along the code (their mean): W + B does not change over a pixel where
+    the surface does not. The reconstruction must itself read at or above the clipping
+    level, within the pair's noise (else the light does change there: NaN, as where both
+    are clipped or neither neighbour is unclipped).
+    """
+    frames, sat = ctx.frames, np.float32(ctx.sat)
+    plane = frames.shape[1] * frames.shape[2]
+    total = p + i
+    clip_p, clip_i = p >= sat, i >= sat
+    one = clip_p ^ clip_i
+    if one.any():
+        yy, xx = y[one], x[one]
+        po, io = np.broadcast_to(pos, y.shape)[one], np.broadcast_to(inv, y.shape)[one]
+        n = frames.shape[2] if ax == "x" else frames.shape[1]
+        acc = np.zeros(yy.size, np.float32)
+        cnt = np.zeros(yy.size, np.float32)
+        for step in (-1, 1):
+            if ax == "x":
+                ny, nx = yy, np.clip(xx + step, 0, n - 1)
+            else:
+                ny, nx = np.clip(yy + step, 0, n - 1), xx
+            pix = flat_index(frames.shape, ny, nx)
+            np_, ni = take_at(frames, po * plane + pix), take_at(frames, io * plane + pix)
+            ok = (np_ < sat) & (ni < sat) & ((nx != xx) | (ny != yy))
+            acc += np.where(ok, np_.astype(np.float32) + ni, 0)
+            cnt += ok
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s_nb = acc / cnt                                  # NaN: no unclipped neighbour
+        seen = np.where(clip_p[one], i[one], p[one])          # the unclipped one
+        rebuilt = s_nb - seen
+        tol = np.float32(ctx.p["n_sigma"] * np.sqrt(2.0)) * ctx.model.sigma(0.5 * s_nb)
+        total[one] = np.where(rebuilt >= sat - tol, s_nb, np.nan)
+        p = np.where(clip_p & ~clip_i, total - i, p)
+        i = np.where(clip_i & ~clip_p, total - p, i)
+    total[clip_p & clip_i] = np.nan
+    return (p - i) / (total - 2.0 * black)
 
 
 def _signal_noise(ctx: _Context, out, ax, y, x):
