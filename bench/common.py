@@ -15,6 +15,21 @@ OUT = REPO / "bench" / "out"
 WORK = Path(os.environ.get("SLSCAN_BENCH_WORK", REPO / "bench" / "out" / "work"))
 
 
+def peak_rss_gb() -> float:
+    """This process's peak resident memory (GB): VmHWM, the high-water mark of its own
+    address space. getrusage's ru_maxrss is not that for a process started by a larger one:
+    Linux carries the parent's peak across exec (a worker started by a bench that had just
+    rendered a paper-size archive reported the bench's 1.68 GB, whatever it used itself)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 2 ** 20
+    except OSError:
+        pass
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+
+
 def simulated(scene: str, **overrides) -> Path:
     """A simulated archive of ``data/scenes/<scene>.yaml`` with ``overrides``; made once, then reused."""
     from slscan.sim import load_scene, simulate

@@ -10,7 +10,7 @@ parameters and precise mode. Figures:
 
 * from ingested zarr to the per-pose PLY, seconds per pose (target <= 3 s on 2 cores);
 * from the archive's PNG files (ingest included), seconds per pose (target <= 8 s);
-* peak memory (max RSS of the process; target <= 6 GB);
+* peak memory (the worker process's own high-water mark, VmHWM; target <= 6 GB);
 * time per pose for 1, 2, 4, 8 poses (target: within 15 % of each other);
 * CPU seconds per stage (all threads), since on a shared machine the wall clock also counts
   other people's work;
@@ -105,7 +105,7 @@ import time
 from pathlib import Path
 
 
-from common import WORK, simulated, table, with_true_calibration, write_json
+from common import WORK, peak_rss_gb, simulated, table, with_true_calibration, write_json
 
 STAGES = ["ingest", "decode", "calibrate", "rectify", "match_coarse", "match_fine", "fill", "triangulate"]
 
@@ -154,7 +154,7 @@ def worker(archive: Path, results: Path) -> dict:
         cpu[stage] = time.process_time() - c
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return {"seconds": times, "cpu_seconds": cpu, "cpu_system_s": usage.ru_stime,
-            "peak_rss_gb": usage.ru_maxrss / 2 ** 20}
+            "peak_rss_gb": peak_rss_gb()}
 
 
 def through_snakemake(archive: Path, results: Path) -> dict:
