@@ -116,6 +116,10 @@ def test_reasons_in_shadow_and_saturated_patch(paper_view, paper_decoded):
     coord = paper_decoded["col_coord"][inner]
     assert np.isfinite(coord).mean() <= 0.2
     assert np.nanmax(np.abs(coord - paper_view["u"][inner]), initial=0.0) <= 0.2
+    # what clipping costs is the patch, less its few located pixels, of the lit area
+    share = paper_decoded["quality"]["overexposed_fraction_of_lit"]
+    patch_share = (y1 - y0) * (x1 - x0) / np.count_nonzero(r != reasons.SHADOW)
+    assert 0.85 * patch_share <= share <= patch_share, (share, patch_share)
     # the shadow mask agrees with the truth almost everywhere (penumbra pixels differ)
     assert ((r == reasons.SHADOW) == ~paper_view["lit"]).mean() >= 0.99
     assert np.count_nonzero(r == reasons.VALID) / r.size >= 0.93

@@ -188,6 +188,30 @@ def test_dark_or_saturated_pose_fails_alone(sim_copy, tmp_path, level, why):
     assert tree_hash(sim_copy) == before
 
 
+def test_overexposed_pose_is_said_and_its_lost_pixels_say_why(sim_copy, tmp_path):
+    """Twice the light on one pose clips the lit pattern beside many stripe boundaries: the
+    pose still measures what it can; the log and the report say that the exposure costs
+    depth, and the match reasons say 'stripe boundaries not located', not 'no match'."""
+    import zarr
+    from slscan import reasons
+    for p in (sim_copy / "poses" / "pose01").rglob("*.png"):
+        img = cv2.imread(str(p), 0).astype(np.float32)
+        cv2.imwrite(str(p), np.clip(2.0 * img, 0, 255).astype(np.uint8))
+    r = slscan("run", sim_copy, "--results", tmp_path / "r", check=False)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    warn = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.startswith("WARNING") and "overexposed" in ln]
+    assert len(warn) == 1 and "pose pose01" in warn[0] and "1 of 2 poses" in warn[0], warn
+    out = tmp_path / "r" / "tiny"
+    assert "Exposure: overexposed" in (out / "report" / "index.html").read_text()
+    dec = zarr.open_group(str(out / "work" / "decode.zarr"), mode="r")
+    shares = [s["left"]["quality"]["overexposed_fraction_of_lit"] for s in dec.attrs["pose_summary"]]
+    assert shares[0] < 0.01 and shares[1] > 0.15, shares
+    fine = zarr.open_group(str(out / "work" / "match_fine.zarr"), mode="r")
+    lost = [int(np.count_nonzero(fine["reason"][i] == reasons.NO_COORD)) for i in range(2)]
+    assert lost[1] > 5 * max(lost[0], 100), lost
+    assert (out / "clouds" / "pose01.ply").is_file()
+
+
 def test_swapped_cameras_are_reported(sim_copy, tmp_path):
     for pose in ("pose00", "pose01"):
         d = sim_copy / "poses" / pose

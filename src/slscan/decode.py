@@ -224,8 +224,23 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
         result[key] = out["r" + ax]
         total = {k: sum(c[k] for c in counts[ax]) for k in counts[ax][0]}
         quality[ax] = _axis_quality(plan, ax, out["r" + ax], total, ctx.tol[ax])
+    quality["overexposed_fraction_of_lit"] = _overexposed_share(out, sat, quality["x"])
     result["quality"] = quality
     return result
+
+
+def _overexposed_share(out, sat: float, x_quality: dict) -> float:
+    """Share of the lit pixels that clipping leaves without depth: SATURATED (a bit
+    undecidable), or decoded with a clipped white and no column coordinate (the lit pattern
+    clips beside every boundary of the stripe). What a shorter exposure would measure."""
+    counts = x_quality["reason_counts"]
+    lit = sum(counts.values()) - counts.get(reasons.NAMES[reasons.SHADOW], 0)
+    lost = counts.get(reasons.NAMES[reasons.SATURATED], 0)
+    clipped = cv2.compare(out["white"], sat, cv2.CMP_GE)
+    if cv2.countNonZero(clipped):
+        no_coord = np.isnan(out["coord_x"]) & (out["rx"] == reasons.VALID)
+        lost += int(np.count_nonzero(no_coord & (clipped > 0)))
+    return lost / max(lit, 1)
 
 
 class _Context:

@@ -268,9 +268,11 @@ def _coarse_one_way(src, dst, min_disp, max_disp, step=(1, 1)):
         raise ValueError(f"step must be positive integers, got {step}")
     valid = valid_mask(src)
     valid_dst = valid_mask(dst)
-    # a decoded pixel without a coordinate has nothing to match: NO_CODE
+    # a decoded pixel without a coordinate has nothing to match: its stripe's boundaries
+    # were not located (NO_COORD); the matchable ones are NO_CODE until matched
     reason = np.asarray(src["reason"]).astype(np.uint8)
-    np.copyto(reason, np.uint8(reasons.NO_CODE), where=valid | (reason == reasons.VALID))
+    np.copyto(reason, np.uint8(reasons.NO_COORD), where=reason == reasons.VALID)
+    np.copyto(reason, np.uint8(reasons.NO_CODE), where=valid)
     disp = np.full(valid.shape, np.nan, dtype=np.float32)
     todo = valid.copy()
     if dy > 1:

@@ -13,6 +13,7 @@ SATURATED = 3       # a bit undecidable: its pattern and inverse both clipped (t
 OUT_OF_RANGE = 4    # decoded code outside the projector's stripes
 INCONSISTENT = 5    # code disagrees with its neighbours (isolated outlier)
 OUTSIDE_VIEW = 6    # rectified pixel maps outside the camera image
+NO_COORD = 7        # stripe decoded, its boundaries not located (clipped, cut, mixed): no sub-stripe coordinate
 # match, per left rectified pixel
 NO_CODE = 10        # left pixel decoded, but nothing with its code on the right row
 OCCLUDED = 11       # left-right check failed: seen by the left camera only
@@ -30,6 +31,7 @@ NAMES = {
     OUT_OF_RANGE: "code out of range",
     INCONSISTENT: "inconsistent neighbours",
     OUTSIDE_VIEW: "outside camera view",
+    NO_COORD: "stripe boundaries not located",
     NO_CODE: "no match on the right row",
     OCCLUDED: "occluded (left-right check)",
     ROW_MISMATCH: "row code mismatch",

@@ -217,6 +217,9 @@ def build_report(stores: dict, archive, out_dir: Path, results_dir: Path) -> Pat
     if notes:
         summary += ("<p class=bad>What decoding had to work around:</p><ul>" +
                     "".join(f"<li>{esc(n)}</li>" for n in notes) + "</ul>")
+    exposure = st["decode"].attrs.get("exposure_note")
+    if exposure:
+        summary += f"<p class=bad>Exposure: {esc(exposure)}.</p>"
     summary += truth_note
     sections = [("summary", "Summary", summary)]
     sections.append(("calibration", "Calibration", _calibration_section(st["calibrate"], st["rectify"], out_dir)))

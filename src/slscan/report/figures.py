@@ -19,7 +19,7 @@ _REASON_COLOURS = {
     reasons.SATURATED: "#ff00ff", reasons.OUT_OF_RANGE: "#8c564b", reasons.INCONSISTENT: "#e377c2",
     reasons.OUTSIDE_VIEW: "#ffffff", reasons.NO_CODE: "#1f77b4", reasons.OCCLUDED: "#ff7f0e",
     reasons.ROW_MISMATCH: "#d62728", reasons.DISPARITY_RANGE: "#9467bd", reasons.BREAKS_ROW: "#bcbd22",
-    reasons.POSE_FAILED: "#000000",
+    reasons.NO_COORD: "#17becf", reasons.POSE_FAILED: "#000000",
 }
 
 

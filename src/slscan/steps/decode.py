@@ -30,6 +30,10 @@ MAPS = {  # name: (dtype (None: the frames'), units, description)
 }
 # a camera with less than this share of decoded pixels did not see the patterns at all
 FAILED_POSE_SHARE = 0.002
+# clipping that costs more than this share of a camera's lit pixels their depth is said: a
+# highlight smaller than that is a spot the other poses cover; larger, the exposure is the
+# user's to shorten (slscan cannot measure a clipped stripe boundary)
+OVEREXPOSED_SHARE = 0.05
 
 
 def pose_verdict(reason: np.ndarray, white: np.ndarray) -> tuple:
@@ -83,6 +87,24 @@ def decode_notes(summaries) -> list:
     return list(notes)
 
 
+def exposure_note(summaries) -> str | None:
+    """One line for the archive where clipping costs a camera more than
+    :data:`OVEREXPOSED_SHARE` of its lit pixels (the worst pose and camera, and how many
+    poses), else None."""
+    shares = [(((s.get(cam) or {}).get("quality") or {}).get("overexposed_fraction_of_lit") or 0.0,
+               s["pose"], cam) for s in summaries for cam in CAMERAS]
+    over = [t for t in shares if t[0] > OVEREXPOSED_SHARE]
+    if not over:
+        return None
+    share, pose, cam = max(over)
+    n_poses = len({p for _, p, _ in over})
+    return (f"overexposed: clipping leaves {100 * share:.1f} % of the lit pixels of pose {pose} "
+            f"({cam} camera) without depth ({n_poses} of {len(summaries)} poses above "
+            f"{100 * OVEREXPOSED_SHARE:.0f} %): the lit pattern clips beside the stripe boundaries, "
+            "or pattern and inverse both clip; a shorter exposure or a dimmer projector would "
+            "measure them")
+
+
 def camera_tasks(n_poses: int, cores: int) -> tuple:
     """(items, threads): the decode tasks, ``(pose index, cameras)`` each, and the threads
     inside each task.
@@ -127,12 +149,15 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         notes = decode_notes(summaries)
         for note in notes:      # what the pattern set lacks holds for every pose: said once
             log.warning("archive %s: %s", ing.attrs["archive"], note)
+        exposure = exposure_note(summaries)
+        if exposure:
+            log.warning("archive %s: %s", ing.attrs["archive"], exposure)
         failed = {}
         for s in summaries:
             for cam in CAMERAS:
                 if s[cam]["failed"]:
                     failed.setdefault(s["pose"], []).append(f"{cam} camera: {s[cam]['why']}")
-        w.set_attrs(pose_summary=summaries, decode_notes=notes,
+        w.set_attrs(pose_summary=summaries, decode_notes=notes, exposure_note=exposure,
                     failed_poses={p: "; ".join(v) for p, v in failed.items()})
         for pose, why in failed.items():
             log.warning("archive %s, pose %s failed: %s; the other poses go on",
