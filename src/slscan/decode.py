@@ -818,9 +818,9 @@ def _clipped_signal(ctx: _Context, ax, y, x, pos, inv, p, i, black) -> np.ndarra
             else:
                 ny, nx = np.clip(yy + step, 0, n - 1), xx
             pix = flat_index(frames.shape, ny, nx)
-            np_, ni = take_at(frames, po * plane + pix), take_at(frames, io * plane + pix)
-            ok = (np_ < sat) & (ni < sat) & ((nx != xx) | (ny != yy))
-            acc += np.where(ok, np_.astype(np.float32) + ni, 0)
+            nb_p, nb_i = take_at(frames, po * plane + pix), take_at(frames, io * plane + pix)
+            ok = (nb_p < sat) & (nb_i < sat) & ((nx != xx) | (ny != yy))   # not the border's own
+            acc += np.where(ok, nb_p.astype(np.float32) + nb_i, 0)
             cnt += ok
         with np.errstate(invalid="ignore", divide="ignore"):
             s_nb = acc / cnt                                  # NaN: no unclipped neighbour
