@@ -324,6 +324,32 @@ def test_clipped_crossings_are_located_from_the_unclipped_neighbour(albedo, shar
         assert np.sqrt(np.mean(err ** 2)) <= 0.05 and np.percentile(err, 99) <= 0.12, name
 
 
+def test_a_clipped_value_is_rebuilt_only_where_the_neighbours_light_agrees():
+    """The lit pattern P clips at pixel 1 (inverse I = 100, black 20). Unclipped neighbours
+    with P + I = 400 rebuild P = 300, at or above the clipping level: the signal follows.
+    Neighbours with P + I = 230 would rebuild P = 130, below the level P was seen at: the
+    light changes there, no signal. Nor where both clip or no neighbour is unclipped."""
+    from types import SimpleNamespace
+    from slscan.decode import NoiseModel, _clipped_signal
+
+    def signal(p_row, i_row, at=1):
+        frames = np.array([[p_row], [i_row]], np.uint8)          # (2 frames, 1 row, 5 px)
+        ctx = SimpleNamespace(frames=frames, sat=255.0, p={"n_sigma": 3.0},
+                              model=NoiseModel(1.0, 0.0, 0.0))
+        one = np.array([at])
+        return _clipped_signal(ctx, "x", np.zeros(1, np.intp), one, np.zeros(1, np.intp),
+                               np.ones(1, np.intp), frames[0, 0, one].astype(np.float32),
+                               frames[1, 0, one].astype(np.float32), np.float32([20.0]))[0]
+
+    assert signal([200, 255, 200, 0, 0], [200, 100, 200, 0, 0]) == pytest.approx(200 / 360, abs=1e-6)
+    assert signal([255, 255, 200, 0, 0], [255, 100, 200, 0, 0]) == pytest.approx(200 / 360, abs=1e-6)
+    assert np.isnan(signal([120, 255, 120, 0, 0], [110, 100, 110, 0, 0]))
+    assert np.isnan(signal([200, 255, 200, 0, 0], [200, 255, 200, 0, 0]))      # both clipped
+    assert np.isnan(signal([255, 255, 255, 0, 0], [100, 100, 100, 0, 0]))      # no unclipped neighbour
+    # at the border: the one neighbour inside
+    assert signal([255, 200, 0, 0, 0], [100, 200, 0, 0, 0], at=0) == pytest.approx(200 / 360, abs=1e-6)
+
+
 def test_bands_and_threads_do_not_change_the_result(paper_view, paper_decoded):
     d = decode(paper_view["frames"], PAPER, band_rows=37, threads=1)
     for k in ("col_index", "row_index", "reason", "row_reason", "white", "contrast"):

@@ -82,6 +82,26 @@ def test_coarse_carries_left_decode_reasons(sc, coarse):
     assert np.all(why[~np.isfinite(coarse[0])] != reasons.VALID)
 
 
+def test_coarse_says_which_decoded_pixels_had_no_coordinate(sc):
+    """A decoded stripe without a coordinate (its boundaries clipped or cut): 'stripe
+    boundaries not located'; a pixel without a stripe (on a rig that matches the row code,
+    the row code failed where the column code's reason is 0): no code to match."""
+    left = {k: np.array(v, copy=True) for k, v in sc["left"].items()}
+    ok = left["reason"] == reasons.VALID
+    rows = np.zeros(ok.shape, bool)
+    rows[40:50] = True
+    no_coord, no_stripe = ok & rows & (np.arange(ok.shape[1]) < ok.shape[1] // 2), ok & rows
+    no_stripe &= ~no_coord
+    left["col_coord"][no_coord] = np.nan
+    left["col_index"][no_stripe] = -1
+    left["col_coord"][no_stripe] = np.nan
+    _, why = match.match_coarse(left, sc["right"], *RANGE)
+    assert no_coord.sum() > 100 and no_stripe.sum() > 100
+    assert (why[no_coord] == reasons.NO_COORD).all()
+    assert (why[no_stripe] == reasons.NO_CODE).all()
+    assert not (why[~rows] == reasons.NO_COORD).any()
+
+
 def test_coarse_flags_out_of_range_blocks(sc):
     disp, why = match.match_coarse(sc["left"], sc["right"], 60.0, 110.0)
     plate = matchable(sc, *RANGE) & (sc["disparity"] > 115)  # the plate: d = 120 px

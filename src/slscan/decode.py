@@ -172,7 +172,8 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
     and ``quality``: dict with ``x`` and ``y`` (each: ``mode`` -- "inverse",
     "threshold (no inverses: lower quality)", "mixed (...)" or "none (no row code)" -- and
     statistics), ``noise_dn``, ``shadow_threshold_dn``, ``saturation_dn``, ``white``,
-    ``black`` (where they came from) and ``notes`` (what was missing and what was done).
+    ``black`` (where they came from), ``notes`` (what was missing and what was done) and
+    ``overexposed_fraction_of_lit`` (:func:`_overexposed_share`).
 
     Raises
     ------
@@ -232,7 +233,12 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
 def _overexposed_share(out, sat: float, x_quality: dict) -> float:
     """Share of the lit pixels that clipping leaves without depth: SATURATED (a bit
     undecidable), or decoded with a clipped white and no column coordinate (the lit pattern
-    clips beside every boundary of the stripe). What a shorter exposure would measure."""
+    clips beside every boundary of the stripe). What a shorter exposure would measure.
+
+    On the column code, which side-by-side rigs match (the row code is their check); a rig
+    that matches the row code loses at least as much. Where the black clips too, W - B is
+    0 and the pixel counts as shadow, not as lit.
+    """
     counts = x_quality["reason_counts"]
     lit = sum(counts.values()) - counts.get(reasons.NAMES[reasons.SHADOW], 0)
     lost = counts.get(reasons.NAMES[reasons.SATURATED], 0)
@@ -819,7 +825,7 @@ def _clipped_signal(ctx: _Context, ax, y, x, pos, inv, p, i, black) -> np.ndarra
                 ny, nx = np.clip(yy + step, 0, n - 1), xx
             pix = flat_index(frames.shape, ny, nx)
             nb_p, nb_i = take_at(frames, po * plane + pix), take_at(frames, io * plane + pix)
-            ok = (nb_p < sat) & (nb_i < sat) & ((nx != xx) | (ny != yy))   # not the border's own
+            ok = (nb_p < sat) & (nb_i < sat)    # at a border, the pixel itself: clipped, not ok
             acc += np.where(ok, nb_p.astype(np.float32) + nb_i, 0)
             cnt += ok
         with np.errstate(invalid="ignore", divide="ignore"):

@@ -268,11 +268,14 @@ def _coarse_one_way(src, dst, min_disp, max_disp, step=(1, 1)):
         raise ValueError(f"step must be positive integers, got {step}")
     valid = valid_mask(src)
     valid_dst = valid_mask(dst)
-    # a decoded pixel without a coordinate has nothing to match: its stripe's boundaries
-    # were not located (NO_COORD); the matchable ones are NO_CODE until matched
+    # a decoded stripe without a coordinate has nothing to match: its boundaries were not
+    # located (NO_COORD); the matchable pixels are NO_CODE until matched, and so are those
+    # with no stripe (on a rig that matches the row code, rectify carries it as col_*, and
+    # the reason is the column code's)
     reason = np.asarray(src["reason"]).astype(np.uint8)
-    np.copyto(reason, np.uint8(reasons.NO_COORD), where=reason == reasons.VALID)
-    np.copyto(reason, np.uint8(reasons.NO_CODE), where=valid)
+    ok = reason == reasons.VALID
+    np.copyto(reason, np.uint8(reasons.NO_CODE), where=ok)
+    np.copyto(reason, np.uint8(reasons.NO_COORD), where=ok & (np.asarray(src["col_index"]) >= 0) & ~valid)
     disp = np.full(valid.shape, np.nan, dtype=np.float32)
     todo = valid.copy()
     if dy > 1:
@@ -354,9 +357,10 @@ def match_coarse(left: dict, right: dict, min_disp: float, max_disp: float,
     disparity : (H, W) float32
         Block-level disparity in px (the same on a whole run), NaN where none.
     reason : (H, W) uint8
-        0 matched; the left decode reason where the left pixel is invalid; ``NO_CODE`` where
-        the label is not on the right row; ``DISPARITY_RANGE`` where it is only outside the
-        range.
+        0 matched; the left decode reason where the left pixel is invalid; ``NO_COORD``
+        where its stripe decoded but has no coordinate; ``NO_CODE`` where the label is not on
+        the right row (or the pixel has no stripe); ``DISPARITY_RANGE`` where it is only
+        outside the range.
     """
     _check_pair(left, right)
     if not min_disp < max_disp:

@@ -1,7 +1,8 @@
 """Reason codes: why a pixel has no measurement.
 
 One table for every stage, stored as uint8 in the ``reason`` arrays. 0 means the
-pixel is valid. Codes below 10 come from decoding one camera, 10-19 from
+pixel is valid. Codes below 10 are about decoding one camera (1-6 decode's own; 7 given
+by matching, from decode's maps, to a decoded stripe without a coordinate), 10-19 from
 matching, 20-29 from later stages.
 """
 
