@@ -202,7 +202,9 @@ def test_overexposed_pose_is_said_and_its_lost_pixels_say_why(sim_copy, tmp_path
     warn = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.startswith("WARNING") and "overexposed" in ln]
     assert len(warn) == 1 and "pose pose01" in warn[0] and "1 of 2 poses" in warn[0], warn
     out = tmp_path / "r" / "tiny"
-    assert "Exposure: overexposed" in (out / "report" / "index.html").read_text()
+    html = (out / "report" / "index.html").read_text()
+    assert "Overexposed: clipping leaves" in html and "of the lit pixels of pose pose01 (" in html
+    assert html.count("Overexposed: clipping leaves") == 2     # the summary and pose01's section
     dec = zarr.open_group(str(out / "work" / "decode.zarr"), mode="r")
     shares = [s["left"]["quality"]["overexposed_fraction_of_lit"] for s in dec.attrs["pose_summary"]]
     assert shares[0] < 0.01 and shares[1] > 0.15, shares

@@ -95,6 +95,16 @@ def _counts(reason: np.ndarray, filled: np.ndarray, measured: np.ndarray) -> lis
     return rows
 
 
+def _overexposed(dec, i: int) -> str | None:
+    """'12.3 % (left camera), 8.0 % (right camera)' where clipping costs pose ``i`` depth
+    (decode's overexposed_fraction_of_lit, shown from 0.1 %), else None."""
+    summary = (dec.attrs.get("pose_summary") or [{}] * (i + 1))[i]
+    shares = [(cam, ((summary.get(cam) or {}).get("quality") or {}).get("overexposed_fraction_of_lit"))
+              for cam in ("left", "right")]
+    shown = [f"{100 * s:.1f} % ({cam} camera)" for cam, s in shares if s is not None and s >= 0.001]
+    return ", ".join(shown) or None
+
+
 def _pose_section(i, pose, st, out: Path, truth, truth_dir, meshes, failed) -> tuple:
     dec, fine, fill, tri = st["decode"], st["fine"], st["fill"], st["triangulate"]
     p = f"pose_{pose}"
@@ -137,6 +147,10 @@ def _pose_section(i, pose, st, out: Path, truth, truth_dir, meshes, failed) -> t
             parts.append(figure(figures.scalar_map(out / f"{p}_error.png", err, f"{pose}: distance to truth",
                                                    "mm", cmap="magma"), "measured points: distance to the true surface"))
     parts.append(table(["pixels (rectified left grid)", "count"], counts))
+    over = _overexposed(dec, i)
+    if over:
+        parts.append(f"<p class=bad>Overexposed: clipping leaves {over} of the lit pixels without "
+                     "depth (a shorter exposure would measure them).</p>")
     pts_measured = np.where(filled[..., None], np.nan, pts_grid)
     noise = plane_noise(pts_measured)
     parts.append(f"<p>Local plane noise (RMS residual of planes fitted to 9 x 9 windows of measured "
@@ -219,7 +233,7 @@ def build_report(stores: dict, archive, out_dir: Path, results_dir: Path) -> Pat
                     "".join(f"<li>{esc(n)}</li>" for n in notes) + "</ul>")
     exposure = st["decode"].attrs.get("exposure_note")
     if exposure:
-        summary += f"<p class=bad>Exposure: {esc(exposure)}.</p>"
+        summary += f"<p class=bad>{esc(exposure[:1].upper() + exposure[1:])}.</p>"
     summary += truth_note
     sections = [("summary", "Summary", summary)]
     sections.append(("calibration", "Calibration", _calibration_section(st["calibrate"], st["rectify"], out_dir)))
