@@ -814,7 +814,7 @@ def _clipped_signal(ctx: _Context, ax, y, x, pos, inv, p, i, black) -> np.ndarra
     one = clip_p ^ clip_i
     if one.any():
         yy, xx = y[one], x[one]
-        po, io = np.broadcast_to(pos, y.shape)[one], np.broadcast_to(inv, y.shape)[one]
+        po, io = pos[one], inv[one]
         n = frames.shape[2] if ax == "x" else frames.shape[1]
         acc = np.zeros(yy.size, np.float32)
         cnt = np.zeros(yy.size, np.float32)

@@ -14,6 +14,8 @@ from ..evaluate_real import plane_noise
 from ..evaluate import distances_to_mesh, open_truth, pose_accuracy, read_mesh
 from ..ply import read_ply
 from ..triangulate import disparity_to_points
+from ..archive import CAMERAS
+from ..steps.decode import camera_quality
 from ..store import open_store
 from . import figures, render
 from .page import esc, figure, fmt, matrix, page, table
@@ -99,8 +101,7 @@ def _overexposed(dec, i: int) -> str | None:
     """'12.3 % (left camera), 8.0 % (right camera)' where clipping costs pose ``i`` depth
     (decode's overexposed_fraction_of_lit, shown from 0.1 %), else None."""
     summary = (dec.attrs.get("pose_summary") or [{}] * (i + 1))[i]
-    shares = [(cam, ((summary.get(cam) or {}).get("quality") or {}).get("overexposed_fraction_of_lit"))
-              for cam in ("left", "right")]
+    shares = [(cam, camera_quality(summary, cam).get("overexposed_fraction_of_lit")) for cam in CAMERAS]
     shown = [f"{100 * s:.1f} % ({cam} camera)" for cam, s in shares if s is not None and s >= 0.001]
     return ", ".join(shown) or None
 

@@ -76,13 +76,18 @@ def _decode_cameras(item, ingest, tmp_store, params):
     return summaries
 
 
+def camera_quality(summary: dict, cam: str) -> dict:
+    """The decoder's ``quality`` of one camera in a pose's summary ({} where it has none)."""
+    return (summary.get(cam) or {}).get("quality") or {}
+
+
 def decode_notes(summaries) -> list:
     """What decoding had to make do without (no inverses, no white frame, no row code, ...):
     the decoder's notes of every pose and camera, each once, in the order first met."""
     notes = {}
     for s in summaries:
         for cam in CAMERAS:
-            for note in ((s.get(cam) or {}).get("quality") or {}).get("notes") or []:
+            for note in camera_quality(s, cam).get("notes") or []:
                 notes.setdefault(note, None)
     return list(notes)
 
@@ -91,8 +96,8 @@ def exposure_note(summaries) -> str | None:
     """One line for the archive where clipping costs a camera more than
     :data:`OVEREXPOSED_SHARE` of its lit pixels (the worst pose and camera, and how many
     poses), else None."""
-    shares = [(((s.get(cam) or {}).get("quality") or {}).get("overexposed_fraction_of_lit") or 0.0,
-               s["pose"], cam) for s in summaries for cam in CAMERAS]
+    shares = [(camera_quality(s, cam).get("overexposed_fraction_of_lit") or 0.0, s["pose"], cam)
+              for s in summaries for cam in CAMERAS]
     over = [t for t in shares if t[0] > OVEREXPOSED_SHARE]
     if not over:
         return None
