@@ -297,6 +297,59 @@ def test_remap_decoded_identity_and_outside():
         remap_decoded({**dec, "white": dec["white"][:-1]}, x, y)
 
 
+def _bilinear_reference(plane, mx, my):
+    """Bilinear blend of ``plane`` at (mx, my), pixel by pixel: each zero-weight neighbour read
+    from its weighted partner, float32 in the kernel's order; NaN outside."""
+    h, w = plane.shape
+    out = np.full(mx.shape, np.nan, np.float32)
+    inside = (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
+    x, y = mx[inside], my[inside]
+    x0, y0 = np.minimum(np.floor(x), np.float32(w - 2)), np.minimum(np.floor(y), np.float32(h - 2))
+    fx, fy = x - x0, y - y0
+    lo_x, hi_x = (x0 + (fx >= 1)).astype(int), (x0 + (fx > 0)).astype(int)
+    lo_y, hi_y = (y0 + (fy >= 1)).astype(int), (y0 + (fy > 0)).astype(int)
+    gx, gy = 1 - fx, 1 - fy
+    acc = np.zeros(x.shape, np.float32)
+    for cx, cy, wgt in ((lo_x, lo_y, gx * gy), (hi_x, lo_y, fx * gy), (lo_x, hi_y, gx * fy),
+                        (hi_x, hi_y, fx * fy)):
+        acc += wgt * plane[cy, cx]
+    out[inside] = acc
+    return out
+
+
+def test_bilinear_blend_matches_the_pixel_by_pixel_blend_where_it_is_finite():
+    # fractional and exact positions (whole columns and rows of them), the last column and
+    # row, NaN holes; the lookup shared by two threads, as the rectify stage's tasks share it
+    from concurrent.futures import ThreadPoolExecutor
+    from slscan.rectify import rect_lookup
+    rng = np.random.default_rng(3)
+    h, w = 70, 90
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    mx = (x * 0.97 + 1.3 + rng.uniform(-0.4, 0.4, (h, w))).astype(np.float32)
+    my = (y * 1.01 - 0.7 + 0.02 * x).astype(np.float32)
+    mx[:, 10], my[20] = np.float32(12.0), np.float32(18.0)      # exact positions
+    mx[:, -3], my[-2] = np.float32(w - 1), np.float32(h - 1)    # on the last column / row
+    planes = [(0.8 * x + 0.1 * y + rng.normal(0, 0.01, (h, w))).astype(np.float32) for _ in range(2)]
+    for p in planes:
+        p[rng.random((h, w)) < 0.05] = np.nan
+    p = planes[0]
+    p[:, 13] = np.nan                 # beside the exact column: zero weight on a NaN
+    p[19] = np.nan                    # beside the exact row
+    lookup = rect_lookup(mx, my, (h, w))
+    with ThreadPoolExecutor(2) as pool:
+        runs = list(pool.map(lambda _: lookup.bilinear_arrays(planes), range(2)))
+    for got in runs:
+        for plane, out in zip(planes, got):
+            ref = _bilinear_reference(plane, mx, my)
+            fin = np.isfinite(ref)
+            np.testing.assert_array_equal(out[fin], ref[fin])
+            assert np.isfinite(ref[:, 10]).sum() > h // 2       # the exact column is not lost
+            # where the blend has a NaN neighbour, the value is first order or NaN, never
+            # a blend with the NaN
+            assert not np.isinf(out).any()
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+
+
 def test_remap_stack():
     frames = np.random.default_rng(0).integers(0, 65535, (3, 40, 50)).astype(np.uint16)
     y, x = np.mgrid[0:40, 0:50].astype(np.float32)
