@@ -7,9 +7,14 @@ checks against the simulator's truth:
 * fx, fy, cx, cy of both cameras within 0.2 % of the truth;
 * |T| within 0.2 %, rotation within 0.05 deg;
 * after rectification with the estimated calibration, true correspondences (surface points
-  of pose 0 projected through the TRUE cameras) differ in row by <= 0.1 px RMS.
+  of pose 0 projected through the TRUE cameras) differ in row by <= 0.1 px RMS;
+* the calibrate stage's jackknife (``slscan.calib_uncertainty``) against the true error of
+  the calibration at the same test points (the board corners' pixel pairs, triangulated
+  with the estimate and with the truth): position (3D), depth and shape (after the best
+  rigid fit), and their ratios true / estimated. ``--sweep`` does this for 6, 12 and 40
+  views at 800 x 600 and 1280 x 960 (one seed each), the figures docs/METHOD.md quotes.
 
-Usage: python bench/calibration.py [--views N] [--work DIR] [--keep]
+Usage: python bench/calibration.py [--views N] [--work DIR] [--keep] [--sweep]
 Writes bench/out/calibration.json.
 """
 
@@ -25,6 +30,7 @@ import cv2
 import numpy as np
 import zarr
 
+from slscan.calib_uncertainty import _test_pixels, calibration_uncertainty, rigid_fit, triangulate
 from slscan.calibrate import calibrate_stereo
 from slscan.rectify import rectification
 
@@ -62,11 +68,57 @@ def _row_rms(calib: dict, rect: dict, left_px, right_px) -> float:
     return float(np.sqrt(np.mean((yl - yr) ** 2)))
 
 
+def uncertainty_vs_truth(calib: dict, corners: dict, board: dict, geom: dict) -> dict:
+    """The jackknife's figures and the calibration's true error at the same test points."""
+    size = calib["image_size"]
+    u = calibration_uncertainty(corners["left"], corners["right"], board["inner_corners"],
+                                board["square_mm"], size, calib, threads=2)
+    used = {r["name"] for r in calib["per_view"] if r["camera"] == "left" and r["used"]}
+    pl, pr, _ = _test_pixels({n: c for n, c in corners["left"].items() if str(n) in used}, calib,
+                             board["inner_corners"], board["square_mm"], size)
+    est, true = triangulate(calib, pl, pr), triangulate(geom, pl, pr)
+    err = est - true
+    truth = {"position_mm": float(np.sqrt((err ** 2).sum(axis=1).mean())),
+             "depth_mm": float(np.sqrt((err[:, 2] ** 2).mean())),
+             "shape_mm": float(np.sqrt(((true - rigid_fit(true, est)) ** 2).sum(axis=1).mean()))}
+    ratio = {k: truth[k] / u[k] for k in truth} if u["status"] == "estimated" else {}
+    return {"estimate": u, "true": truth, "true_over_estimate": ratio}
+
+
+def _sweep(work: Path) -> list:
+    """Jackknife against the truth over view counts and image sizes."""
+    from slscan.sim import simulate
+    rows, out = [], []
+    for (w, h) in ((800, 600), (1280, 960)):
+        for views in (6, 12, 40):
+            archive = work / f"sweep-{w}x{h}-{views}"
+            simulate(archive, {"width": w, "height": h, "poses": 1, "board_views": views,
+                               "noise": 1.0, "seed": 5})
+            truth = zarr.open_group(str(archive.with_name(archive.name + ".truth") / "truth.zarr"), mode="r")
+            geom = {k: np.asarray(truth.attrs[k], np.float64) for k in ("K1", "D1", "K2", "D2", "R", "T")}
+            board = truth.attrs["board"]
+            calib = calibrate_stereo(_views(archive / "calib" / "left"), _views(archive / "calib" / "right"),
+                                     board["inner_corners"], board["square_mm"])
+            r = uncertainty_vs_truth(calib, calib.pop("corners"), board, geom)
+            e, t, q = r["estimate"], r["true"], r["true_over_estimate"]
+            rows.append(f"{w}x{h} {views:3d} views  estimate: position {e['position_mm']:.3f} depth "
+                        f"{e['depth_mm']:.3f} shape {e['shape_mm']:.4f}   true: {t['position_mm']:.3f} "
+                        f"{t['depth_mm']:.3f} {t['shape_mm']:.4f}   true/estimate: position "
+                        f"{q['position_mm']:.2f} shape {q['shape_mm']:.2f}")
+            print(rows[-1], flush=True)
+            out.append({"size": [w, h], "views": views, **r})
+            shutil.rmtree(archive, ignore_errors=True)
+            shutil.rmtree(archive.with_name(archive.name + ".truth"), ignore_errors=True)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--views", type=int, default=20, help="board views (default 20)")
     ap.add_argument("--work", type=Path, default=OUT / "calibration_work", help="archive folder")
     ap.add_argument("--keep", action="store_true", help="reuse an existing archive")
+    ap.add_argument("--sweep", action="store_true",
+                    help="also the jackknife against the truth for 6, 12, 40 views at two sizes")
     args = ap.parse_args()
 
     from slscan.sim import simulate
@@ -85,6 +137,7 @@ def main() -> int:
     calib = calibrate_stereo(_views(archive / "calib" / "left"), _views(archive / "calib" / "right"),
                              board["inner_corners"], board["square_mm"])
     t_cal = time.perf_counter() - t0
+    corners = calib.pop("corners")
     rect = rectification(calib)
     left_px, right_px = _true_correspondences(truth, geom)
 
@@ -116,6 +169,12 @@ def main() -> int:
           f"rows with the TRUE calibration {rows_truth:.4f} px; left out: {calib['left_out']}; "
           f"joint refinement: {calib['refined']}")
 
+    unc = uncertainty_vs_truth(calib, corners, board, geom)
+    e, t = unc["estimate"], unc["true"]
+    print(f"jackknife ({e['views']} views, at ~{e['distance_mm']:.0f} mm): position {e['position_mm']:.3f} mm, "
+          f"depth {e['depth_mm']:.3f} mm, shape {e['shape_mm']:.4f} mm; true error: position "
+          f"{t['position_mm']:.3f}, depth {t['depth_mm']:.3f}, shape {t['shape_mm']:.4f} mm")
+    sweep = _sweep(args.work) if args.sweep else None
     OUT.mkdir(parents=True, exist_ok=True)
     result = {
         "views": args.views, "image_size": list(calib["image_size"]),
@@ -124,6 +183,7 @@ def main() -> int:
         "intrinsics_rel_error": rel, "baseline_rel_error": base, "rotation_error_deg": rot,
         "row_rms_px": rows, "row_rms_true_calibration_px": rows_truth,
         "left_out": calib["left_out"], "refined": calib["refined"], "limits": LIMITS,
+        "uncertainty": unc, "uncertainty_sweep": sweep,
         "pass": all(v <= lim for _, v, _, lim in checks),
     }
     (OUT / "calibration.json").write_text(json.dumps(result, indent=2))

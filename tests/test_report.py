@@ -42,3 +42,16 @@ def test_a_damaged_ground_truth_costs_the_accuracy_sections_not_the_report(
     assert "ground truth beside the archive is unusable" in html and "pose01.ply" in html
     assert "Accuracy against ground truth" not in html and "Local plane noise" in html
     assert any("pose01.ply" in r.getMessage() for r in caplog.records)
+
+
+def test_the_calibration_says_what_its_own_scatter_means_in_mm(tiny_results):
+    """calibrate stores the board calibration's jackknife (slscan.calib_uncertainty) and the
+    report says it in millimetres, beside the reprojection error."""
+    import zarr
+
+    u = zarr.open_group(str(tiny_results / "work" / "calibrate.zarr"), mode="r").attrs["uncertainty"]
+    assert u["status"] == "estimated" and u["views"] >= 4 and u["points"] > 100
+    assert 300 < u["distance_mm"] < 900          # where the tiny scene's board was held
+    assert 0 < u["shape_mm"] < u["position_mm"] and 0 < u["depth_mm"] < u["position_mm"]
+    html = (tiny_results / "report" / "index.html").read_text()
+    assert "Calibration uncertainty at the board" in html and f"{u['shape_mm']:.3f} mm" in html

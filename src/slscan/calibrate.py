@@ -258,7 +258,8 @@ def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_
         ``K1 D1 K2 D2`` (3x3, (5,) float64), ``R`` (3x3), ``T`` (3,) mm (x_right = R x_left + T),
         ``E F``, ``image_size`` (w, h), ``rms`` (stereo, px), ``rms_left``, ``rms_right``,
         ``per_view`` (list of {name, camera, rms_px, used, reason}), ``left_out`` (list of
-        "camera/name").
+        "camera/name"), ``corners`` ({"left": {name: (cols * rows, 2) float32 px}, "right":
+        ...}: the corners found, for :func:`slscan.calib_uncertainty.calibration_uncertainty`).
 
     Raises
     ------
@@ -312,6 +313,7 @@ def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_
     per_view += list(by_key.values())          # the stereo entries
     out["per_view"] = per_view
     out["left_out"] = [f"{r['camera']}/{r['name']}" for r in per_view if not r["used"]]
+    out["corners"] = corners
     return out
 
 

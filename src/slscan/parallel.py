@@ -52,9 +52,11 @@ def reuse_freed_memory() -> None:
 def stage_process_settings() -> None:
     """What a stage's own process sets before it runs (``steps.runner.stage_main``, and the
     pipeline bench's worker, which calls the stage functions as stage processes run them):
-    :func:`reuse_freed_memory` and :func:`one_opencv_thread`. Process-wide."""
+    :func:`reuse_freed_memory`, :func:`one_opencv_thread` and :func:`one_blas_thread`.
+    Process-wide."""
     reuse_freed_memory()
     one_opencv_thread()
+    one_blas_thread()
 
 
 def one_opencv_thread() -> None:
@@ -69,6 +71,22 @@ def one_opencv_thread() -> None:
     """
     import cv2
     cv2.setNumThreads(1)
+
+
+def one_blas_thread() -> None:
+    """One thread for BLAS (the OpenBLAS of numpy, and of OpenCV's wheels) in a stage's process.
+
+    OpenBLAS starts a pool of threads at import; after a call, even a tiny one, they spin a
+    while before they sleep, on the cores the stage's tasks already fill. The calibrate
+    stage's jackknife (:mod:`slscan.calib_uncertainty`: 40 board calibrations, OpenCV's
+    least squares going through OpenBLAS) took 20.6 s of CPU time for 10.4 s of wall time
+    with the pool, and two calibrations side by side took twice as long as one; with one
+    BLAS thread, 10.3 s of CPU time, and side by side 5.2 s of wall time. No stage does
+    large matrix products, so nothing needs the pool. Process-wide, so only a stage's own
+    process calls it.
+    """
+    from threadpoolctl import threadpool_limits
+    threadpool_limits(limits=1, user_api="blas")     # applied when made; kept for the process
 
 
 def _no_numpy_huge_pages() -> None:

@@ -10,6 +10,7 @@ import numpy as np
 
 from .. import __version__, reasons
 from ..calibrate import MIN_FIELD_COVERAGE
+from ..steps.calibrate import MAX_SHAPE_UNCERTAINTY_MM
 from ..evaluate_real import plane_noise
 from ..evaluate import distances_to_mesh, open_truth, pose_accuracy, read_mesh
 from ..ply import read_ply
@@ -21,6 +22,20 @@ from . import figures, render
 from .page import esc, figure, fmt, matrix, page, table
 
 log = logging.getLogger("slscan")
+
+
+def _uncertainty_paragraph(u: dict) -> str:
+    """The board calibration's jackknife (slscan.calib_uncertainty), in words."""
+    if u.get("status") != "estimated":
+        return f"<p class=note>Calibration uncertainty not estimated: {esc(u.get('why') or 'no board views')}.</p>"
+    high = u["shape_mm"] > MAX_SHAPE_UNCERTAINTY_MM
+    return (f'<p class="{"bad" if high else "note"}">Calibration uncertainty at the board\'s distance '
+            f'(~{fmt(u["distance_mm"], 0)} mm), from {esc(u["views"])} calibrations each without one '
+            f'board view (jackknife, 1 σ): <b>shape ± {fmt(u["shape_mm"], 3)} mm</b> (sizes and form, '
+            f'what a part\'s dimensions carry{"; above " + fmt(MAX_SHAPE_UNCERTAINTY_MM, 2) + " mm: more board views would pin it down" if high else ""}); '
+            f'position of the points in the left camera frame ± {fmt(u["position_mm"], 3)} mm (depth ± '
+            f'{fmt(u["depth_mm"], 3)} mm), most of it a turn of the whole frame that a cell registering '
+            f'the scanner by measuring with it takes up.</p>')
 
 
 def _calibration_section(cal, rect, out: Path) -> str:
@@ -49,6 +64,7 @@ def _calibration_section(cal, rect, out: Path) -> str:
         parts.append(table(["camera", "± fx (px)", "± fy (px)", "± cx (px)", "± cy (px)"],
                            [[c, std[c]["fx"], std[c]["fy"], std[c]["cx"], std[c]["cy"]] for c in ("left", "right")]) +
                      "<p class=note>Standard deviations of the single-camera fit (OpenCV).</p>")
+    parts.append(_uncertainty_paragraph(a.get("uncertainty") or {}))
     angle = float(np.degrees(np.arccos(np.clip((np.trace(cal["R"][...]) - 1) / 2, -1, 1))))
     parts.append(f"<p>Right camera: rotated {fmt(angle, 3)}° from the left; T = "
                  f"{esc(np.round(cal['T'][...], 3).tolist())} mm (left camera frame into the right).</p>")

@@ -9,11 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..calib_uncertainty import calibration_uncertainty
 from ..calibfile import read_calibration_file, write_calibration_file
 from ..calibrate import calibrate_stereo
 from ..decode import TURNED_NOTE, decodes_row_code
 from ..errors import SlscanError
-from ..parallel import working_poses
+from ..parallel import threads_per_task, working_poses
 from ..patterns import from_rig
 from ..rectify import rectification, rectify_maps
 from ..selfcal import refine_if_needed
@@ -21,6 +22,10 @@ from ..store import jsonable, open_store, output_store
 
 log = logging.getLogger("slscan")
 STAGE = "calibrate"
+# a board calibration whose own scatter alone moves a part's shape by more than this (the
+# jackknife's shape figure, mm) is warned about: half the 0.1 mm a measured point may be
+# off, so that the calibration takes at most a quarter of that error budget
+MAX_SHAPE_UNCERTAINTY_MM = 0.05
 _MATRICES = {"K1": ("row", "col"), "K2": ("row", "col"), "D1": ("coef",), "D2": ("coef",),
              "R": ("row", "col"), "T": ("row",), "R1": ("row", "col"), "R2": ("row", "col"),
              "P1": ("row", "col"), "P2": ("row", "col"), "Q": ("row", "col")}
@@ -51,7 +56,9 @@ def calibration_of(ing) -> dict:
                 calib = read_calibration_file(p, image_size=size)
             except SlscanError as e:
                 raise SlscanError(str(e).replace(str(p), f"{archive}/calib/calibration.yml")) from None
-        calib.update(source="calibration file", rms=calib.get("rms"), per_view=[], left_out=[])
+        calib.update(source="calibration file", rms=calib.get("rms"), per_view=[], left_out=[],
+                     uncertainty={"status": "not estimated",
+                                  "why": "the archive gives a finished calibration, not its board views"})
         return calib
     board = ing.attrs["rig"].get("board")
     if not board:
@@ -63,7 +70,21 @@ def calibration_of(ing) -> dict:
         raise SlscanError(f"{archive}: board views are {calib['image_size']} (w x h) but the pose "
                           f"frames are {size}: calibrate with views of the scanning size")
     calib["source"] = "board views"
+    corners = calib.pop("corners")
+    calib["uncertainty"] = calibration_uncertainty(
+        corners["left"], corners["right"], board["inner_corners"], board["square_mm"],
+        calib["image_size"], calib, threads=threads_per_task(1))
     return calib
+
+
+def uncertainty_line(u: dict) -> str:
+    """One line on the jackknife's figures (:func:`slscan.calib_uncertainty.calibration_uncertainty`)."""
+    if u.get("status") != "estimated":
+        return f"calibration uncertainty not estimated: {u.get('why')}"
+    return (f"calibration uncertainty at the board's distance (~{u['distance_mm']:.0f} mm), from "
+            f"{u['views']} calibrations each without one board view: shape +-{u['shape_mm']:.3f} mm, "
+            f"position of the points in the camera frame +-{u['position_mm']:.3f} mm (depth "
+            f"+-{u['depth_mm']:.3f} mm)")
 
 
 # a few poses give self-calibration correspondences enough; all of a long scan would only
@@ -109,7 +130,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     ing = open_store(inputs["ingest"], "ingest")
     dec = open_store(inputs["decode"], "decode")
     calib = calibration_of(ing)
-    source = calib["source"]
+    source, uncertainty = calib["source"], calib["uncertainty"]
     # the rectification the stage writes is the one checked (its maps serve the check only:
     # rectify rebuilds them from the stored matrices)
     alpha = params.get("alpha", -1.0)
@@ -131,6 +152,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     attrs = {k: calib.get(k) for k in ("image_size", "rms", "rms_left", "rms_right", "per_view",
                                        "left_out", "roi1", "roi2", "rect_size", "source", "field_coverage",
                                        "intrinsics_std_px")}
+    attrs["uncertainty"] = uncertainty
     attrs["poses"] = ing.attrs["poses"]
     attrs["self_calibration"] = jsonable(selfcal)
     attrs["baseline_mm"] = float(np.linalg.norm(calib["T"]))
@@ -146,6 +168,18 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     rms = calib.get("rms")
     log.info("calibration from %s: baseline %.2f mm%s", calib["source"], attrs["baseline_mm"],
              f", RMS {rms:.3f} px" if rms is not None else "")
+    _say_uncertainty(ing.attrs["archive"], uncertainty, refined=selfcal.get("status") == "refined")
+
+
+def _say_uncertainty(archive: str, u: dict, refined: bool) -> None:
+    line = uncertainty_line(u) + (" (of the board calibration, before self-calibration refined it)"
+                                  if refined and u.get("status") == "estimated" else "")
+    if u.get("status") == "estimated" and u["shape_mm"] > MAX_SHAPE_UNCERTAINTY_MM:
+        log.warning("archive %s: %s: above %.2f mm, the calibration limits what the scan can measure; "
+                    "more board views, tilted more and nearer the image's edges, would pin it down",
+                    archive, line, MAX_SHAPE_UNCERTAINTY_MM)
+    else:
+        log.info("archive %s: %s", archive, line)
 
 
 def matching_code(archive, calib, rect, notes, has_row_code: bool) -> str:

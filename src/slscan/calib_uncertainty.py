@@ -1,0 +1,169 @@
+"""What a board calibration's own scatter means in millimetres: a leave-one-view-out jackknife.
+
+The reprojection RMS and OpenCV's parameter deviations say how well the model fits the
+corners, not how far a measured point may lie from where it is. That depends on how the
+views pin the parameters together (a principal point off by a pixel and a yaw that makes up
+for it move a point by tenths of a millimetre at 0.6 m while the fit stays as good). The
+jackknife measures it from the views themselves: the rig is calibrated again without each
+view in turn, and the same pixel pairs are triangulated with every such calibration. The
+scatter of those points, scaled by (n - 1) / n, estimates the variance of the points the
+full calibration gives (Efron's jackknife; on seven simulated rigs, 800 x 600 and 1280 x 960
+px with 6 to 40 views, the true position error was 0.35-0.9 times its figure and the true
+shape error 0.3-1.3 times: ``bench/calibration.py --sweep``).
+
+Two figures, at the board's own distances (where the user held it, i.e. the working volume):
+
+* ``shape_mm``: what stays after the best rigid motion of the test points onto the full
+  calibration's: errors of size (scale), and of form. This is what a part's dimensions carry.
+* ``position_mm``: the whole error, including where the left camera frame itself lies (a
+  principal point error turns the whole scene about the camera). A robot cell that registers
+  the scanner to its own frame by measuring with it absorbs the rigid part; one that takes the
+  camera frame from the calibration does not.
+"""
+
+from __future__ import annotations
+
+import logging
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+
+import cv2
+import numpy as np
+
+from .calibrate import MIN_VIEWS, board_points, calibrate_from_corners
+from .errors import SlscanError
+
+#: the jackknife needs a calibration without each view: MIN_VIEWS views must remain
+MIN_JACKKNIFE_VIEWS = MIN_VIEWS + 1
+
+
+def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corners,
+                            square_mm: float, image_size, calib: dict, fix_k3: bool = False,
+                            threads: int = 1) -> dict:
+    """Leave-one-view-out jackknife of the 3D points a board calibration gives.
+
+    Parameters
+    ----------
+    left_corners, right_corners : dict of name -> (cols * rows, 2) float32
+        Detected corners per view (px), as :func:`slscan.calibrate.calibrate_from_corners`
+        takes them.
+    inner_corners, square_mm, fix_k3
+        As :func:`slscan.calibrate.calibrate_stereo`.
+    image_size : (w, h)
+    calib : dict
+        The full calibration of these corners (``K1 D1 K2 D2 R T``, ``per_view``): the views
+        it left out stay out.
+    threads : int
+        Calibrations run side by side (OpenCV releases the GIL).
+
+    Returns
+    -------
+    dict
+        ``status`` "estimated" or "not estimated" (then ``why``); ``views`` (int, the
+        calibrations without one view that succeeded), ``points`` (int, test points: the
+        corners of the used left views, in the left frame), ``distance_mm`` (their median
+        depth), and, in mm, the RMS over the points of the jackknife standard deviation of
+        ``position_mm`` (3D), ``depth_mm`` (along the left optical axis) and ``shape_mm``
+        (after a rigid fit, see the module docstring).
+    """
+    used = {(r["camera"], r["name"]) for r in calib.get("per_view") or [] if r.get("used")}
+    left = {n: c for n, c in left_corners.items() if ("left", str(n)) in used}
+    right = {n: c for n, c in right_corners.items() if ("right", str(n)) in used}
+    names = sorted(set(left) | set(right), key=str)
+    if len(names) < MIN_JACKKNIFE_VIEWS:
+        return {"status": "not estimated",
+                "why": f"{len(names)} board views used; the jackknife needs {MIN_JACKKNIFE_VIEWS}"}
+    pl, pr, depth = _test_pixels(left, calib, inner_corners, square_mm, image_size)
+    if len(depth) < 3:
+        return {"status": "not estimated", "why": "no board corner lies in both images"}
+    ref = triangulate(calib, pl, pr)
+
+    def without(name):
+        try:
+            cal = calibrate_from_corners({n: c for n, c in left.items() if n != name},
+                                         {n: c for n, c in right.items() if n != name},
+                                         inner_corners, square_mm, image_size, fix_k3=fix_k3)
+        except SlscanError:      # e.g. the view was the last stereo pair of its kind
+            return None
+        return triangulate(cal, pl, pr)
+
+    with _quiet():
+        if threads > 1:
+            with ThreadPoolExecutor(threads) as pool:
+                runs = list(pool.map(without, names))
+        else:
+            runs = [without(n) for n in names]
+    runs = [r for r in runs if r is not None]
+    m = len(runs)
+    if m < MIN_JACKKNIFE_VIEWS:
+        return {"status": "not estimated",
+                "why": f"only {m} calibrations without one view succeeded; the jackknife needs "
+                       f"{MIN_JACKKNIFE_VIEWS}"}
+    pts = np.stack(runs)                                  # (m, n, 3)
+    shape = np.stack([ref - rigid_fit(ref, p) for p in pts])
+
+    def jackknife_rms(a, axes=slice(None)):
+        var = (m - 1) / m * ((a - a.mean(axis=0)) ** 2)[..., axes].sum(axis=0)
+        return float(np.sqrt(np.mean(var.sum(axis=-1) if var.ndim > 1 else var)))
+
+    return {"status": "estimated", "views": m, "points": int(len(depth)),
+            "distance_mm": float(np.median(depth)),
+            "position_mm": jackknife_rms(pts), "depth_mm": jackknife_rms(pts, 2),
+            "shape_mm": jackknife_rms(shape)}
+
+
+def _test_pixels(left: dict, calib: dict, inner_corners, square_mm: float, image_size) -> tuple:
+    """Pixel pairs of the board corners of the used left views, placed in the left frame with
+    the full calibration and projected into both cameras; those inside both images."""
+    obj = board_points(inner_corners, square_mm).astype(np.float64)
+    K1, D1, K2, D2 = (np.asarray(calib[k], np.float64) for k in ("K1", "D1", "K2", "D2"))
+    R, T = np.asarray(calib["R"], np.float64), np.asarray(calib["T"], np.float64).reshape(3)
+    points = []
+    for corners in left.values():
+        ok, rvec, tvec = cv2.solvePnP(obj, np.asarray(corners, np.float64).reshape(-1, 1, 2), K1, D1)
+        if ok:
+            points.append(obj @ cv2.Rodrigues(rvec)[0].T + tvec.reshape(1, 3))
+    if not points:
+        return np.empty((0, 2)), np.empty((0, 2)), np.empty(0)
+    X = np.concatenate(points)
+    pl = cv2.projectPoints(X, np.zeros(3), np.zeros(3), K1, D1)[0].reshape(-1, 2)
+    pr = cv2.projectPoints(X, cv2.Rodrigues(R)[0], T, K2, D2)[0].reshape(-1, 2)
+    w, h = (float(v) for v in image_size)
+    inside = ((X[:, 2] > 0) & ((X @ R.T + T)[:, 2] > 0)
+              & (pl[:, 0] >= 0) & (pl[:, 0] <= w - 1) & (pl[:, 1] >= 0) & (pl[:, 1] <= h - 1)
+              & (pr[:, 0] >= 0) & (pr[:, 0] <= w - 1) & (pr[:, 1] >= 0) & (pr[:, 1] <= h - 1))
+    return pl[inside], pr[inside], X[inside, 2]
+
+
+def triangulate(calib: dict, pl: np.ndarray, pr: np.ndarray) -> np.ndarray:
+    """(n, 3) float64 left-frame points (mm) of raw pixel pairs ``pl``, ``pr`` (n, 2) under
+    ``calib`` (``K1 D1 K2 D2 R T``): undistorted, then linear triangulation (OpenCV)."""
+    ul = cv2.undistortPoints(np.asarray(pl, np.float64).reshape(-1, 1, 2), np.asarray(calib["K1"], np.float64),
+                             np.asarray(calib["D1"], np.float64)).reshape(-1, 2)
+    ur = cv2.undistortPoints(np.asarray(pr, np.float64).reshape(-1, 1, 2), np.asarray(calib["K2"], np.float64),
+                             np.asarray(calib["D2"], np.float64)).reshape(-1, 2)
+    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = np.hstack([np.asarray(calib["R"], np.float64), np.asarray(calib["T"], np.float64).reshape(3, 1)])
+    Xh = cv2.triangulatePoints(P1, P2, ul.T, ur.T)
+    return (Xh[:3] / Xh[3]).T
+
+
+def rigid_fit(target: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``points`` (n, 3) moved by the rotation and translation that bring them closest to
+    ``target`` (n, 3) in the least-squares sense (Kabsch), no scaling."""
+    ct, cp = target.mean(axis=0), points.mean(axis=0)
+    U, _, Vt = np.linalg.svd((points - cp).T @ (target - ct))
+    flip = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return (points - cp) @ (U @ flip @ Vt) + ct
+
+
+@contextmanager
+def _quiet():
+    """The calibrations without one view repeat the full one's warnings: keep them silent."""
+    logger = logging.getLogger("slscan.calibrate")
+    was = logger.disabled
+    logger.disabled = True
+    try:
+        yield
+    finally:
+        logger.disabled = was
