@@ -101,10 +101,13 @@ def _sweep(work: Path) -> list:
                                      board["inner_corners"], board["square_mm"])
             r = uncertainty_vs_truth(calib, calib.pop("corners"), board, geom)
             e, t, q = r["estimate"], r["true"], r["true_over_estimate"]
-            rows.append(f"{w}x{h} {views:3d} views  estimate: position {e['position_mm']:.3f} depth "
-                        f"{e['depth_mm']:.3f} shape {e['shape_mm']:.4f}   true: {t['position_mm']:.3f} "
-                        f"{t['depth_mm']:.3f} {t['shape_mm']:.4f}   true/estimate: position "
-                        f"{q['position_mm']:.2f} shape {q['shape_mm']:.2f}")
+            if e["status"] != "estimated":
+                rows.append(f"{w}x{h} {views:3d} views  not estimated: {e['why']}")
+            else:
+                rows.append(f"{w}x{h} {views:3d} views  estimate: position {e['position_mm']:.3f} depth "
+                            f"{e['depth_mm']:.3f} shape {e['shape_mm']:.4f}   true: {t['position_mm']:.3f} "
+                            f"{t['depth_mm']:.3f} {t['shape_mm']:.4f}   true/estimate: position "
+                            f"{q['position_mm']:.2f} shape {q['shape_mm']:.2f}")
             print(rows[-1], flush=True)
             out.append({"size": [w, h], "views": views, **r})
             shutil.rmtree(archive, ignore_errors=True)
@@ -171,9 +174,12 @@ def main() -> int:
 
     unc = uncertainty_vs_truth(calib, corners, board, geom)
     e, t = unc["estimate"], unc["true"]
-    print(f"jackknife ({e['views']} views, at ~{e['distance_mm']:.0f} mm): position {e['position_mm']:.3f} mm, "
-          f"depth {e['depth_mm']:.3f} mm, shape {e['shape_mm']:.4f} mm; true error: position "
-          f"{t['position_mm']:.3f}, depth {t['depth_mm']:.3f}, shape {t['shape_mm']:.4f} mm")
+    if e["status"] != "estimated":
+        print(f"jackknife not estimated: {e['why']}")
+    else:
+        print(f"jackknife ({e['views']} views, at ~{e['distance_mm']:.0f} mm): position {e['position_mm']:.3f} mm, "
+              f"depth {e['depth_mm']:.3f} mm, shape {e['shape_mm']:.4f} mm; true error: position "
+              f"{t['position_mm']:.3f}, depth {t['depth_mm']:.3f}, shape {t['shape_mm']:.4f} mm")
     sweep = _sweep(args.work) if args.sweep else None
     OUT.mkdir(parents=True, exist_ok=True)
     result = {

@@ -6,9 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from slscan.calib_uncertainty import calibration_uncertainty, rigid_fit, triangulate
+from slscan.calib_uncertainty import (MAX_SHAPE_UNCERTAINTY_MM, calibration_uncertainty, rigid_fit,
+                                     triangulate)
 from slscan.calibrate import board_points, calibrate_from_corners
-from slscan.steps.calibrate import MAX_SHAPE_UNCERTAINTY_MM, _say_uncertainty
+from slscan.steps.calibrate import _say_uncertainty
 
 SIZE = (800, 600)
 INNER, SQUARE = (9, 6), 18.0
@@ -65,6 +66,7 @@ def test_the_jackknife_follows_the_true_error_of_the_calibration():
         assert u["status"] == "estimated" and u["views"] == 12
         assert 450 < u["distance_mm"] < 750
         assert u["shape_mm"] < u["position_mm"] and u["depth_mm"] < u["position_mm"]
+        assert u["rigid_mm"] ** 2 + u["shape_mm"] ** 2 == pytest.approx(u["position_mm"] ** 2)
     est_pos = np.sqrt(np.mean([u["position_mm"] ** 2 for u, _, _ in runs]))
     true_pos = np.sqrt(np.mean([p ** 2 for _, p, _ in runs]))
     est_shape = np.sqrt(np.mean([u["shape_mm"] ** 2 for u, _, _ in runs]))
@@ -88,6 +90,13 @@ def test_too_few_views_are_not_estimated_and_the_inner_calibrations_stay_quiet(c
     calib = calibrate_from_corners(left, right, INNER, SQUARE, SIZE)
     u = calibration_uncertainty(left, right, INNER, SQUARE, SIZE, calib)
     assert u["status"] == "not estimated" and "needs 4" in u["why"]
+    # left has 3 views only: without any of them the left intrinsics cannot be found, and
+    # dropping those runs would understate the scatter
+    left, right = _views(6, 0.1, seed=2)
+    left = {n: c for n, c in left.items() if n < "view03"}
+    calib = calibrate_from_corners(left, right, INNER, SQUARE, SIZE)
+    u = calibration_uncertainty(left, right, INNER, SQUARE, SIZE, calib)
+    assert u["status"] == "not estimated" and "view00, view01, view02" in u["why"]
     # a view the full calibration left out stays out of the jackknife
     left, right = _views(6, 0.1, seed=3)
     bad = np.random.default_rng(4).normal(0, 3.0, right["view02"].shape)
@@ -107,7 +116,12 @@ def test_a_calibration_that_limits_the_scan_is_warned_about(caplog, shape_mm, wa
     u = {"status": "estimated", "views": 8, "points": 400, "distance_mm": 600.0,
          "position_mm": 0.3, "depth_mm": 0.1, "shape_mm": shape_mm}
     with caplog.at_level(logging.INFO, logger="slscan"):
-        _say_uncertainty("a1", u, refined=False)
+        _say_uncertainty("a1", u)
     (rec,) = [r for r in caplog.records if "calibration uncertainty" in r.getMessage()]
     assert (rec.levelno == logging.WARNING) == warned
     assert f"shape +-{shape_mm:.3f} mm" in rec.getMessage()
+    # after self-calibration refined the rig the figures are said to be the board calibration's
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="slscan"):
+        _say_uncertainty("a1", {**u, "of": "the board calibration, before self-calibration refined it"})
+    assert "(of the board calibration, before self-calibration refined it)" in caplog.records[-1].getMessage()

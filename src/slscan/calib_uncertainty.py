@@ -35,6 +35,10 @@ from .errors import SlscanError
 
 #: the jackknife needs a calibration without each view: MIN_VIEWS views must remain
 MIN_JACKKNIFE_VIEWS = MIN_VIEWS + 1
+#: a board calibration whose own scatter alone moves a part's shape by more than this (mm)
+#: is warned about: half the 0.1 mm a measured point may be off, so that the calibration
+#: takes at most a quarter of that error budget
+MAX_SHAPE_UNCERTAINTY_MM = 0.05
 
 
 def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corners,
@@ -64,7 +68,9 @@ def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corne
         corners of the used left views, in the left frame), ``distance_mm`` (their median
         depth), and, in mm, the RMS over the points of the jackknife standard deviation of
         ``position_mm`` (3D), ``depth_mm`` (along the left optical axis) and ``shape_mm``
-        (after a rigid fit, see the module docstring).
+        (after a rigid fit, see the module docstring); ``rigid_mm``, the part of
+        ``position_mm`` a rigid motion of the whole scene makes (the root of the difference
+        of the squares). "not estimated" where the calibration fails without some view.
     """
     used = {(r["camera"], r["name"]) for r in calib.get("per_view") or [] if r.get("used")}
     left = {n: c for n, c in left_corners.items() if ("left", str(n)) in used}
@@ -83,9 +89,10 @@ def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corne
             cal = calibrate_from_corners({n: c for n, c in left.items() if n != name},
                                          {n: c for n, c in right.items() if n != name},
                                          inner_corners, square_mm, image_size, fix_k3=fix_k3)
-        except SlscanError:      # e.g. the view was the last stereo pair of its kind
+            pts = triangulate(cal, pl, pr)
+        except (SlscanError, cv2.error):    # e.g. the view was a camera's last but MIN_VIEWS
             return None
-        return triangulate(cal, pl, pr)
+        return pts if np.isfinite(pts).all() else None
 
     with _quiet():
         if threads > 1:
@@ -93,12 +100,14 @@ def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corne
                 runs = list(pool.map(without, names))
         else:
             runs = [without(n) for n in names]
-    runs = [r for r in runs if r is not None]
-    m = len(runs)
-    if m < MIN_JACKKNIFE_VIEWS:
+    failed = [str(n) for n, r in zip(names, runs) if r is None]
+    if failed:
+        # the views a calibration cannot do without are the ones that pin it most: leaving
+        # their runs out would understate the scatter
         return {"status": "not estimated",
-                "why": f"only {m} calibrations without one view succeeded; the jackknife needs "
-                       f"{MIN_JACKKNIFE_VIEWS}"}
+                "why": f"the calibration fails without view(s) {', '.join(failed)}: too few views "
+                       "to tell how well they pin it down"}
+    m = len(runs)
     pts = np.stack(runs)                                  # (m, n, 3)
     shape = np.stack([ref - rigid_fit(ref, p) for p in pts])
 
@@ -106,10 +115,11 @@ def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corne
         var = (m - 1) / m * ((a - a.mean(axis=0)) ** 2)[..., axes].sum(axis=0)
         return float(np.sqrt(np.mean(var.sum(axis=-1) if var.ndim > 1 else var)))
 
+    position, shape_mm = jackknife_rms(pts), jackknife_rms(shape)
     return {"status": "estimated", "views": m, "points": int(len(depth)),
             "distance_mm": float(np.median(depth)),
-            "position_mm": jackknife_rms(pts), "depth_mm": jackknife_rms(pts, 2),
-            "shape_mm": jackknife_rms(shape)}
+            "position_mm": position, "depth_mm": jackknife_rms(pts, 2), "shape_mm": shape_mm,
+            "rigid_mm": float(np.sqrt(max(position ** 2 - shape_mm ** 2, 0.0)))}
 
 
 def _test_pixels(left: dict, calib: dict, inner_corners, square_mm: float, image_size) -> tuple:

@@ -10,7 +10,7 @@ import numpy as np
 
 from .. import __version__, reasons
 from ..calibrate import MIN_FIELD_COVERAGE
-from ..steps.calibrate import MAX_SHAPE_UNCERTAINTY_MM
+from ..calib_uncertainty import MAX_SHAPE_UNCERTAINTY_MM
 from ..evaluate_real import plane_noise
 from ..evaluate import distances_to_mesh, open_truth, pose_accuracy, read_mesh
 from ..ply import read_ply
@@ -34,8 +34,9 @@ def _uncertainty_paragraph(u: dict) -> str:
             f'board view (jackknife, 1 σ): <b>shape ± {fmt(u["shape_mm"], 3)} mm</b> (sizes and form, '
             f'what a part\'s dimensions carry{"; above " + fmt(MAX_SHAPE_UNCERTAINTY_MM, 2) + " mm: more board views would pin it down" if high else ""}); '
             f'position of the points in the left camera frame ± {fmt(u["position_mm"], 3)} mm (depth ± '
-            f'{fmt(u["depth_mm"], 3)} mm), most of it a turn of the whole frame that a cell registering '
-            f'the scanner by measuring with it takes up.</p>')
+            f'{fmt(u["depth_mm"], 3)} mm), of which ± {fmt(u.get("rigid_mm"), 3)} mm is a rigid motion '
+            f'of the whole scene, which a cell that registers the scanner by measuring with it takes up'
+            f'{" (of " + esc(u["of"]) + ")" if u.get("of") else ""}.</p>')
 
 
 def _calibration_section(cal, rect, out: Path) -> str:

@@ -7,9 +7,10 @@ import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from ..calib_uncertainty import calibration_uncertainty
+from ..calib_uncertainty import MAX_SHAPE_UNCERTAINTY_MM, calibration_uncertainty
 from ..calibfile import read_calibration_file, write_calibration_file
 from ..calibrate import calibrate_stereo
 from ..decode import TURNED_NOTE, decodes_row_code
@@ -22,10 +23,6 @@ from ..store import jsonable, open_store, output_store
 
 log = logging.getLogger("slscan")
 STAGE = "calibrate"
-# a board calibration whose own scatter alone moves a part's shape by more than this (the
-# jackknife's shape figure, mm) is warned about: half the 0.1 mm a measured point may be
-# off, so that the calibration takes at most a quarter of that error budget
-MAX_SHAPE_UNCERTAINTY_MM = 0.05
 _MATRICES = {"K1": ("row", "col"), "K2": ("row", "col"), "D1": ("coef",), "D2": ("coef",),
              "R": ("row", "col"), "T": ("row",), "R1": ("row", "col"), "R2": ("row", "col"),
              "P1": ("row", "col"), "P2": ("row", "col"), "Q": ("row", "col")}
@@ -71,9 +68,13 @@ def calibration_of(ing) -> dict:
                           f"frames are {size}: calibrate with views of the scanning size")
     calib["source"] = "board views"
     corners = calib.pop("corners")
-    calib["uncertainty"] = calibration_uncertainty(
-        corners["left"], corners["right"], board["inner_corners"], board["square_mm"],
-        calib["image_size"], calib, threads=threads_per_task(1))
+    try:
+        calib["uncertainty"] = calibration_uncertainty(
+            corners["left"], corners["right"], board["inner_corners"], board["square_mm"],
+            calib["image_size"], calib, threads=threads_per_task(1))
+    except (SlscanError, cv2.error, np.linalg.LinAlgError, ValueError) as e:
+        # a diagnostic of the calibration, not the calibration: the scan goes on without it
+        calib["uncertainty"] = {"status": "not estimated", "why": f"the jackknife failed: {e}"}
     return calib
 
 
@@ -152,6 +153,8 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     attrs = {k: calib.get(k) for k in ("image_size", "rms", "rms_left", "rms_right", "per_view",
                                        "left_out", "roi1", "roi2", "rect_size", "source", "field_coverage",
                                        "intrinsics_std_px")}
+    if selfcal.get("status") == "refined" and uncertainty.get("status") == "estimated":
+        uncertainty = {**uncertainty, "of": "the board calibration, before self-calibration refined it"}
     attrs["uncertainty"] = uncertainty
     attrs["poses"] = ing.attrs["poses"]
     attrs["self_calibration"] = jsonable(selfcal)
@@ -168,12 +171,11 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     rms = calib.get("rms")
     log.info("calibration from %s: baseline %.2f mm%s", calib["source"], attrs["baseline_mm"],
              f", RMS {rms:.3f} px" if rms is not None else "")
-    _say_uncertainty(ing.attrs["archive"], uncertainty, refined=selfcal.get("status") == "refined")
+    _say_uncertainty(ing.attrs["archive"], uncertainty)
 
 
-def _say_uncertainty(archive: str, u: dict, refined: bool) -> None:
-    line = uncertainty_line(u) + (" (of the board calibration, before self-calibration refined it)"
-                                  if refined and u.get("status") == "estimated" else "")
+def _say_uncertainty(archive: str, u: dict) -> None:
+    line = uncertainty_line(u) + (f" (of {u['of']})" if u.get("of") else "")
     if u.get("status") == "estimated" and u["shape_mm"] > MAX_SHAPE_UNCERTAINTY_MM:
         log.warning("archive %s: %s: above %.2f mm, the calibration limits what the scan can measure; "
                     "more board views, tilted more and nearer the image's edges, would pin it down",
