@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 import zarr
 
-from slscan.calib_uncertainty import _test_pixels, calibration_uncertainty, rigid_fit, triangulate
+from slscan.calib_uncertainty import board_pixel_pairs, calibration_uncertainty, rigid_fit, triangulate
 from slscan.calibrate import calibrate_stereo
 from slscan.rectify import rectification
 
@@ -73,9 +73,7 @@ def uncertainty_vs_truth(calib: dict, corners: dict, board: dict, geom: dict) ->
     size = calib["image_size"]
     u = calibration_uncertainty(corners["left"], corners["right"], board["inner_corners"],
                                 board["square_mm"], size, calib, threads=2)
-    used = {r["name"] for r in calib["per_view"] if r["camera"] == "left" and r["used"]}
-    pl, pr, _ = _test_pixels({n: c for n, c in corners["left"].items() if str(n) in used}, calib,
-                             board["inner_corners"], board["square_mm"], size)
+    pl, pr, _ = board_pixel_pairs(corners["left"], calib, board["inner_corners"], board["square_mm"], size)
     est, true = triangulate(calib, pl, pr), triangulate(geom, pl, pr)
     err = est - true
     truth = {"position_mm": float(np.sqrt((err ** 2).sum(axis=1).mean())),

@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from common import WORK, given_calibration_copy, run_pipeline, simulated, table, write_json  # noqa: E402
 from slscan.evaluate import distances_to_mesh, nearest_distances  # noqa: E402
 from slscan.merge import merge_clouds, mesh_from_cloud, register_poses  # noqa: E402
+from slscan.rigid import kabsch, transform_points  # noqa: E402
 from slscan.steps.merge import pose_clouds  # noqa: E402
 from test_merge import pose_errors, render_truth, spoil, truth_clouds  # noqa: E402
 
@@ -134,12 +135,8 @@ def frame_alignment(cloud, calibration, truth_dir):
     for _ in range(3):
         d = np.linalg.norm(a - b, axis=1)
         keep = d <= np.median(d) + 3 * 1.4826 * np.median(np.abs(d - np.median(d)))
-        ca, cb = a[keep].mean(axis=0), b[keep].mean(axis=0)
-        u, _, vt = np.linalg.svd((a[keep] - ca).T @ (b[keep] - cb))
-        r = vt.T @ np.diag([1, 1, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T
-        frame = np.eye(4)
-        frame[:3, :3], frame[:3, 3] = r, cb - r @ ca
-        a = cloud[ok] @ r.T + frame[:3, 3]
+        frame = kabsch(a[keep][None], b[keep][None])[0]
+        a = transform_points(frame, cloud[ok])
     return frame
 
 

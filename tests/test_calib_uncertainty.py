@@ -49,8 +49,8 @@ def _estimate_and_truth(n_views: int, seed: int, noise_px: float = 0.15) -> tupl
     u = calibration_uncertainty(left, right, INNER, SQUARE, SIZE, calib, threads=2)
     # the true error at the same test points: the pixels the full calibration makes of the
     # board corners, triangulated with it and with the truth
-    from slscan.calib_uncertainty import _test_pixels
-    pl, pr, _ = _test_pixels(left, calib, INNER, SQUARE, SIZE)
+    from slscan.calib_uncertainty import board_pixel_pairs
+    pl, pr, _ = board_pixel_pairs(left, calib, INNER, SQUARE, SIZE)
     est, true = triangulate(calib, pl, pr), triangulate(TRUE, pl, pr)
     position = float(np.sqrt(((est - true) ** 2).sum(axis=1).mean()))
     shape = float(np.sqrt(((true - rigid_fit(true, est)) ** 2).sum(axis=1).mean()))

@@ -32,6 +32,7 @@ import numpy as np
 
 from .calibrate import MIN_VIEWS, board_points, calibrate_from_corners
 from .errors import SlscanError
+from .rigid import kabsch, transform_points
 
 #: the jackknife needs a calibration without each view: MIN_VIEWS views must remain
 MIN_JACKKNIFE_VIEWS = MIN_VIEWS + 1
@@ -72,14 +73,12 @@ def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corne
         ``position_mm`` a rigid motion of the whole scene makes (the root of the difference
         of the squares). "not estimated" where the calibration fails without some view.
     """
-    used = {(r["camera"], r["name"]) for r in calib.get("per_view") or [] if r.get("used")}
-    left = {n: c for n, c in left_corners.items() if ("left", str(n)) in used}
-    right = {n: c for n, c in right_corners.items() if ("right", str(n)) in used}
+    left, right = used_views(left_corners, calib, "left"), used_views(right_corners, calib, "right")
     names = sorted(set(left) | set(right), key=str)
     if len(names) < MIN_JACKKNIFE_VIEWS:
         return {"status": "not estimated",
                 "why": f"{len(names)} board views used; the jackknife needs {MIN_JACKKNIFE_VIEWS}"}
-    pl, pr, depth = _test_pixels(left, calib, inner_corners, square_mm, image_size)
+    pl, pr, depth = board_pixel_pairs(left, calib, inner_corners, square_mm, image_size)
     if len(depth) < 3:
         return {"status": "not estimated", "why": "no board corner lies in both images"}
     ref = triangulate(calib, pl, pr)
@@ -109,22 +108,41 @@ def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corne
                        "to tell how well they pin it down"}
     m = len(runs)
     pts = np.stack(runs)                                  # (m, n, 3)
-    shape = np.stack([ref - rigid_fit(ref, p) for p in pts])
+    fits = kabsch(pts, np.broadcast_to(ref, pts.shape))
+    shape = np.stack([ref - transform_points(t, p) for t, p in zip(fits, pts)])
 
-    def jackknife_rms(a, axes=slice(None)):
-        var = (m - 1) / m * ((a - a.mean(axis=0)) ** 2)[..., axes].sum(axis=0)
-        return float(np.sqrt(np.mean(var.sum(axis=-1) if var.ndim > 1 else var)))
+    def jackknife_var(a):                                 # (m, n, 3) -> (n, 3), per point and axis
+        return (m - 1) / m * ((a - a.mean(axis=0)) ** 2).sum(axis=0)
 
-    position, shape_mm = jackknife_rms(pts), jackknife_rms(shape)
+    var, var_shape = jackknife_var(pts), jackknife_var(shape)
+    position = float(np.sqrt(var.sum(axis=1).mean()))
+    shape_mm = float(np.sqrt(var_shape.sum(axis=1).mean()))
     return {"status": "estimated", "views": m, "points": int(len(depth)),
             "distance_mm": float(np.median(depth)),
-            "position_mm": position, "depth_mm": jackknife_rms(pts, 2), "shape_mm": shape_mm,
+            "position_mm": position, "depth_mm": float(np.sqrt(var[:, 2].mean())), "shape_mm": shape_mm,
             "rigid_mm": float(np.sqrt(max(position ** 2 - shape_mm ** 2, 0.0)))}
 
 
-def _test_pixels(left: dict, calib: dict, inner_corners, square_mm: float, image_size) -> tuple:
-    """Pixel pairs of the board corners of the used left views, placed in the left frame with
-    the full calibration and projected into both cameras; those inside both images."""
+def used_views(corners: dict, calib: dict, camera: str) -> dict:
+    """The entries of ``corners`` (name -> corners) of the views ``calib`` used for ``camera``
+    (its ``per_view`` records; a view it left out stays out)."""
+    used = {r["name"] for r in calib.get("per_view") or [] if r.get("used") and r["camera"] == camera}
+    return {n: c for n, c in corners.items() if str(n) in used}
+
+
+def board_pixel_pairs(left_corners: dict, calib: dict, inner_corners, square_mm: float,
+                      image_size) -> tuple:
+    """The jackknife's test points: the board corners of the left views ``calib`` used, placed
+    in the left frame with it and projected into both cameras, those inside both images.
+
+    Returns
+    -------
+    pl, pr : (n, 2) float64 px
+        Raw pixel positions in the left and right camera.
+    depth : (n,) float64 mm
+        Their depth in the left camera frame.
+    """
+    left = used_views(left_corners, calib, "left")
     obj = board_points(inner_corners, square_mm).astype(np.float64)
     K1, D1, K2, D2 = (np.asarray(calib[k], np.float64) for k in ("K1", "D1", "K2", "D2"))
     R, T = np.asarray(calib["R"], np.float64), np.asarray(calib["T"], np.float64).reshape(3)
@@ -160,11 +178,8 @@ def triangulate(calib: dict, pl: np.ndarray, pr: np.ndarray) -> np.ndarray:
 
 def rigid_fit(target: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``points`` (n, 3) moved by the rotation and translation that bring them closest to
-    ``target`` (n, 3) in the least-squares sense (Kabsch), no scaling."""
-    ct, cp = target.mean(axis=0), points.mean(axis=0)
-    U, _, Vt = np.linalg.svd((points - cp).T @ (target - ct))
-    flip = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return (points - cp) @ (U @ flip @ Vt) + ct
+    ``target`` (n, 3) in the least-squares sense (:func:`slscan.rigid.kabsch`), no scaling."""
+    return transform_points(kabsch(points[None], target[None])[0], points)
 
 
 @contextmanager

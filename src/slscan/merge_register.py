@@ -41,6 +41,8 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from .rigid import kabsch, transform_points
+
 reg = o3d.pipelines.registration
 NORMAL_AGREEMENT = 0.5  # cos 60 deg: partners whose normals differ more face opposite ways
 QUANTUM = 1e-7  # rad and mm: open3d's results are rounded to this (see _quantise)
@@ -187,7 +189,7 @@ class _Cloud:
 
     def moved(self, transform):
         """(points, normals) after ``transform`` (4x4)."""
-        return _apply(transform, self.pts), _apply_rotation(transform, self.nrm)
+        return transform_points(transform, self.pts), _apply_rotation(transform, self.nrm)
 
     def pcd(self):
         return _to_pcd(self.pts, self.nrm)
@@ -252,11 +254,6 @@ def _fpfh(cloud, voxel):
 
 
 # ----------------------------------------------------------------------------- geometry
-
-def _apply(transform, points):
-    """Points (N, 3) moved by a 4x4 transform. einsum, not BLAS: a fixed order of sums."""
-    return np.einsum("ij,nj->ni", transform[:3, :3], points) + transform[:3, 3]
-
 
 def _apply_rotation(transform, vectors):
     return np.einsum("ij,nj->ni", transform[:3, :3], vectors)
@@ -351,22 +348,6 @@ def hint_disagreement(turntable, hint) -> str | None:
             "with smaller steps")
 
 
-def _kabsch(a, b):
-    """Batched least-squares rigid transforms b ~ R a + t; a, b (K, n, 3) -> (K, 4, 4)."""
-    ca, cb = a.mean(axis=1, keepdims=True), b.mean(axis=1, keepdims=True)
-    h = np.einsum("kni,knj->kij", a - ca, b - cb)
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(np.einsum("kji,klj->kil", vt, u)))
-    fix = np.ones((len(a), 3))
-    fix[:, 2] = d
-    r = np.einsum("kji,kj,klj->kil", vt, fix, u)
-    t = np.zeros((len(a), 4, 4))
-    t[:, :3, :3] = r
-    t[:, :3, 3] = cb[:, 0] - np.einsum("kij,kj->ki", r, ca[:, 0])
-    t[:, 3, 3] = 1.0
-    return t
-
-
 # ----------------------------------------------------------------------------- pairs
 
 def _correspondences(source, target, transform, dist):
@@ -455,7 +436,7 @@ def _ransac_guesses(src, tgt, f_src, f_tgt, voxel, p):
           & (la.min(axis=1) > 2 * inlier))
     if not ok.any():
         return []
-    hyp = _kabsch(ta[ok], tb[ok])
+    hyp = kabsch(ta[ok], tb[ok])
     # A correspondence supports a hypothesis when it lands close and facing the same way.
     counts = np.concatenate([
         ((np.linalg.norm(np.einsum("kij,nj->kni", h[:, :3, :3], a) + h[:, None, :3, 3] - b,
@@ -470,7 +451,7 @@ def _ransac_guesses(src, tgt, f_src, f_tgt, voxel, p):
         if any(_rotation_deg(h[:3, :3] @ o[:3, :3].T) < 10.0 for o in out):
             continue  # non-maximum suppression: one candidate per rotation
         inl = np.linalg.norm(a @ h[:3, :3].T + h[:3, 3] - b, axis=1) < inlier
-        out.append(_kabsch(a[None, inl], b[None, inl])[0])
+        out.append(kabsch(a[None, inl], b[None, inl])[0])
     return out
 
 
@@ -941,10 +922,10 @@ def _partners_among(clouds, poses, i, dist, min_cos):
     for j in range(len(clouds)):
         if j == i:
             continue
-        idx, d = clouds[j].nearest(_apply(np.linalg.inv(poses[j]), x))
+        idx, d = clouds[j].nearest(transform_points(np.linalg.inv(poses[j]), x))
         better = d < best
         best[better], owner[better] = d[better], j
-        tgt[better] = _apply(poses[j], clouds[j].pts[idx[better]])
+        tgt[better] = transform_points(poses[j], clouds[j].pts[idx[better]])
         tnrm[better] = _apply_rotation(poses[j], clouds[j].nrm[idx[better]])
     keep = best <= dist
     if min_cos is not None:
@@ -984,7 +965,7 @@ def turntable_adjust(clouds, axis, point, angles, dist, kernel, iterations=20, m
                               for c in clouds]))
     for _ in range(int(iterations)):
         poses = _turntable_poses(axis, point, angles)
-        centre = np.mean([_apply(t, c.pts).mean(axis=0) for t, c in zip(poses, clouds)], axis=0)
+        centre = np.mean([transform_points(t, c.pts).mean(axis=0) for t, c in zip(poses, clouds)], axis=0)
         jac = _turntable_jacobians(axis, point, angles, centre)
         rows = [(i, *_partners_among(clouds, poses, i, dist, min_cos)) for i in range(k)]
         r_all = np.concatenate([np.einsum("ij,ij->i", x - y, nn) for _, x, y, nn, _ in rows])
