@@ -414,15 +414,17 @@ def test_default_extrapolation_where_stripes_are_wide(paper_view, paper_decoded)
     assert paper_decoded["quality"]["x"]["extrapolated_fraction_of_valid"] < 0.005
 
 
-def _cut_line(cut_at: int, slope: float = 0.7, u0: float = 10.3, n: int = 60, period: float = 6.0):
-    """One line seeing ``u = u0 + slope x`` (projector px) through stripes ``period``
-    projector px wide, cut (s = -1: a shadow) from ``cut_at`` on. Each Gray bit's signal is
-    linear in u within 2 projector px of the boundaries where it changes, so that the
-    crossings (without ``linearize``) are exact."""
+def _cut_line(cut_at: int, slope: float = 0.7, u0: float = 10.3, n: int = 60, period: float = 6.0,
+              u=None):
+    """One line seeing ``u = u0 + slope x`` (projector px; or the given ``u``, increasing)
+    through stripes ``period`` projector px wide, cut (s = -1: a shadow) from ``cut_at`` on.
+    Each Gray bit's signal is linear in u within 2 projector px of the boundaries where it
+    changes, so that the crossings (without ``linearize``) are exact where u is linear."""
     n_stripes = 16
     edges = np.arange(n_stripes + 1) * period
     trans = transition_bits(n_stripes)
-    u = u0 + slope * np.arange(n, dtype=np.float64)
+    if u is None:
+        u = u0 + slope * np.arange(n, dtype=np.float64)
     s = np.floor(u / period).astype(np.int16)[None, :]
     s[0, cut_at:] = -1
 
@@ -467,6 +469,89 @@ def test_extrapolation_reach_is_a_share_of_the_measured_stripe_width():
                                  min_extrapolation_stripe_px=width + 0.5)
     assert counts["extrapolated"] == 0
     assert np.array_equal(np.isnan(narrow), np.isnan(plain))
+
+
+def _bent_line(**kw):
+    x = np.arange(80, dtype=np.float64)
+    return _cut_line(cut_at=80, n=80, u=7.2 + 0.55 * x + 0.006 * x ** 2, **kw)
+
+
+def test_the_coordinate_follows_the_bend_between_two_crossings():
+    # u quadratic in x (a curved surface): the stripes' parabola is u itself; the straight
+    # line between two crossings misses it by up to c w**2 / 4 in the stripe's middle
+    s, edges, trans, signal, u = _bent_line()
+    straight, _ = line_coords(s, edges, trans, signal, linearize=False)
+    bent, counts = line_coords(s, edges, trans, signal, linearize=False, max_bend=1.0)
+    has = np.isfinite(straight[0])
+    assert np.array_equal(np.isfinite(bent[0]), has) and has.sum() > 50
+    err_straight = np.abs(straight[0, has] - u[has]).max()
+    err_bent = np.abs(bent[0, has] - u[has]).max()
+    assert err_straight > 0.05 and err_bent < 0.005, (err_straight, err_bent)
+    # 0 keeps straight lines
+    again, _ = line_coords(s, edges, trans, signal, linearize=False, max_bend=0.0)
+    assert np.array_equal(again, straight, equal_nan=True)
+
+
+def test_a_kink_keeps_the_straight_lines_beside_it():
+    # two planes meeting at x = 30: only the stripe across the kink may bend; its
+    # neighbours' parabolas disagree (one bends, one does not), so they stay straight
+    x = np.arange(70, dtype=np.float64)
+    u = np.where(x < 30.0, 8.1 + 0.6 * x, 8.1 + 0.6 * 30.0 + 1.1 * (x - 30.0))
+    s, edges, trans, signal, u = _cut_line(cut_at=70, n=70, u=u)
+    straight, _ = line_coords(s, edges, trans, signal, linearize=False)
+    bent, _ = line_coords(s, edges, trans, signal, linearize=False, max_bend=1.0)
+    kinked = s[0] == s[0, 30]
+    plain = np.isfinite(straight[0]) & ~kinked
+    np.testing.assert_allclose(bent[0, plain], u[plain], atol=2e-4)
+    np.testing.assert_allclose(straight[0, plain], u[plain], atol=2e-4)
+    k = np.isfinite(straight[0]) & kinked
+    assert np.abs(bent[0, k] - u[k]).max() <= np.abs(straight[0, k] - u[k]).max() + 1e-6
+
+
+def test_a_bend_within_the_crossings_noise_is_not_followed():
+    s, edges, trans, signal, u = _bent_line()
+    straight, _ = line_coords(s, edges, trans, signal, linearize=False)
+
+    def noise(sigma):
+        return lambda li, pi: np.full(li.shape, sigma, np.float32)
+    # the signal steps by ~0.3-0.7 a pixel at a crossing: sigma 0.3 is about half a camera
+    # px of crossing noise, whose bend would be more than this one (~0.08 projector px); 1e-4
+    # is none
+    noisy, _ = line_coords(s, edges, trans, signal, linearize=False, max_bend=1.0,
+                           signal_noise=noise(0.3))
+    clean, _ = line_coords(s, edges, trans, signal, linearize=False, max_bend=1.0,
+                           signal_noise=noise(1e-4))
+    assert np.array_equal(noisy, straight, equal_nan=True)
+    has = np.isfinite(clean[0])
+    assert np.abs(clean[0, has] - u[has]).max() < 0.005
+
+
+@pytest.mark.parametrize("max_bend", [0.05, 1.0, 10.0])
+def test_bent_coordinates_stay_monotonic_within_their_stripes(max_bend):
+    # u bent smoothly (its slope grows 13-fold) and u with runs of slopes from 0.05 to 3
+    # projector px a pixel (surfaces at every angle: the parabolas through such crossings,
+    # unchecked, leave the stripe in a third of these lines), under every bend cap: the bend
+    # never leaves a pixel's own stripe, never reverses u along the line and never takes a
+    # coordinate away
+    x = np.arange(60, dtype=np.float64)
+    rng = np.random.default_rng(3)
+    lines = [(True, 7.5 + 0.2 * x + 0.02 * x ** 2)]
+    while len(lines) < 12:
+        slopes = np.repeat(np.exp(rng.uniform(np.log(0.05), np.log(3.0), 12)), 5)
+        u = 7.5 + np.concatenate([[0.0], np.cumsum(slopes[:-1])])
+        if u[-1] < 95.0:                          # within the line's 16 stripes
+            lines.append((False, u))
+    for hard, u in lines:
+        s, edges, trans, signal, u = _cut_line(cut_at=60, n=60, u=u)
+        straight, _ = line_coords(s, edges, trans, signal, linearize=False)
+        bent, _ = line_coords(s, edges, trans, signal, linearize=False, max_bend=max_bend)
+        has = np.isfinite(bent[0])
+        assert np.array_equal(has, np.isfinite(straight[0])) and has.sum() > 20
+        assert not hard or not np.array_equal(bent, straight, equal_nan=True)
+        st = s[0, has]
+        assert (bent[0, has] >= edges[st] - 1e-3).all()
+        assert (bent[0, has] <= edges[st + 1] + 1e-3).all()
+        assert (np.diff(bent[0, has]) >= -1e-3).all()
 
 
 def test_extrapolation_stays_within_the_stripes_run():

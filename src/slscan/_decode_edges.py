@@ -48,7 +48,7 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
                 max_amplitude_change: float | None = 0.5, max_jump: int = 2,
                 max_extrapolation_px: float | None = 2.0, max_extrapolation_curvature: float = 0.1,
                 max_extrapolation_reach: float | None = None,
-                min_extrapolation_stripe_px: float = 0.0):
+                min_extrapolation_stripe_px: float = 0.0, max_bend: float = 0.0):
     """Continuous projector coordinate of every pixel of a band of lines.
 
     Parameters
@@ -75,7 +75,8 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
         on its plateau) is instead placed from the other pixel's area coverage
         (:func:`_sharp_steps`).
     signal_noise : callable ``(line, pos) -> float32``, optional
-        Noise sigma of ``signal`` at the pixels: tells a plateau from a slope.
+        Noise sigma of ``signal`` at the pixels: tells a plateau from a slope, and a
+        stripe's bend from what the crossings' noise alone would make (``max_bend``).
     plateau_sigmas : float
         A pixel is on its plateau where the next pixel out reads no more than it by this
         many sigmas of the pair's difference.
@@ -105,6 +106,11 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
         Extrapolate only where both whole stripes beyond the crossing are at least this many
         camera px wide: narrower, their crossings lie too close together to fix the slope and
         the bend, and the whole cut stripe lies within the blur of the pixel that cuts it.
+    max_bend : float
+        Between a stripe's two crossings, follow the bend of ``u(x)`` up to this many
+        projector px (the largest difference from the straight line, at the stripe's
+        middle); 0: straight lines. The bend is the parabola's through the stripe's crossings
+        and the next one beyond, on the side where it bends less (:func:`_stripe_bends`).
 
     Returns
     -------
@@ -150,10 +156,14 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     # between stripes lo and lo + 1, and it keeps its value over the stripes beyond): the zero
     # crossing of the linear interpolant.
     sharp = None
+    pair_noise = None if signal_noise is None else signal_noise(li, pi).astype(np.float64)
+    # the crossing's own noise (camera px): the signal's, over its step between the pixels
+    x_noise = (None if pair_noise is None
+               else pair_noise / np.maximum(np.abs(f0 - f1), 1e-6))
     if linearize and signal_noise is not None:
         single = first & np.append(first[1:], True)     # the only boundary of its pair
         sharp, frac_sharp = _sharp_steps(s, li, pi, bit, f0, f1, np.where(single, sl, -1), sr,
-                                         signal, signal_noise, plateau_sigmas)
+                                         signal, pair_noise, plateau_sigmas)
         # A blurred step is close to an erf (~ tanh); atanh makes it close to a straight
         # line, so that the linear interpolation's bias towards the midpoint of the two
         # pixels drops (by ~3.5x for blur sigma 0.5-3 px).
@@ -166,7 +176,10 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
         # the boundaries between one pair of pixels lie in the order of the stripes: noise may
         # swap the located ones, so give them their positions in order
         pair = np.cumsum(first) - 1
-        frac = frac[np.lexsort((frac, pair))]
+        order = np.lexsort((frac, pair))
+        frac = frac[order]
+        if x_noise is not None:
+            x_noise = x_noise[order]
     xc = pi + frac
     ec = lo + 1                                      # edge index: boundary of stripes lo, lo+1
     uc = edges[ec]
@@ -192,6 +205,17 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     tab_b = np.zeros(size, np.float32)
     tab_a[key] = (uc[seg_ok] - xc[seg_ok] * slope[seg_ok])[ok]
     tab_b[key] = slope[seg_ok][ok]
+    bend = None
+    if max_bend > 0:
+        c = _stripe_bends(li, xc, uc, seg_ok, slope, float(max_bend), x_noise)[seg_ok][ok]
+        if c.any():
+            # u = A + B x + c (x - x0)(x - x1) = (A - c h**2) + B x + c (x - m)**2, m the
+            # stripe's middle and h its half width: two more lookups a pixel, not three
+            mid = 0.5 * (xc[seg_ok] + xc[nxt][seg_ok])[ok]
+            half = 0.5 * (xc[nxt][seg_ok] - xc[seg_ok])[ok]
+            tab_a[key] -= c * half ** 2
+            bend = (np.zeros(size, np.float32), np.zeros(size, np.float32))
+            bend[0][key], bend[1][key] = c, mid
     # the u range a map may give: its stripe, +- float slack
     stripe_lo, stripe_hi = edges[:-1], edges[1:]
     tab_lo = np.full(size, np.nan, np.float32)
@@ -203,6 +227,9 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     idx = np.add(s, (np.arange(n_lines, dtype=np.intp) * width + 1)[:, None], dtype=np.intp)
     x = np.arange(n, dtype=np.float32)
     u = np.take(tab_a, idx) + x * np.take(tab_b, idx)
+    if bend is not None:
+        dx = x - np.take(bend[1], idx)
+        u += np.take(bend[0], idx) * dx * dx
     inside = (u >= np.take(tab_lo, idx)) & (u <= np.take(tab_hi, idx))   # NaN: outside
     np.copyto(coord, u, where=inside)
     counts["interpolated"] = int(np.count_nonzero(inside))
@@ -213,6 +240,51 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
                                               max_extrapolation_reach,
                                               min_extrapolation_stripe_px)
     return coord, counts
+
+
+_BEND_SIGMAS = 2.0   # a stripe's bend is followed where it exceeds this many of its noise sigmas
+
+
+def _stripe_bends(li, xc, uc, seg_ok, slope, max_bend: float, x_noise=None,
+                  n_sigma: float = _BEND_SIGMAS) -> np.ndarray:
+    """Curvature ``c`` (projector px per camera px squared) of the stripe that starts at each
+    crossing (0 where none): ``u = linear + c (x - x0)(x - x1)`` between its crossings.
+
+    Where stripes are several camera px wide, the straight line between two crossings misses
+    the bend of ``u(x)`` (perspective, a curved surface): on the simulated vessel the error
+    in the middle of a stripe was twice that at its crossings, on 26-px stripes 4x. Each
+    whole stripe beside this one (sharing a crossing) gives the parabola through the three
+    crossings; of the two, the one that bends less counts, and none where they bend opposite
+    ways (a limiter, as in TVD schemes: at a kink or a depth edge, or where the crossings'
+    noise is all the difference, it keeps the straight line). The bend, ``|c| w**2 / 4`` for
+    a stripe ``w`` camera px wide, is kept under ``max_bend`` and under a quarter of the
+    stripe's projector width, which keeps ``u`` monotonic and within the stripe.
+    """
+    k_count = li.size
+    k = np.arange(k_count)
+    nxt, prev = np.minimum(k + 1, k_count - 1), np.maximum(k - 1, 0)
+    nxt2 = np.minimum(k + 2, k_count - 1)
+    # the stripe before shares crossing k (seg_ok[k - 1] bounds it on the same line), the
+    # one after crossing k + 1
+    has_l = seg_ok & seg_ok[prev] & (k > 0)
+    has_r = seg_ok & seg_ok[nxt] & (k < k_count - 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c_l = np.where(has_l, (slope - slope[prev]) / (xc[nxt] - xc[prev]), np.nan)
+        c_r = np.where(has_r, (slope[nxt] - slope) / (xc[nxt2] - xc), np.nan)
+    c = np.where(np.abs(c_l) <= np.abs(c_r), c_l, c_r)        # NaN compares False
+    c = np.where(np.isnan(c_l), c_r, np.where(np.isnan(c_r), c_l, c))
+    c[np.sign(c_l) * np.sign(c_r) < 0] = 0.0
+    c[~np.isfinite(c)] = 0.0
+    width = xc[nxt] - xc
+    limit = np.minimum(max_bend, 0.25 * np.abs(uc[nxt] - uc))
+    c[np.abs(c) * width ** 2 / 4.0 > limit] = 0.0
+    if x_noise is not None and n_sigma > 0:
+        # the three crossings' noise makes the bend differ by ~sqrt(6) / 8 of their u noise
+        # where the stripe does not bend at all: keep only a bend the noise cannot make
+        worst = np.maximum.reduce([x_noise[prev], x_noise, x_noise[nxt], x_noise[nxt2]])
+        noise_bend = np.sqrt(6.0) / 8.0 * np.abs(slope) * worst
+        c[np.abs(c) * width ** 2 / 4.0 < n_sigma * noise_bend] = 0.0
+    return c
 
 
 def _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr, seg_ok, width,
@@ -305,7 +377,7 @@ def _steps(s, max_jump: int):
 _MAX_PLATEAU_TOL = 0.25   # normalised signal (plateau ~1)
 
 
-def _sharp_steps(s, li, pi, bit, f0, f1, sa, sb, signal, signal_noise, n_sigma):
+def _sharp_steps(s, li, pi, bit, f0, f1, sa, sb, signal, pair_noise, n_sigma):
     """Crossings whose step is sharper than a pixel, and their position on the pixel ramp.
 
     A step narrower than a pixel leaves one of the two pixels beside it at the plateau: the
@@ -316,7 +388,8 @@ def _sharp_steps(s, li, pi, bit, f0, f1, sa, sb, signal, signal_noise, n_sigma):
     by up to ~0.2 px off (towards the pixel grid).
 
     ``sa``, ``sb`` are the stripes at ``pi`` and ``pi + 1``, ``sa`` -1 where the pixels hold
-    more than this one boundary between them (not a single ramp).
+    more than this one boundary between them (not a single ramp); ``pair_noise`` the
+    signal's noise sigma at ``pi``.
 
     Returns
     -------
@@ -332,7 +405,7 @@ def _sharp_steps(s, li, pi, bit, f0, f1, sa, sb, signal, signal_noise, n_sigma):
     inside = (out >= 0) & (out <= n - 1)
     out = np.clip(out, 0, n - 1)
     # each comparison is of two pixels' signals: sqrt(2) noise sigmas of the pair
-    tol = n_sigma * np.sqrt(2.0) * signal_noise(li, pi).astype(np.float64)
+    tol = n_sigma * np.sqrt(2.0) * pair_noise
     # Where the noise allows more than a step blurred by ~0.8 px shows at least (its next
     # pixel out reads >= 0.22 more: box pixel * Gaussian), the test cannot tell a plateau
     # from a slope: keep the blurred-step fit there (dim light).

@@ -16,8 +16,12 @@ focused projector: the pixel beyond one of the two already reads as much, within
 ``n_sigma`` of the noise) leaves only the other pixel mixed, and is placed from that pixel's
 area coverage instead (on synthetic views without blur 0.11 -> 0.026 projector px RMS;
 blurred ones do not change). The crossing's coordinate is the
-boundary edge ``stripe_edges(pset, axis)[s + 1]``. A pixel's u is then linear in x between
-the two crossings of its own stripe along its row. Rows likewise along image columns.
+boundary edge ``stripe_edges(pset, axis)[s + 1]``. A pixel's u is then interpolated in x
+between the two crossings of its own stripe along its row: the straight line, plus the
+stripe's bend up to ``max_interpolation_bend`` projector px (the parabola through the next
+crossing beyond, on the side that bends less; none where the sides disagree or the
+crossings' noise could make it; :func:`slscan._decode_edges._stripe_bends`). Rows likewise
+along image columns.
 Crossings where ``W - B`` changes by more than ``max_amplitude_change`` over the 4 pixels
 around them (shadow or depth edges) are not used, and pixels whose ``W - B`` differs by
 more than ``max_amplitude_step`` from a neighbour along the axis, and by more than the
@@ -124,6 +128,7 @@ DEFAULTS = {
     "max_extrapolation_curvature": 0.3,  # ... where the parabola bends less (projector px)
     "min_extrapolation_stripe_px": 3.0,  # ... from stripes at least this wide (camera px)
     "linearize_edges": True,  # locate crossings on atanh of the signal (blurred-step model)
+    "max_interpolation_bend": 1.0,  # between two crossings, follow u's bend up to this (projector px; 0: straight)
     "max_amplitude_change": 0.5,  # skip crossings where W - B changes more (relative)
     "max_amplitude_step": 0.3,    # no coordinate where W - B steps more to a neighbour (and beyond its noise)
     "max_jump": 2,            # locate the boundaries between neighbours up to this many stripes apart
@@ -630,7 +635,8 @@ def _edge_params(p) -> dict:
             "max_extrapolation_reach": (None if p["max_extrapolation_reach"] is None
                                         else float(p["max_extrapolation_reach"])),
             "min_extrapolation_stripe_px": float(p["min_extrapolation_stripe_px"]),
-            "max_amplitude_change": p["max_amplitude_change"], "max_jump": int(p["max_jump"])}
+            "max_amplitude_change": p["max_amplitude_change"], "max_jump": int(p["max_jump"]),
+            "max_bend": float(p["max_interpolation_bend"])}
 
 
 def _decode_rows(ctx: _Context, a0, a1):
