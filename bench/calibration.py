@@ -30,9 +30,10 @@ import cv2
 import numpy as np
 import zarr
 
-from slscan.calib_uncertainty import board_pixel_pairs, calibration_uncertainty, rigid_fit, triangulate
+from slscan.calib_uncertainty import board_pixel_pairs, calibration_uncertainty, triangulate
 from slscan.calibrate import calibrate_stereo
 from slscan.rectify import rectification
+from slscan.rigid import rigid_fit
 
 OUT = Path(__file__).parent / "out"
 LIMITS = {"rms_px": 0.15, "intrinsics_rel": 0.002, "baseline_rel": 0.002, "rotation_deg": 0.05,

@@ -6,9 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from slscan.calib_uncertainty import (MAX_SHAPE_UNCERTAINTY_MM, calibration_uncertainty, rigid_fit,
-                                     triangulate)
+from slscan.calib_uncertainty import (MAX_SHAPE_UNCERTAINTY_MM, board_pixel_pairs,
+                                     calibration_uncertainty, triangulate)
 from slscan.calibrate import board_points, calibrate_from_corners
+from slscan.rigid import rigid_fit
 from slscan.steps.calibrate import _say_uncertainty
 
 SIZE = (800, 600)
@@ -49,7 +50,6 @@ def _estimate_and_truth(n_views: int, seed: int, noise_px: float = 0.15) -> tupl
     u = calibration_uncertainty(left, right, INNER, SQUARE, SIZE, calib, threads=2)
     # the true error at the same test points: the pixels the full calibration makes of the
     # board corners, triangulated with it and with the truth
-    from slscan.calib_uncertainty import board_pixel_pairs
     pl, pr, _ = board_pixel_pairs(left, calib, INNER, SQUARE, SIZE)
     est, true = triangulate(calib, pl, pr), triangulate(TRUE, pl, pr)
     position = float(np.sqrt(((est - true) ** 2).sum(axis=1).mean()))

@@ -155,11 +155,12 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     # f0 and f1 have opposite signs by construction (bit ``bit`` is the only one that differs
     # between stripes lo and lo + 1, and it keeps its value over the stripes beyond): the zero
     # crossing of the linear interpolant.
-    sharp = None
-    pair_noise = None if signal_noise is None else signal_noise(li, pi).astype(np.float64)
-    # the crossing's own noise (camera px): the signal's, over its step between the pixels
-    x_noise = (None if pair_noise is None
-               else pair_noise / np.maximum(np.abs(f0 - f1), 1e-6))
+    sharp = x_noise = pair_noise = None
+    if signal_noise is not None and (linearize or max_bend > 0):
+        pair_noise = signal_noise(li, pi).astype(np.float64)
+    if pair_noise is not None and max_bend > 0:
+        # the crossing's own noise (camera px): the signal's, over its step between the pixels
+        x_noise = pair_noise / np.maximum(np.abs(f0 - f1), 1e-6)
     if linearize and signal_noise is not None:
         single = first & np.append(first[1:], True)     # the only boundary of its pair
         sharp, frac_sharp = _sharp_steps(s, li, pi, bit, f0, f1, np.where(single, sl, -1), sr,
@@ -211,8 +212,8 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
         if c.any():
             # u = A + B x + c (x - x0)(x - x1) = (A - c h**2) + B x + c (x - m)**2, m the
             # stripe's middle and h its half width: two more lookups a pixel, not three
-            mid = 0.5 * (xc[seg_ok] + xc[nxt][seg_ok])[ok]
-            half = 0.5 * (xc[nxt][seg_ok] - xc[seg_ok])[ok]
+            x0, x1 = xc[seg_ok][ok], xc[nxt][seg_ok][ok]
+            mid, half = 0.5 * (x0 + x1), 0.5 * (x1 - x0)
             tab_a[key] -= c * half ** 2
             bend = (np.zeros(size, np.float32), np.zeros(size, np.float32))
             bend[0][key], bend[1][key] = c, mid
@@ -271,19 +272,18 @@ def _stripe_bends(li, xc, uc, seg_ok, slope, max_bend: float, x_noise=None,
     with np.errstate(divide="ignore", invalid="ignore"):
         c_l = np.where(has_l, (slope - slope[prev]) / (xc[nxt] - xc[prev]), np.nan)
         c_r = np.where(has_r, (slope[nxt] - slope) / (xc[nxt2] - xc), np.nan)
-    c = np.where(np.abs(c_l) <= np.abs(c_r), c_l, c_r)        # NaN compares False
-    c = np.where(np.isnan(c_l), c_r, np.where(np.isnan(c_r), c_l, c))
+    # the side that bends less (a missing side, NaN, never: |NaN| < x is False)
+    c = np.where(np.isnan(c_l) | (np.abs(c_r) < np.abs(c_l)), c_r, c_l)
     c[np.sign(c_l) * np.sign(c_r) < 0] = 0.0
     c[~np.isfinite(c)] = 0.0
-    width = xc[nxt] - xc
-    limit = np.minimum(max_bend, 0.25 * np.abs(uc[nxt] - uc))
-    c[np.abs(c) * width ** 2 / 4.0 > limit] = 0.0
+    bend = np.abs(c) * (xc[nxt] - xc) ** 2 / 4.0
+    drop = bend > np.minimum(max_bend, 0.25 * np.abs(uc[nxt] - uc))
     if x_noise is not None and n_sigma > 0:
         # the three crossings' noise makes the bend differ by ~sqrt(6) / 8 of their u noise
         # where the stripe does not bend at all: keep only a bend the noise cannot make
         worst = np.maximum.reduce([x_noise[prev], x_noise, x_noise[nxt], x_noise[nxt2]])
-        noise_bend = np.sqrt(6.0) / 8.0 * np.abs(slope) * worst
-        c[np.abs(c) * width ** 2 / 4.0 < n_sigma * noise_bend] = 0.0
+        drop |= bend < n_sigma * np.sqrt(6.0) / 8.0 * np.abs(slope) * worst
+    c[drop] = 0.0
     return c
 
 

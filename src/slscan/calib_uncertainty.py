@@ -176,12 +176,6 @@ def triangulate(calib: dict, pl: np.ndarray, pr: np.ndarray) -> np.ndarray:
     return (Xh[:3] / Xh[3]).T
 
 
-def rigid_fit(target: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """``points`` (n, 3) moved by the rotation and translation that bring them closest to
-    ``target`` (n, 3) in the least-squares sense (:func:`slscan.rigid.kabsch`), no scaling."""
-    return transform_points(kabsch(points[None], target[None])[0], points)
-
-
 @contextmanager
 def _quiet():
     """The calibrations without one view repeat the full one's warnings: keep them silent."""

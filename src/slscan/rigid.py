@@ -28,3 +28,9 @@ def kabsch(a, b):
 def transform_points(transform, points):
     """Points (N, 3) moved by a 4x4 transform. einsum, not BLAS: a fixed order of sums."""
     return np.einsum("ij,nj->ni", transform[:3, :3], points) + transform[:3, 3]
+
+
+def rigid_fit(target, points):
+    """``points`` (n, 3) moved by the rotation and translation that bring them closest to
+    ``target`` (n, 3) in the least-squares sense (:func:`kabsch`), no scaling."""
+    return transform_points(kabsch(points[None], target[None])[0], points)
