@@ -350,6 +350,38 @@ def test_bilinear_blend_matches_the_pixel_by_pixel_blend_where_it_is_finite():
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
 
 
+def test_bilinear_blend_of_a_part_on_a_background_is_the_same_alone_and_beside_another():
+    # a part in front of a background with no code (most of a view): each band is blended
+    # only where some plane's nearest pixel is valid, so a plane's values must not depend on
+    # the other planes it is blended with, nor on bands with nothing valid
+    from slscan.rectify import rect_lookup
+    h, w = 100, 120
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    mx = (x * 0.98 + 0.6 + 0.01 * y).astype(np.float32)
+    my = (y * 1.02 - 0.4 - 0.015 * x).astype(np.float32)
+    planes = []
+    for cx, cy, r in ((40.0, 30.0, 18.0), (85.0, 50.0, 25.0)):
+        p = (0.7 * x + 0.2 * y + 0.001 * x * y).astype(np.float32)
+        p[(x - cx) ** 2 + (y - cy) ** 2 > r * r] = np.nan
+        planes.append(p)
+    assert np.isnan(planes[0][60:]).all() and np.isnan(planes[1][:20]).all()
+    lookup = rect_lookup(mx, my, (h, w))
+    together = lookup.bilinear_arrays(planes)
+    for plane, both in zip(planes, together):
+        alone = lookup.bilinear_arrays([plane])[0]
+        np.testing.assert_array_equal(alone.view(np.uint32), both.view(np.uint32))
+        ref = _bilinear_reference(plane, mx, my)
+        fin = np.isfinite(ref)
+        np.testing.assert_array_equal(both[fin], ref[fin])
+        near_x = np.clip(np.rint(mx), 0, w - 1).astype(int)
+        near_y = np.clip(np.rint(my), 0, h - 1).astype(int)
+        # NaN wherever the nearest raw pixel is; the part's rim keeps first-order values
+        assert np.isnan(both[np.isnan(plane[near_y, near_x])]).all()
+        rim = np.isfinite(both) & ~fin
+        assert rim.sum() > 10
+        assert np.abs(both[rim] - (0.7 * mx + 0.2 * my + 0.001 * mx * my)[rim]).max() < 0.05
+
+
 def test_remap_stack():
     frames = np.random.default_rng(0).integers(0, 65535, (3, 40, 50)).astype(np.uint16)
     y, x = np.mgrid[0:40, 0:50].astype(np.float32)

@@ -355,8 +355,8 @@ class _Sampler:
             self.nearest_map = _xy_map(*(np.rint(np.where(self.inside, m, np.float32(0))).astype(np.int32)
                                          for m in (mx, my)), self._outside)
 
-    def _parts(self, r0: int, r1: int) -> tuple:
-        """(corners, weights) of the bilinear samples of rect rows [r0, r1).
+    def _parts(self, r0: int, r1: int, c0: int = 0, c1: int | None = None) -> tuple:
+        """(corners, weights) of the bilinear samples of rect rows [r0, r1), columns [c0, c1).
 
         Built per band of rows and dropped: a whole grid's four corner maps and four weight
         planes are ~32 bytes a pixel (a third of a GB a paper-size camera) that would have
@@ -366,9 +366,10 @@ class _Sampler:
         outside the raw image they point at pixel (0, 0) and the caller masks the result.
         """
         h, w = self.raw_shape
-        inside = self.inside[r0:r1]
-        x = np.where(inside, self.map_x[r0:r1], np.float32(0))
-        y = np.where(inside, self.map_y[r0:r1], np.float32(0))
+        cols = slice(c0, c1)
+        inside = self.inside[r0:r1, cols]
+        x = np.where(inside, self.map_x[r0:r1, cols], np.float32(0))
+        y = np.where(inside, self.map_y[r0:r1, cols], np.float32(0))
         # x, y >= 0 here; the last column/row is clipped so that x0 + 1 exists
         x0 = np.minimum(np.floor(x), np.float32(w - 2))
         y0 = np.minimum(np.floor(y), np.float32(h - 2))
@@ -391,20 +392,31 @@ class _Sampler:
                   for a in arrays for pl in a.reshape((-1,) + a.shape[-2:])]
         if not planes:          # nothing to blend: no band weights to build
             return []
-        outs = [np.zeros(self.shape, np.float32) for _ in planes]
+        # A sample whose nearest raw pixel is NaN (or that lies outside) is NaN: that pixel
+        # is one of its weighted neighbours, and it gets no first-order value either. Each
+        # band is blended only between the first and the last column where some plane's
+        # nearest pixel is finite: the background, often most of a view, costs nothing.
+        near_ok = [np.isfinite(_fetch(plane, self.nearest_map, np.nan)) for plane in planes]
+        any_ok = near_ok[0] if len(planes) == 1 else np.logical_or.reduce(near_ok)
+        outs = [np.full(self.shape, np.nan, np.float32) for _ in planes]
         for r0 in range(0, self.shape[0], _BAND_ROWS):
             r1 = min(r0 + _BAND_ROWS, self.shape[0])
-            corners, weights = self._parts(r0, r1)
+            used = np.flatnonzero(any_ok[r0:r1].any(axis=0))
+            if not used.size:
+                continue
+            c0, c1 = int(used[0]), int(used[-1]) + 1
+            corners, weights = self._parts(r0, r1, c0, c1)
             for plane, out in zip(planes, outs):
-                band = out[r0:r1]
+                band = np.zeros((r1 - r0, c1 - c0), np.float32)
                 for (cx, cy), wgt in zip(corners, weights):
                     band += wgt * _fetch_at(plane, cx, cy)
-        for plane, out in zip(planes, outs):
+                out[r0:r1, c0:c1] = band
+        for plane, out, ok in zip(planes, outs, near_ok):
             out[self._outside] = np.nan
             # Only samples whose nearest raw pixel is valid can get a first-order value: the
             # rest (the background, shadows) would cost the gradient work for nothing.
             gap = np.isnan(out)
-            gap &= np.isfinite(_fetch(plane, self.nearest_map, np.nan))
+            gap &= ok
             if gap.any():
                 out[gap] = self._first_order(plane, gap)
         result, k = [], 0
