@@ -569,6 +569,101 @@ def test_extrapolation_stays_within_the_stripes_run():
     assert np.isnan(got[0, beyond]).all()
 
 
+def _without_growth_check(monkeypatch):
+    import slscan._decode_edges as edges_module
+    monkeypatch.setattr(edges_module, "_bend_grows", lambda xx, *rest: np.zeros(xx.size, bool))
+
+
+def test_a_bend_within_the_crossings_noise_never_cuts_an_extrapolation(monkeypatch):
+    # u's bend grows by the same factor every stripe (exp): without the crossings' noise the
+    # grown bend cuts the far end of the extrapolation; with crossing noise larger than that
+    # growth, the extrapolation is the one without the check, pixel for pixel
+    x = np.arange(90, dtype=np.float64)
+    s, edges, trans, signal, u = _cut_line(cut_at=74, n=90, u=3.0 + 0.5 * x + 0.2 * np.exp((x - 60) / 8))
+    kw = dict(linearize=False, extrapolate=True, max_extrapolation_px=None,
+              max_extrapolation_reach=1.0, min_extrapolation_stripe_px=3.0)
+
+    def noise(sigma):
+        return lambda li, pi: np.full(li.shape, sigma, np.float32)
+    checked, _ = line_coords(s, edges, trans, signal, **kw)
+    noisy, _ = line_coords(s, edges, trans, signal, signal_noise=noise(0.2), **kw)
+    _without_growth_check(monkeypatch)
+    plain, _ = line_coords(s, edges, trans, signal, **kw)
+    plain_noisy, _ = line_coords(s, edges, trans, signal, signal_noise=noise(0.2), **kw)
+    cut = s[0] == s[0, 73]
+    lost = np.isfinite(plain[0]) & np.isnan(checked[0])
+    assert lost.any() and (lost <= cut).all()                 # only in the cut stripe ...
+    first = np.flatnonzero(cut)[0]
+    assert np.isfinite(checked[0, first])                     # ... never at its crossing
+    np.testing.assert_array_equal(checked[0, ~lost], plain[0, ~lost])
+    np.testing.assert_array_equal(noisy, plain_noisy)
+
+
+def test_a_kink_beyond_the_cut_stripe_keeps_its_extrapolation(monkeypatch):
+    # a plane, then from x = 55 on a curved surface. The stripe cut by the line's start has
+    # the plane's small bend next to it and the kink's larger one further on: a bend that
+    # shrinks towards the cut is no silhouette, and its extrapolation stays as it was
+    x = np.arange(90, dtype=np.float64)
+    u = np.where(x < 55, 6 + 0.3 * x, 6 + 0.3 * 55 + 0.5 * (x - 55) + 0.002 * (x - 55) ** 2)
+    s, edges, trans, signal, u = _cut_line(cut_at=90, n=90, u=u)
+    kw = dict(linearize=False, extrapolate=True, max_extrapolation_px=None,
+              max_extrapolation_reach=1.0, min_extrapolation_stripe_px=3.0)
+    checked, _ = line_coords(s, edges, trans, signal, **kw)
+    _without_growth_check(monkeypatch)
+    plain, _ = line_coords(s, edges, trans, signal, **kw)
+    start = s[0] == s[0, 0]
+    assert np.isfinite(checked[0, start]).sum() >= 3
+    np.testing.assert_array_equal(checked[0, start], plain[0, start])
+
+
+@pytest.fixture(scope="module")
+def wide_stripe_scenes(tmp_path_factory):
+    """A curved part and a faceted one at 640 x 480 with 5-bit codes (~20 camera px a stripe:
+    a paper-size camera with 7 bits): frames and true projector columns of pose 0, left."""
+    import cv2
+    import zarr
+    from slscan.rig import load_rig, pattern_set
+    from slscan.sim import simulate
+    root = tmp_path_factory.mktemp("wide")
+    scenes = {}
+    for part in ("vessel", "bracket"):
+        archive = simulate(root / part, {"width": 640, "height": 480, "poses": 1, "board_views": 0,
+                                         "seed": 5, "workpiece": part, "bits": [5, 5]})
+        truth = zarr.open_group(str(archive.with_name(archive.name + ".truth") / "truth.zarr"), mode="r")
+        files = sorted((archive / "poses" / "pose00" / "left").glob("*.png"))
+        scenes[part] = {"frames": np.stack([cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in files]),
+                        "pset": pattern_set(load_rig(archive / "rig.yaml")),
+                        "u": np.asarray(truth["left/proj_u"][0], np.float64),
+                        "seen": (np.asarray(truth["left/lit"][0], bool)
+                                 & np.asarray(truth["left/visible"][0], bool))}
+    return scenes
+
+
+def test_extrapolation_stops_where_the_bend_grows_towards_a_silhouette(wide_stripe_scenes, monkeypatch):
+    # towards the vessel's silhouette the surface turns away and u bends ever faster: the
+    # parabola through the last crossings misses the cut stripe's far end by up to a few
+    # projector px. Those pixels lose their coordinate; the faceted bracket loses none.
+    got = {}
+    for check in (True, False):
+        if not check:
+            _without_growth_check(monkeypatch)
+        for part, sc in wide_stripe_scenes.items():
+            got[part, check] = decode(sc["frames"], sc["pset"])["col_coord"]
+    vessel = wide_stripe_scenes["vessel"]
+    err = {k: np.abs(got["vessel", k] - vessel["u"]) for k in (True, False)}
+    has = {k: vessel["seen"] & np.isfinite(got["vessel", k]) for k in (True, False)}
+    lost = has[False] & ~has[True]
+    assert (has[True] <= has[False]).all()
+    assert 0.005 * has[False].sum() < lost.sum() < 0.03 * has[False].sum()
+    assert np.median(err[False][lost]) > 0.3          # max_extrapolation_curvature: they were off
+
+    def rms(k):
+        return np.sqrt(np.mean(np.minimum(err[k][has[k]], 3.0) ** 2))
+    assert rms(True) < 0.85 * rms(False)
+    assert np.percentile(err[True][has[True]], 99) < 0.75 * np.percentile(err[False][has[False]], 99)
+    np.testing.assert_array_equal(got["bracket", True], got["bracket", False])
+
+
 @pytest.mark.parametrize("frames,match", [
     (np.zeros((29, 8, 8), np.uint8), "29 frames but the pattern sequence has 30"),
     (np.zeros((30, 8), np.uint8), "dims"),

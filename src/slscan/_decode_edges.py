@@ -156,9 +156,9 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     # between stripes lo and lo + 1, and it keeps its value over the stripes beyond): the zero
     # crossing of the linear interpolant.
     sharp = x_noise = pair_noise = None
-    if signal_noise is not None and (linearize or max_bend > 0):
+    if signal_noise is not None and (linearize or max_bend > 0 or extrapolate):
         pair_noise = signal_noise(li, pi).astype(np.float64)
-    if pair_noise is not None and max_bend > 0:
+    if pair_noise is not None and (max_bend > 0 or extrapolate):
         # the crossing's own noise (camera px): the signal's, over its step between the pixels
         x_noise = pair_noise / np.maximum(np.abs(f0 - f1), 1e-6)
     if linearize and signal_noise is not None:
@@ -239,7 +239,7 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
                                               seg_ok, width, max_extrapolation_px,
                                               max_extrapolation_curvature,
                                               max_extrapolation_reach,
-                                              min_extrapolation_stripe_px)
+                                              min_extrapolation_stripe_px, x_noise)
     return coord, counts
 
 
@@ -288,7 +288,7 @@ def _stripe_bends(li, xc, uc, seg_ok, slope, max_bend: float, x_noise=None,
 
 
 def _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr, seg_ok, width,
-                 max_px, max_curvature, max_reach=None, min_width=0.0) -> int:
+                 max_px, max_curvature, max_reach=None, min_width=0.0, x_noise=None) -> int:
     """Fill (in place) pixels of stripes with one located crossing; returns their count.
 
     The map is the parabola through that crossing and the two crossings beyond it (two
@@ -297,8 +297,10 @@ def _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr, seg_ok, wid
     of the crossing (None: no such cap) and ``max_reach`` times the width of the whole
     stripe next to it (None: no such limit), and only where its curvature term
     ``|c (x - x0) (x - x1)|`` stays within ``max_curvature`` projector px (where the
-    straight and the curved extrapolations disagree by more, neither can be trusted) and
-    the result within the pixel's own stripe.
+    straight and the curved extrapolations disagree by more, neither can be trusted), where
+    the bend does not grow towards the cut faster than that either (:func:`_bend_grows`,
+    with the crossings' ``x_noise``, camera px, when given) and the result within the
+    pixel's own stripe.
     """
     k_count = li.size
     prev_ok = np.zeros(k_count, bool)
@@ -322,6 +324,7 @@ def _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr, seg_ok, wid
     x0, u0, x1 = xc[e], uc[e], xc[p1]
     d01 = (uc[p1] - u0) / (x1 - x0)
     c = ((uc[p2] - uc[p1]) / (xc[p2] - x1) - d01) / (xc[p2] - x0)
+    c_far = _far_curvature(e, step, p1, p2, li, xc, uc, seg_ok, min_width)
     n = s.shape[1]
     limit = np.full(e.size, np.inf if max_px is None else float(max_px))
     if max_reach is not None:
@@ -352,8 +355,76 @@ def _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr, seg_ok, wid
     st = _gather(s, yy, xx)
     ok = ((np.abs(bend) <= max_curvature) & (u >= edges[st] - _ROUNDING)
           & (u <= edges[st + 1] + _ROUNDING))
+    ok &= ~_bend_grows(xx, which, e, step, p1, p2, c, c_far, d01, xc, x_noise, max_curvature)
     coord[yy[ok], xx[ok]] = np.clip(u[ok], edges[st[ok]], edges[st[ok] + 1])
     return int(np.count_nonzero(ok))
+
+
+def _bend_grows(xx, which, e, step, p1, p2, c, c_far, slope, xc, x_noise, tol) -> np.ndarray:
+    """True at the extrapolated pixels ``xx`` (of crossing ``e[which]``) where the bend grows
+    towards the cut stripe faster than the extrapolating parabola can follow.
+
+    ``c`` is the bend of the parabola through crossings e, p1, p2 (the extrapolation's),
+    ``c_far`` that through p1, p2 and the next crossing beyond, p3 (NaN where there is none).
+    Where the bend next to the cut is the larger, as towards a silhouette where the surface
+    turns away, it grows by ``|c / c_far|`` a stripe; grown once more over the cut stripe, the
+    parabola misses by ``|c| (|c / c_far| - 1) |(x - x0)(x - x1)|``: nothing at the crossing,
+    most at the far end. Where that exceeds ``tol`` projector px the pixel is left without a
+    coordinate. With the crossings' noise (``x_noise``, camera px, times the slope: their u
+    noise, through the divided differences), only a growth ``c - c_far`` beyond 2 sigmas
+    counts, and ``|c_far|`` is taken at its upper bound (+ 2 sigmas): noise alone never cuts
+    a stripe. A bend that is smaller next to the cut (a kink further on) changes nothing; a
+    curved region beside a flatter one looks like growth and loses its far pixels too.
+    """
+    grows = np.zeros(xx.size, bool)
+    far = np.abs(c_far)
+    growing = np.abs(c) > far                         # NaN (no third stripe): False
+    sure = c * c_far > 0                              # the same sign ...
+    if x_noise is not None:
+        p3 = np.clip(p2 + step, 0, xc.size - 1)      # off the line: c_far is NaN there
+        nodes = np.stack([xc[e], xc[p1], xc[p2], xc[p3]])
+        sigma_u = np.abs(slope) * np.stack([x_noise[e], x_noise[p1], x_noise[p2], x_noise[p3]])
+
+        def weights(members):
+            w = np.zeros_like(nodes)
+            with np.errstate(divide="ignore", invalid="ignore"):   # where p3 is off the line
+                for i in members:
+                    w[i] = 1.0
+                    for j in members:
+                        if j != i:
+                            w[i] /= nodes[i] - nodes[j]
+            return w
+        w_near, w_far = weights((0, 1, 2)), weights((1, 2, 3))
+        sd_far = np.sqrt(((w_far * sigma_u) ** 2).sum(axis=0))
+        sd_growth = np.sqrt((((w_near - w_far) * sigma_u) ** 2).sum(axis=0))
+        sure |= far <= _BEND_SIGMAS * sd_far          # ... or c_far within its noise of 0
+        sure &= np.abs(c - c_far) > _BEND_SIGMAS * sd_growth
+        far = far + _BEND_SIGMAS * sd_far
+    at = np.flatnonzero((growing & sure)[which])
+    if at.size == 0:
+        return grows
+    k = which[at]
+    x = xx[at].astype(np.float64)
+    growth = np.maximum(np.abs(c[k]) / far[k] - 1.0, 0.0)
+    grows[at] = np.abs(c[k]) * growth * np.abs((x - xc[e[k]]) * (x - xc[p1[k]])) > tol
+    return grows
+
+
+def _far_curvature(e, step, p1, p2, li, xc, uc, seg_ok, min_width) -> np.ndarray:
+    """Curvature of the parabola through crossings ``p1``, ``p2`` and the next one beyond
+    (``p2 + step``), where that third whole stripe exists on the same line; else NaN."""
+    k_count = li.size
+    p3 = p2 + step
+    inside = (p3 >= 0) & (p3 < k_count)
+    p3c = np.clip(p3, 0, k_count - 1)
+    # the stripe between p2 and p3 is whole: seg_ok of its lower crossing
+    whole = inside & seg_ok[np.minimum(p2, p3c)] & (li[p3c] == li[e])
+    whole &= np.abs(xc[p3c] - xc[p2]) >= min_width
+    x1, x2, x3 = xc[p1], xc[p2], xc[p3c]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d12 = (uc[p2] - uc[p1]) / (x2 - x1)
+        c_far = ((uc[p3c] - uc[p2]) / (x3 - x2) - d12) / (x3 - x1)
+    return np.where(whole, c_far, np.nan)
 
 
 def _steps(s, max_jump: int):

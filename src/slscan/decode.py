@@ -33,7 +33,9 @@ over the stripe's own run of pixels (up to its first other pixel), within
 ``max_extrapolation_reach`` times the camera-px width of the whole stripe next to the
 boundary (the cut stripe's own width is unknown, its neighbour's measured) and
 ``max_extrapolation_px`` (None: no cap), where the parabola's bend (its difference from the
-straight extrapolation) is under ``max_extrapolation_curvature`` projector px, and only
+straight extrapolation) is under ``max_extrapolation_curvature`` projector px, and where
+the bend, if it grows towards the cut (a silhouette, where the surface turns away), would not
+move it by more than that either, grown once more by its growth from the stripe beyond; and only
 from two whole stripes each at least ``min_extrapolation_stripe_px`` camera px wide. These
 are the stripes that end at a shadow's terminator or a silhouette: on the simulated vessel
 and bracket (1280 x 960, stripes ~9 camera px) 3.2 / 4.5 % of the pixels both cameras and
