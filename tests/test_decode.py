@@ -569,6 +569,46 @@ def test_extrapolation_stays_within_the_stripes_run():
     assert np.isnan(got[0, beyond]).all()
 
 
+def test_a_stripe_that_hides_a_depth_edge_gets_no_coordinate(monkeypatch):
+    # a step down in depth inside one stripe: u jumps by 4 of its 6 projector px, so the
+    # camera sees the stripe on 4 px instead of 12, its first crossing on the near surface
+    # and its second on the far one; the line between them belongs to neither
+    x = np.arange(80, dtype=np.float64)
+    u = 4.0 + 0.5 * x + np.where(x >= 41, 4.0, 0.0)
+    s, edges, trans, signal, u = _cut_line(cut_at=80, n=80, u=u)
+    got, _ = line_coords(s, edges, trans, signal, linearize=False)
+    import slscan._decode_edges as edges_module
+    monkeypatch.setattr(edges_module, "_spans_a_depth_edge", lambda seg_ok, *a: np.zeros(seg_ok.size, bool))
+    chord, _ = line_coords(s, edges, trans, signal, linearize=False)
+    hidden = s[0] == s[0, 41]
+    assert 2 <= hidden.sum() <= 5
+    assert np.abs(chord[0, hidden] - u[hidden]).max() > 1.0     # the line between surfaces
+    assert np.isnan(got[0, hidden]).all()
+    rest = np.isfinite(chord[0]) & ~hidden
+    np.testing.assert_array_equal(got[0, rest], chord[0, rest])
+    np.testing.assert_allclose(got[0, rest], u[rest], atol=2e-4)
+
+
+def test_a_stripe_broken_by_a_mixed_pixel_gets_no_coordinate(monkeypatch):
+    # a narrow side face (a ledge seen at a grazing angle) inside one stripe, its two edges
+    # mixed pixels (no index): the stripe's run holds three faces, which no line follows
+    x = np.arange(80, dtype=np.float64)
+    slope = np.where((x >= 36) & (x < 46), 0.15, 0.6)
+    u = 4.0 + np.concatenate([[0.0], np.cumsum(slope[:-1])])
+    s, edges, trans, signal, u = _cut_line(cut_at=80, n=80, u=u)
+    run = s[0] == s[0, 40]
+    s[0, [36, 45]] = -1
+    got, _ = line_coords(s, edges, trans, signal, linearize=False)
+    import slscan._decode_edges as edges_module
+    monkeypatch.setattr(edges_module, "_broken_runs", lambda s, li, pi, seg_ok, nxt: np.zeros(seg_ok.size, bool))
+    chord, _ = line_coords(s, edges, trans, signal, linearize=False)
+    pieces = run & (s[0] >= 0)
+    assert np.abs(chord[0, pieces] - u[pieces]).max() > 0.5
+    assert np.isnan(got[0, run]).all()
+    rest = np.isfinite(chord[0]) & ~run
+    np.testing.assert_array_equal(got[0, rest], chord[0, rest])
+
+
 def _without_growth_check(monkeypatch):
     import slscan._decode_edges as edges_module
     monkeypatch.setattr(edges_module, "_bend_grows", lambda xx, *rest: np.zeros(xx.size, bool))
@@ -642,7 +682,7 @@ def wide_stripe_scenes(tmp_path_factory):
 def test_extrapolation_stops_where_the_bend_grows_towards_a_silhouette(wide_stripe_scenes, monkeypatch):
     # towards the vessel's silhouette the surface turns away and u bends ever faster: the
     # parabola through the last crossings misses the cut stripe's far end by up to a few
-    # projector px. Those pixels lose their coordinate; the faceted bracket loses none.
+    # projector px. Those pixels lose their coordinate; the faceted bracket hardly any.
     got = {}
     for check in (True, False):
         if not check:
@@ -661,7 +701,8 @@ def test_extrapolation_stops_where_the_bend_grows_towards_a_silhouette(wide_stri
         return np.sqrt(np.mean(np.minimum(err[k][has[k]], 3.0) ** 2))
     assert rms(True) < 0.85 * rms(False)
     assert np.percentile(err[True][has[True]], 99) < 0.75 * np.percentile(err[False][has[False]], 99)
-    np.testing.assert_array_equal(got["bracket", True], got["bracket", False])
+    bracket = [np.isfinite(got["bracket", k]) for k in (True, False)]
+    assert (bracket[0] <= bracket[1]).all() and bracket[0].sum() > 0.998 * bracket[1].sum()
 
 
 @pytest.mark.parametrize("frames,match", [

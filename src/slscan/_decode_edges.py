@@ -191,6 +191,8 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     same_next[:-1] = li[1:] == li[:-1]
     nxt = np.minimum(np.arange(k_count) + 1, k_count - 1)
     seg_ok = same_next & (sr == sl[nxt]) & (ec != ec[nxt]) & (xc[nxt] > xc)
+    seg_ok &= ~_spans_a_depth_edge(seg_ok, xc, min_extrapolation_stripe_px, x_noise)
+    seg_ok &= ~_broken_runs(s, li, pi, seg_ok, nxt)
     with np.errstate(divide="ignore", invalid="ignore"):
         slope = np.where(seg_ok, (uc[nxt] - uc) / (xc[nxt] - xc), np.nan)
 
@@ -241,6 +243,43 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
                                               max_extrapolation_reach,
                                               min_extrapolation_stripe_px, x_noise)
     return coord, counts
+
+
+def _broken_runs(s, li, pi, seg_ok, nxt) -> np.ndarray:
+    """Stripes (by first crossing) whose run between their two crossings has a pixel without
+    an index in it (a mixed pixel at a shading edge, a rejected one): the run may span two
+    faces or two surfaces, and the line between its crossings belongs to neither."""
+    bad = np.cumsum(s < 0, axis=1)               # invalid pixels up to and including x
+    # pixels strictly between the crossings' pairs: pi[k] + 1 .. pi[k + 1]
+    lo, hi = pi + 1, pi[nxt]
+    inside = np.where(seg_ok, bad[li, hi] - bad[li, np.minimum(lo, hi)], 0)
+    return inside > 0
+
+
+def _spans_a_depth_edge(seg_ok, xc, min_width: float, x_noise=None) -> np.ndarray:
+    """Stripes (by first crossing) much narrower than both whole stripes beside them.
+
+    A depth edge inside a stripe hides part of it: the camera sees the near surface's
+    crossing on one side and the far surface's on the other, and the line between them
+    belongs to neither (on the simulated bracket these runs held nearly every coordinate off
+    by more than 0.5 projector px). Widths change gradually over a surface, and at a fold
+    between two faces the stripe across it is as wide as one of them or in between; a stripe
+    under half the width of both neighbours (each at least ``min_width`` camera px wide, and
+    the shortfall beyond 2 sigmas of the crossings' noise) has lost part of itself.
+    """
+    k_count = xc.size
+    k = np.arange(k_count)
+    prev, nxt, nxt2 = np.maximum(k - 1, 0), np.minimum(k + 1, k_count - 1), np.minimum(k + 2, k_count - 1)
+    w = np.where(seg_ok, xc[nxt] - xc, np.nan)
+    w_prev = np.where((k > 0) & seg_ok[prev], w[prev], np.nan)
+    w_next = np.where((k < k_count - 1) & seg_ok[nxt], w[nxt], np.nan)
+    beside = np.fmin(w_prev, w_next)
+    with np.errstate(invalid="ignore"):
+        short = seg_ok & (w < 0.5 * beside) & (np.fmax(w_prev, w_next) >= 0) & (beside >= max(min_width, 1.0))
+        if x_noise is not None:
+            noise = np.hypot(x_noise, x_noise[nxt]) + np.hypot(x_noise[prev], x_noise[nxt2])
+            short &= beside - w > _BEND_SIGMAS * noise
+    return short & np.isfinite(w_prev) & np.isfinite(w_next)
 
 
 _BEND_SIGMAS = 2.0   # a stripe's bend is followed where it exceeds this many of its noise sigmas
