@@ -249,8 +249,8 @@ def _broken_runs(s, li, pi, seg_ok, nxt) -> np.ndarray:
     """Stripes (by first crossing) whose run between their two crossings has a pixel without
     an index in it (a mixed pixel at a shading edge, a rejected one): the run may span two
     faces or two surfaces, and the line between its crossings belongs to neither."""
-    bad = np.cumsum(s < 0, axis=1)               # invalid pixels up to and including x
-    # pixels strictly between the crossings' pairs: pi[k] + 1 .. pi[k + 1]
+    bad = np.cumsum(s < 0, axis=1, dtype=np.int32)   # invalid pixels up to and including x
+    # the stripe's pixels run from pi[k] + 1 to pi[k + 1], both valid: count pi[k] + 2 .. pi[k + 1]
     lo, hi = pi + 1, pi[nxt]
     inside = np.where(seg_ok, bad[li, hi] - bad[li, np.minimum(lo, hi)], 0)
     return inside > 0
@@ -267,22 +267,34 @@ def _spans_a_depth_edge(seg_ok, xc, min_width: float, x_noise=None) -> np.ndarra
     under half the width of both neighbours (each at least ``min_width`` camera px wide, and
     the shortfall beyond 2 sigmas of the crossings' noise) has lost part of itself.
     """
-    k_count = xc.size
-    k = np.arange(k_count)
-    prev, nxt, nxt2 = np.maximum(k - 1, 0), np.minimum(k + 1, k_count - 1), np.minimum(k + 2, k_count - 1)
-    w = np.where(seg_ok, xc[nxt] - xc, np.nan)
-    w_prev = np.where((k > 0) & seg_ok[prev], w[prev], np.nan)
-    w_next = np.where((k < k_count - 1) & seg_ok[nxt], w[nxt], np.nan)
-    beside = np.fmin(w_prev, w_next)
+    k, prev, nxt, nxt2 = _around(xc.size)
+    w = np.where(seg_ok, xc[nxt] - xc, np.nan)                  # NaN: no whole stripe
+    w_prev = np.where(k > 0, w[prev], np.nan)
+    w_next = np.where(k < xc.size - 1, w[nxt], np.nan)
+    beside = np.minimum(w_prev, w_next)                         # NaN unless both are whole
     with np.errstate(invalid="ignore"):
-        short = seg_ok & (w < 0.5 * beside) & (np.fmax(w_prev, w_next) >= 0) & (beside >= max(min_width, 1.0))
+        short = (w < 0.5 * beside) & (beside >= max(min_width, 1.0))
         if x_noise is not None:
             noise = np.hypot(x_noise, x_noise[nxt]) + np.hypot(x_noise[prev], x_noise[nxt2])
             short &= beside - w > _BEND_SIGMAS * noise
-    return short & np.isfinite(w_prev) & np.isfinite(w_next)
+    return short
 
 
 _BEND_SIGMAS = 2.0   # a stripe's bend is followed where it exceeds this many of its noise sigmas
+
+
+def _around(k_count: int) -> tuple:
+    """Crossing indices ``k`` and their neighbours ``k - 1``, ``k + 1``, ``k + 2``, clipped to
+    the crossings (callers test that a neighbour lies on the same line)."""
+    k = np.arange(k_count)
+    return k, np.maximum(k - 1, 0), np.minimum(k + 1, k_count - 1), np.minimum(k + 2, k_count - 1)
+
+
+def _curvature(xc, uc, a, b, c) -> np.ndarray:
+    """Second divided difference of ``u`` over crossings ``a``, ``b``, ``c``: the ``c`` of the
+    parabola ``u = linear + c (x - x_a)(x - x_b)`` through them (projector px / camera px^2)."""
+    d_ab = (uc[b] - uc[a]) / (xc[b] - xc[a])
+    return ((uc[c] - uc[b]) / (xc[c] - xc[b]) - d_ab) / (xc[c] - xc[a])
 
 
 def _stripe_bends(li, xc, uc, seg_ok, slope, max_bend: float, x_noise=None,
@@ -301,9 +313,7 @@ def _stripe_bends(li, xc, uc, seg_ok, slope, max_bend: float, x_noise=None,
     stripe's projector width, which keeps ``u`` monotonic and within the stripe.
     """
     k_count = li.size
-    k = np.arange(k_count)
-    nxt, prev = np.minimum(k + 1, k_count - 1), np.maximum(k - 1, 0)
-    nxt2 = np.minimum(k + 2, k_count - 1)
+    k, prev, nxt, nxt2 = _around(k_count)
     # the stripe before shares crossing k (seg_ok[k - 1] bounds it on the same line), the
     # one after crossing k + 1
     has_l = seg_ok & seg_ok[prev] & (k > 0)
@@ -362,7 +372,7 @@ def _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr, seg_ok, wid
         return 0
     x0, u0, x1 = xc[e], uc[e], xc[p1]
     d01 = (uc[p1] - u0) / (x1 - x0)
-    c = ((uc[p2] - uc[p1]) / (xc[p2] - x1) - d01) / (xc[p2] - x0)
+    c = _curvature(xc, uc, e, p1, p2)
     c_far = _far_curvature(e, step, p1, p2, li, xc, uc, seg_ok, min_width)
     n = s.shape[1]
     limit = np.full(e.size, np.inf if max_px is None else float(max_px))
@@ -459,11 +469,8 @@ def _far_curvature(e, step, p1, p2, li, xc, uc, seg_ok, min_width) -> np.ndarray
     # the stripe between p2 and p3 is whole: seg_ok of its lower crossing
     whole = inside & seg_ok[np.minimum(p2, p3c)] & (li[p3c] == li[e])
     whole &= np.abs(xc[p3c] - xc[p2]) >= min_width
-    x1, x2, x3 = xc[p1], xc[p2], xc[p3c]
     with np.errstate(divide="ignore", invalid="ignore"):
-        d12 = (uc[p2] - uc[p1]) / (x2 - x1)
-        c_far = ((uc[p3c] - uc[p2]) / (x3 - x2) - d12) / (x3 - x1)
-    return np.where(whole, c_far, np.nan)
+        return np.where(whole, _curvature(xc, uc, p1, p2, p3c), np.nan)
 
 
 def _steps(s, max_jump: int):

@@ -397,7 +397,7 @@ class _Sampler:
         # band is blended only between the first and the last column where some plane's
         # nearest pixel is finite: the background, often most of a view, costs nothing.
         near_ok = [np.isfinite(_fetch(plane, self.nearest_map, np.nan)) for plane in planes]
-        any_ok = near_ok[0] if len(planes) == 1 else np.logical_or.reduce(near_ok)
+        any_ok = np.logical_or.reduce(near_ok)
         outs = [np.full(self.shape, np.nan, np.float32) for _ in planes]
         for r0 in range(0, self.shape[0], _BAND_ROWS):
             r1 = min(r0 + _BAND_ROWS, self.shape[0])
