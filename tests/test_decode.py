@@ -792,3 +792,53 @@ def test_a_camera_turned_by_90_degrees_decodes_the_same_maps(paper_view, paper_d
         np.testing.assert_array_equal(d[k], paper_decoded[k].T, err_msg=k)
     assert TURNED_NOTE in d["quality"]["notes"]
     assert TURNED_NOTE not in paper_decoded["quality"]["notes"]
+
+
+def test_working_on_the_lit_columns_only_changes_nothing(wide_stripe_scenes, paper_view, monkeypatch):
+    # the per-pixel pass and the coordinates work on the columns between the first and the
+    # last lit (valid) pixel of each band; the same over the whole width, byte for byte
+    import slscan._decode_edges as edges
+    spans = []
+    real = edges.column_span
+
+    def record(hit, margin):
+        span = real(hit, margin)
+        spans.append((span, hit.size))
+        return span
+    scenes = [(sc["frames"], sc["pset"]) for sc in wide_stripe_scenes.values()]
+    scenes.append((paper_view["frames"], PAPER))
+    monkeypatch.setattr(edges, "column_span", record)
+    cropped = [decode(f, p) for f, p in scenes]
+    # the parts stand before a dark background: most bands are worked on in part
+    assert sum(s is not None and s[1] - s[0] < 0.8 * n for s, n in spans) > 0.5 * len(spans)
+    monkeypatch.setattr(edges, "column_span", lambda hit, margin: (0, hit.size) if hit.any() else None)
+    for (f, p), got in zip(scenes, cropped):
+        whole = decode(f, p)
+        for k, v in whole.items():
+            if isinstance(v, np.ndarray):
+                assert v.tobytes() == got[k].tobytes(), k
+
+
+def test_the_span_worked_on_keeps_what_a_crossing_reads_beside_it():
+    # a crossing at the first valid pair of a line reads the amplitude of the invalid pixel
+    # before it (dark: the crossing is rejected); the span worked on must still hold it
+    from slscan._decode_edges import _span_coords
+    s, edges, trans, signal, u = _cut_line(cut_at=41)
+    k = int(np.flatnonzero(np.diff(s[0]) != 0)[1])     # a boundary between pixels k, k + 1
+    s[0, :k] = -1
+    s = np.concatenate([s, s[:, ::-1]])                 # and one at the last valid pair
+    n = s.shape[1]
+
+    def mirrored(li, pi, bit):
+        return signal(li, np.where(li == 1, n - 1 - pi, pi), bit)
+
+    def amplitude(li, pi):
+        return np.where(s[li, pi] >= 0, 100.0, 1.0)
+    kw = {"amplitude": amplitude, "max_amplitude_change": 0.5, "linearize": False,
+          "extrapolate": True, "max_jump": 2, "signal_noise": None, "plateau_sigmas": 3.0,
+          "max_extrapolation_px": 2.0, "max_extrapolation_curvature": 0.1,
+          "max_extrapolation_reach": None, "min_extrapolation_stripe_px": 0.0, "max_bend": 0.0}
+    got, counts = line_coords(s, edges, trans, mirrored, **kw)
+    whole, whole_counts = _span_coords(s, 0, edges, trans, mirrored, **kw)
+    assert counts == whole_counts and counts["crossings_rejected"] == 2
+    assert got.tobytes() == whole.tobytes()

@@ -121,11 +121,53 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
         ``crossings`` located, ``crossings_rejected`` (amplitude test), ``interpolated`` and
         ``extrapolated`` pixel counts.
     """
-    n_lines, n = s.shape
     coord = np.full_like(s, np.nan, dtype=np.float32)   # full_like: keeps a transposed layout
     if int(max_jump) < 1:
         raise ValueError(f"max_jump must be at least 1, got {max_jump}")
-    li, pi = _steps(s, int(max_jump))                # sorted by line, then position
+    # Only the span of positions where some line has a valid pixel is worked on (on a part
+    # before a dark background, ~40 % of a band): every step reads at most 2 pixels beyond a
+    # crossing's pair, so a margin of invalid pixels gives the same result as the whole lines.
+    span = column_span((s >= 0).any(axis=0), _SPAN_MARGIN)
+    if span is None:
+        return coord, {"crossings": 0, "crossings_rejected": 0, "interpolated": 0,
+                       "extrapolated": 0}
+    c0, c1 = span
+    at = (lambda f: None if f is None else (lambda li, pi, *a: f(li, pi + c0, *a)))
+    span, counts = _span_coords(
+        np.ascontiguousarray(s[:, c0:c1]), c0, edges, trans_bit, at(signal),
+        extrapolate=extrapolate, linearize=linearize, amplitude=at(amplitude),
+        signal_noise=at(signal_noise), plateau_sigmas=plateau_sigmas,
+        max_amplitude_change=max_amplitude_change, max_jump=int(max_jump),
+        max_extrapolation_px=max_extrapolation_px,
+        max_extrapolation_curvature=max_extrapolation_curvature,
+        max_extrapolation_reach=max_extrapolation_reach,
+        min_extrapolation_stripe_px=min_extrapolation_stripe_px, max_bend=max_bend)
+    coord[:, c0:c1] = span
+    return coord, counts
+
+
+_SPAN_MARGIN = 3   # pixels: a crossing's tests read pi - 1 .. pi + 2
+
+
+def column_span(hit: np.ndarray, margin: int):
+    """``(c0, c1)``: the columns from the first to the last ``True`` of ``hit`` (N,) bool,
+    widened by ``margin`` on each side within ``0 .. N``; None where ``hit`` has none."""
+    at = np.flatnonzero(hit)
+    if at.size == 0:
+        return None
+    return max(int(at[0]) - margin, 0), min(int(at[-1]) + 1 + margin, hit.size)
+
+
+def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linearize,
+                 amplitude, signal_noise, plateau_sigmas, max_amplitude_change, max_jump,
+                 max_extrapolation_px, max_extrapolation_curvature, max_extrapolation_reach,
+                 min_extrapolation_stripe_px, max_bend):
+    """:func:`line_coords` on positions ``offset`` .. ``offset + N - 1`` of the lines, ``s``
+    (L, N) holding them; the callables take positions within ``s``. Geometry (crossings,
+    maps) is in the lines' own positions, so the result does not depend on ``offset``."""
+    n_lines, n = s.shape
+    coord = np.full(s.shape, np.nan, np.float32)
+    li, pi = _steps(s, max_jump)                     # sorted by line, then position
     k_count = li.size
     counts = {"crossings": int(k_count), "crossings_rejected": 0, "interpolated": 0,
               "extrapolated": 0}
@@ -181,7 +223,7 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
         frac = frac[order]
         if x_noise is not None:
             x_noise = x_noise[order]
-    xc = pi + frac
+    xc = (pi + offset) + frac
     ec = lo + 1                                      # edge index: boundary of stripes lo, lo+1
     uc = edges[ec]
 
@@ -228,7 +270,7 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
 
     # intp indices: np.take converts any other index dtype to it on every call
     idx = np.add(s, (np.arange(n_lines, dtype=np.intp) * width + 1)[:, None], dtype=np.intp)
-    x = np.arange(n, dtype=np.float32)
+    x = np.arange(offset, offset + n, dtype=np.float32)
     u = np.take(tab_a, idx) + x * np.take(tab_b, idx)
     if bend is not None:
         dx = x - np.take(bend[1], idx)
@@ -241,7 +283,7 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
                                               seg_ok, width, max_extrapolation_px,
                                               max_extrapolation_curvature,
                                               max_extrapolation_reach,
-                                              min_extrapolation_stripe_px, x_noise)
+                                              min_extrapolation_stripe_px, x_noise, offset)
     return coord, counts
 
 
@@ -337,7 +379,8 @@ def _stripe_bends(li, xc, uc, seg_ok, slope, max_bend: float, x_noise=None,
 
 
 def _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr, seg_ok, width,
-                 max_px, max_curvature, max_reach=None, min_width=0.0, x_noise=None) -> int:
+                 max_px, max_curvature, max_reach=None, min_width=0.0, x_noise=None,
+                 offset: int = 0) -> int:
     """Fill (in place) pixels of stripes with one located crossing; returns their count.
 
     The map is the parabola through that crossing and the two crossings beyond it (two
@@ -383,29 +426,29 @@ def _extrapolate(coord, s, idx, n_interp, edges, li, xc, uc, sl, sr, seg_ok, wid
     # be the other stripe's; the stripe test below drops it); sparse: no pass over the band
     count = np.floor(np.minimum(limit, n)).astype(np.intp) + 2
     which = np.repeat(np.arange(e.size), count)
-    offset = np.arange(which.size) - np.repeat(np.cumsum(count) - count, count)
+    ahead = np.arange(which.size) - np.repeat(np.cumsum(count) - count, count)
     first = np.where(right[e], np.floor(x0), np.ceil(x0)).astype(np.intp)
-    xx = first[which] - step[which] * offset
+    xx = first[which] - step[which] * ahead
     dx = xx - x0[which]
-    near = (np.abs(dx) <= limit[which]) & (xx >= 0) & (xx < n)
-    which, xx, dx, offset = which[near], xx[near], dx[near], offset[near]
-    yy = li[e][which]
-    inside = _gather(s, yy, xx) == cut[e][which]
-    # the stripe's run ends at its first other pixel from offset 1 on (offset 0 may be the
+    near = (np.abs(dx) <= limit[which]) & (xx >= offset) & (xx < offset + n)
+    which, xx, dx, ahead = which[near], xx[near], dx[near], ahead[near]
+    yy, xs = li[e][which], xx - offset               # xs: the position within s
+    inside = _gather(s, yy, xs) == cut[e][which]
+    # the stripe's run ends at its first other pixel from ahead 1 on (ahead 0 may be the
     # other side's pixel): beyond a gap (an invalid pixel) the same stripe may be another
     # surface's, so only the run itself
     end = np.full(e.size, n + 2)
-    stop = ~inside & (offset >= 1)
-    np.minimum.at(end, which[stop], offset[stop])
-    near = inside & (offset < end[which]) & np.isnan(coord[yy, xx])
-    which, yy, xx, dx = which[near], yy[near], xx[near], dx[near]
+    stop = ~inside & (ahead >= 1)
+    np.minimum.at(end, which[stop], ahead[stop])
+    near = inside & (ahead < end[which]) & np.isnan(coord[yy, xs])
+    which, yy, xx, xs, dx = which[near], yy[near], xx[near], xs[near], dx[near]
     bend = c[which] * dx * (xx - x1[which])
     u = u0[which] + dx * d01[which] + bend
-    st = _gather(s, yy, xx)
+    st = _gather(s, yy, xs)
     ok = ((np.abs(bend) <= max_curvature) & (u >= edges[st] - _ROUNDING)
           & (u <= edges[st + 1] + _ROUNDING))
     ok &= ~_bend_grows(xx, which, e, step, p1, p2, c, c_far, d01, xc, x_noise, max_curvature)
-    coord[yy[ok], xx[ok]] = np.clip(u[ok], edges[st[ok]], edges[st[ok] + 1])
+    coord[yy[ok], xs[ok]] = np.clip(u[ok], edges[st[ok]], edges[st[ok] + 1])
     return int(np.count_nonzero(ok))
 
 

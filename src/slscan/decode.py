@@ -114,6 +114,7 @@ import cv2
 import numpy as np
 
 from . import reasons
+from . import _decode_edges
 from ._decode_edges import flat_index, line_coords, take_at, transition_bits
 from .patterns import PatternSet, gray_decode, stripe_edges
 
@@ -676,29 +677,42 @@ def _decode_rows(ctx: _Context, a0, a1):
         cv2.bitwise_and(penumbra, cv2.dilate(dark, k5, borderType=cv2.BORDER_REPLICATE), dst=penumbra)
         cv2.bitwise_or(dark, penumbra, dst=dark)
     np.copyto(shared, reasons.SHADOW, where=dark > 0)
+    # W - B, a difference of two frames, has noise sqrt(2) sigma, and two neighbours' differ
+    # by sqrt(2) times that: a step within n_sigma of 2 sigma is no edge (over the whole band)
+    step_floor = dn(2.0 * p["n_sigma"] * sigma) if p["max_amplitude_step"] is not None else None
+    # A shadow pixel's code is not read: every test below is reason-free only off shadow, so
+    # the codes are worked out over the columns that hold lit pixels (on a part before a
+    # dark background, ~40 % of a band). Margin: the 3 x 3 neighbour test.
+    span = _decode_edges.column_span(cv2.reduce(dark, 0, cv2.REDUCE_MIN).ravel() == 0, 2)
+    if span is None:
+        none = {ax: np.full(amp.shape, -1, np.int16) for ax in plan.axes}
+        return none, {ax: shared.copy() for ax in plan.axes}, white, amp, step_floor
+    c0, c1 = span
+    full_shape, f, shared = amp.shape, f[:, :, c0:c1], shared[:, c0:c1]
+    white_s, black_s, amp_s, sigma = (a[:, c0:c1] for a in (white, black, amp, sigma))
     mid = None
     # unsure-bit thresholds: against the inverse the amplitude is white - black and the
     # difference has the noise of two frames; against the mid-level, half and sqrt(1.5)
-    thr_inv = cv2.max(_scale(amp, p["min_modulation"]), dn(p["n_sigma"] * math.sqrt(2.0) * sigma))
+    thr_inv = cv2.max(_scale(amp_s, p["min_modulation"]), dn(p["n_sigma"] * math.sqrt(2.0) * sigma))
     # Saturation, per bit: against its inverse a bit is still decided where one of P / I is
     # clipped and the other not (a saturated white only means the lit one is clipped); it
     # is undecidable where both are. Against (W + B) / 2, a clipped white moves the
     # reference: undecidable. Frames with no clipped pixel in the band are skipped.
     clipped_frame = [cv2.minMaxLoc(f[i])[1] >= ctx.sat for i in range(f.shape[0])]
-    white_clipped = cv2.compare(white, ctx.sat, cv2.CMP_GE)
+    white_clipped = cv2.compare(white_s, ctx.sat, cv2.CMP_GE)
     s_out, r_out = {}, {}
     for ax in plan.axes:
         wide = plan.lut[ax].dtype != np.uint8
-        g = [np.zeros(amp.shape, np.uint8), np.zeros(amp.shape, np.uint8)]   # low, high byte
-        weak = [np.zeros(amp.shape, np.uint8), np.zeros(amp.shape, np.uint8)]
-        clip = np.zeros(amp.shape, np.uint8)        # 255: some bit undecidable by saturation
+        g = [np.zeros(amp_s.shape, np.uint8), np.zeros(amp_s.shape, np.uint8)]   # low, high byte
+        weak = [np.zeros(amp_s.shape, np.uint8), np.zeros(amp_s.shape, np.uint8)]
+        clip = np.zeros(amp_s.shape, np.uint8)      # 255: some bit undecidable by saturation
         for k, (ip, ii) in enumerate(zip(plan.pos[ax], plan.inv[ax])):
             if ii >= 0:
                 ref, thr = f[ii], thr_inv
             else:
                 if mid is None:               # only for bits without an inverse
-                    mid = cv2.addWeighted(white, 0.5, black, 0.5, 0.0)
-                    thr_mid = cv2.max(_scale(amp, 0.5 * p["min_modulation"]),
+                    mid = cv2.addWeighted(white_s, 0.5, black_s, 0.5, 0.0)
+                    thr_mid = cv2.max(_scale(amp_s, 0.5 * p["min_modulation"]),
                                       dn(p["n_sigma"] * math.sqrt(1.5) * sigma))
                 ref, thr = mid, thr_mid
             bit = 1 << (k % 8)
@@ -730,12 +744,10 @@ def _decode_rows(ctx: _Context, a0, a1):
             s, wk, plan.edge_bits[ax], ctx.both_edges.get(ax, False)))
         np.copyto(r, reasons.OUT_OF_RANGE, where=(r == 0) & (s == np.iinfo(lut.dtype).max))
         _mark_inconsistent(s, r, ctx.tol.get(ax, 1))
-        s16 = s.astype(np.int16)
-        np.copyto(s16, -1, where=r > 0)
-        s_out[ax], r_out[ax] = s16, r
-    # W - B, a difference of two frames, has noise sqrt(2) sigma, and two neighbours' differ
-    # by sqrt(2) times that: a step within n_sigma of 2 sigma is no edge
-    step_floor = dn(2.0 * p["n_sigma"] * sigma) if p["max_amplitude_step"] is not None else None
+        s_out[ax] = np.full(full_shape, -1, np.int16)
+        r_out[ax] = np.full(full_shape, reasons.SHADOW, np.uint8)   # off the columns: shadow
+        np.copyto(s_out[ax][:, c0:c1], s, where=r == 0, casting="unsafe")
+        r_out[ax][:, c0:c1] = r
     return s_out, r_out, white, amp, step_floor
 
 
