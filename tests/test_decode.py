@@ -797,21 +797,22 @@ def test_a_camera_turned_by_90_degrees_decodes_the_same_maps(paper_view, paper_d
 def test_working_on_the_lit_columns_only_changes_nothing(wide_stripe_scenes, paper_view, monkeypatch):
     # the per-pixel pass and the coordinates work on the columns between the first and the
     # last lit (valid) pixel of each band; the same over the whole width, byte for byte
-    import slscan._decode_edges as edges
-    spans = []
-    real = edges.column_span
+    import slscan.spans
+    seen = []
+    real = slscan.spans.column_span
 
-    def record(hit, margin):
+    def record(hit, margin=0):
         span = real(hit, margin)
-        spans.append((span, hit.size))
+        seen.append((span, hit.size))
         return span
     scenes = [(sc["frames"], sc["pset"]) for sc in wide_stripe_scenes.values()]
     scenes.append((paper_view["frames"], PAPER))
-    monkeypatch.setattr(edges, "column_span", record)
+    monkeypatch.setattr(slscan.spans, "column_span", record)
     cropped = [decode(f, p) for f, p in scenes]
     # the parts stand before a dark background: most bands are worked on in part
-    assert sum(s is not None and s[1] - s[0] < 0.8 * n for s, n in spans) > 0.5 * len(spans)
-    monkeypatch.setattr(edges, "column_span", lambda hit, margin: (0, hit.size) if hit.any() else None)
+    assert sum(s is not None and s[1] - s[0] < 0.8 * n for s, n in seen) > 0.5 * len(seen)
+    monkeypatch.setattr(slscan.spans, "column_span",
+                        lambda hit, margin=0: (0, hit.size) if hit.any() else None)
     for (f, p), got in zip(scenes, cropped):
         whole = decode(f, p)
         for k, v in whole.items():

@@ -322,3 +322,30 @@ def test_precise_reaches_a_little_past_a_segment_end(sc, coarse):
     err = (disp - sc["disparity"])[got]
     assert np.sqrt(np.mean(err ** 2)) <= 0.1
     assert np.all(why[beyond] != reasons.VALID)
+
+
+def test_precise_matches_the_columns_with_data_only(sc, monkeypatch):
+    # with a background on both sides the fine match works on the columns between the
+    # first and the last valid pixel of each band: the same bytes as over the whole width
+    import slscan.spans
+    cut = {}
+    for cam, (x0, x1) in (("left", (70, 400)), ("right", (40, 350))):
+        maps = dict(sc[cam])
+        reason = np.array(maps["reason"])
+        reason[:, :x0] = reasons.SHADOW
+        reason[:, x1:] = reasons.SHADOW
+        reason[100:140, :200] = reasons.SHADOW       # and bands whose span is narrower
+        maps["reason"] = reason
+        cut[cam] = maps
+    coarse = match.match_coarse(cut["left"], cut["right"], *RANGE)
+    seen = []
+    real = slscan.spans.column_span
+    monkeypatch.setattr(slscan.spans, "column_span",
+                        lambda hit, margin=0: seen.append(real(hit, margin)) or seen[-1])
+    got = match.match_fine(cut["left"], cut["right"], coarse, rows_per_band=16)
+    assert seen and all(c0 > 30 and c1 < 410 for c0, c1 in seen)
+    monkeypatch.setattr(slscan.spans, "column_span", lambda hit, margin=0: (0, hit.size))
+    whole = match.match_fine(cut["left"], cut["right"], coarse, rows_per_band=16)
+    assert np.isfinite(got[0]).sum() > 0.4 * got[0].size
+    for a, b in zip(whole, got):
+        assert a.tobytes() == b.tobytes()

@@ -27,6 +27,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from . import spans
+
 
 def transition_bits(n_stripes: int) -> np.ndarray:
     """Gray-code bit that changes between stripe ``m`` and ``m + 1``, for each ``m``.
@@ -127,13 +129,13 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     # Only the span of positions where some line has a valid pixel is worked on (on a part
     # before a dark background, ~40 % of a band): every step reads at most 2 pixels beyond a
     # crossing's pair, so a margin of invalid pixels gives the same result as the whole lines.
-    span = column_span((s >= 0).any(axis=0), _SPAN_MARGIN)
+    span = spans.column_span((s >= 0).any(axis=0), _SPAN_MARGIN)
     if span is None:
         return coord, {"crossings": 0, "crossings_rejected": 0, "interpolated": 0,
                        "extrapolated": 0}
     c0, c1 = span
     at = (lambda f: None if f is None else (lambda li, pi, *a: f(li, pi + c0, *a)))
-    span, counts = _span_coords(
+    part, counts = _span_coords(
         np.ascontiguousarray(s[:, c0:c1]), c0, edges, trans_bit, at(signal),
         extrapolate=extrapolate, linearize=linearize, amplitude=at(amplitude),
         signal_noise=at(signal_noise), plateau_sigmas=plateau_sigmas,
@@ -142,20 +144,12 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
         max_extrapolation_curvature=max_extrapolation_curvature,
         max_extrapolation_reach=max_extrapolation_reach,
         min_extrapolation_stripe_px=min_extrapolation_stripe_px, max_bend=max_bend)
-    coord[:, c0:c1] = span
+    coord[:, c0:c1] = part
     return coord, counts
 
 
 _SPAN_MARGIN = 3   # pixels: a crossing's tests read pi - 1 .. pi + 2
 
-
-def column_span(hit: np.ndarray, margin: int):
-    """``(c0, c1)``: the columns from the first to the last ``True`` of ``hit`` (N,) bool,
-    widened by ``margin`` on each side within ``0 .. N``; None where ``hit`` has none."""
-    at = np.flatnonzero(hit)
-    if at.size == 0:
-        return None
-    return max(int(at[0]) - margin, 0), min(int(at[-1]) + 1 + margin, hit.size)
 
 
 def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linearize,

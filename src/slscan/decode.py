@@ -114,7 +114,7 @@ import cv2
 import numpy as np
 
 from . import reasons
-from . import _decode_edges
+from . import spans
 from ._decode_edges import flat_index, line_coords, take_at, transition_bits
 from .patterns import PatternSet, gray_decode, stripe_edges
 
@@ -683,7 +683,7 @@ def _decode_rows(ctx: _Context, a0, a1):
     # A shadow pixel's code is not read: every test below is reason-free only off shadow, so
     # the codes are worked out over the columns that hold lit pixels (on a part before a
     # dark background, ~40 % of a band). Margin: the 3 x 3 neighbour test.
-    span = _decode_edges.column_span(cv2.reduce(dark, 0, cv2.REDUCE_MIN).ravel() == 0, 2)
+    span = spans.column_span(cv2.reduce(dark, 0, cv2.REDUCE_MIN).ravel() == 0, 2)
     if span is None:
         none = {ax: np.full(amp.shape, -1, np.int16) for ax in plan.axes}
         return none, {ax: shared.copy() for ax in plan.axes}, white, amp, step_floor

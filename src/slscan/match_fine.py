@@ -26,7 +26,7 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 
-from . import reasons
+from . import reasons, spans
 from .match import _Runs, labels, projector_stripe_px, stripe_size, valid_mask
 
 # How far (px) a crossing may lie past a segment's first or last pixel. A valid pixel's
@@ -130,18 +130,39 @@ def match_precise(left: dict, right: dict, coarse_disp, coarse_reason, min_disp=
     return disparity, cost, reason
 
 
-def _precise_rows(left, right, coarse_disp, coarse_reason, sign, min_disp, max_disp, lr_tol_px,
-                  row_tol, max_step, continuity_tol_px):
-    """:func:`match_precise` on a band of rows, its parameters settled."""
+def _precise_rows(left, right, coarse_disp, coarse_reason, *settings):
+    """:func:`match_precise` on a band of rows, its parameters settled (``settings``: those
+    of :func:`_precise_span`).
+
+    Only the columns where either camera has a valid pixel are matched: the segments, the
+    searches and the checks read nothing else, and pixel indices enter only as differences
+    along a row. A seed beyond the span still lands on an invalid pixel (the margin), in the
+    same gap between segments as on the whole row.
+    """
+    h, w = coarse_disp.shape
+    okL, okR = valid_mask(left), valid_mask(right)
+    if not (okL.any() and okR.any()):
+        return (np.full((h, w), np.nan, np.float32), np.full((h, w), np.nan, np.float32),
+                np.where(coarse_reason == reasons.VALID, reasons.NO_CODE, coarse_reason))
+    c0, c1 = spans.column_span((okL | okR).any(axis=0), 2)
+    cols = slice(c0, c1)
+    disparity = np.full((h, w), np.nan, np.float32)
+    cost = np.full((h, w), np.nan, np.float32)
+    reason = np.array(coarse_reason, dtype=np.uint8)
+    disparity[:, cols], cost[:, cols], reason[:, cols] = _precise_span(
+        {k: v[:, cols] for k, v in left.items()}, {k: v[:, cols] for k, v in right.items()},
+        okL[:, cols], okR[:, cols], coarse_disp[:, cols], coarse_reason[:, cols], *settings)
+    return disparity, cost, reason
+
+
+def _precise_span(left, right, okL, okR, coarse_disp, coarse_reason, sign, min_disp, max_disp,
+                  lr_tol_px, row_tol, max_step, continuity_tol_px):
+    """:func:`_precise_rows` on its columns (``okL``, ``okR``: the cameras' valid pixels)."""
     h, w = coarse_disp.shape
     has_rows = row_tol is not None
     uL = sign * np.asarray(left["col_coord"], dtype=np.float64).ravel()
     uR = sign * np.asarray(right["col_coord"], dtype=np.float64).ravel()
-    okL = valid_mask(left).ravel()
-    okR = valid_mask(right).ravel()
-    if not (okL.any() and okR.any()):
-        return (np.full((h, w), np.nan, np.float32), np.full((h, w), np.nan, np.float32),
-                np.where(coarse_reason == reasons.VALID, reasons.NO_CODE, coarse_reason))
+    okL, okR = okL.ravel(), okR.ravel()
     # one key span for both cameras: segment * span + (u - umin) sorts by segment, then u
     umin = min(np.fmin.reduce(uL), np.fmin.reduce(uR))
     span = max(np.fmax.reduce(uL), np.fmax.reduce(uR)) - umin + 1.0
