@@ -589,6 +589,52 @@ def test_a_stripe_that_hides_a_depth_edge_gets_no_coordinate(monkeypatch):
     np.testing.assert_allclose(got[0, rest], u[rest], atol=2e-4)
 
 
+def _line_through(u, edges):
+    """One line seeing projector column ``u`` (increasing) through stripes with boundaries
+    ``edges``; each Gray bit's signal linear in u within 2 projector px of its boundaries."""
+    trans = transition_bits(edges.size - 1)
+    s = (np.searchsorted(edges, u, side="right") - 1).astype(np.int16)[None, :]
+
+    def signal(li, pi, bit):
+        m = s[0, pi].astype(np.int64)
+        value = (gray_encode(m) >> bit) & 1
+        k = np.where(trans[np.clip(m - 1, 0, trans.size - 1)] == bit, m, m + 1)
+        return ((2 * value - 1) * np.minimum(np.abs(u[pi] - edges[k]) / 2.0, 1.0)).astype(np.float32)
+    return s, trans, signal
+
+
+def test_a_step_that_hides_a_seventh_of_a_wide_stripe_is_found(monkeypatch):
+    # stripes 6 projector px wide seen over 24 camera px; a step inside one hides 0.9 of its
+    # projector px (3.6 camera px): its run is 0.85 of its neighbours', and the line through
+    # it misses by up to half the step
+    x = np.arange(160, dtype=np.float64)
+    u = 3.0 + 0.25 * x + np.where(x >= 70, 0.9, 0.0)
+    edges = np.arange(0, 61, 6.0)
+    s, trans, signal = _line_through(u, edges)
+    got, _ = line_coords(s, edges, trans, signal, linearize=False)
+    import slscan._decode_edges as edges_module
+    monkeypatch.setattr(edges_module, "_spans_a_depth_edge", lambda seg_ok, *a: np.zeros(seg_ok.size, bool))
+    chord, _ = line_coords(s, edges, trans, signal, linearize=False)
+    hidden = s[0] == s[0, 70]
+    assert np.abs(chord[0, hidden] - u[hidden]).max() > 0.4
+    assert np.isnan(got[0, hidden]).all()
+    rest = np.isfinite(chord[0]) & ~hidden
+    np.testing.assert_array_equal(got[0, rest], chord[0, rest])
+
+
+def test_stripes_of_unequal_projector_widths_are_not_taken_for_steps():
+    # a projector draws stripes a whole number of its pixels wide: 6.67 px stripes are 6 or
+    # 7 px, so neighbours' camera widths alternate by a seventh on a plane; none is cut
+    x = np.arange(200, dtype=np.float64)
+    u = 2.0 + 0.4 * x
+    edges = np.floor(np.arange(14) * 20.0 / 3.0)
+    s, trans, signal = _line_through(u, edges)
+    got, _ = line_coords(s, edges, trans, signal, linearize=False)
+    inner = (s[0] > 0) & (s[0] < s[0].max())          # stripes with both boundaries
+    assert np.isfinite(got[0, inner]).all()
+    np.testing.assert_allclose(got[0, inner], u[inner], atol=1e-3)
+
+
 def test_a_stripe_broken_by_a_mixed_pixel_gets_no_coordinate(monkeypatch):
     # a narrow side face (a ledge seen at a grazing angle) inside one stripe, its two edges
     # mixed pixels (no index): the stripe's run holds three faces, which no line follows

@@ -227,7 +227,7 @@ def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linea
     same_next[:-1] = li[1:] == li[:-1]
     nxt = np.minimum(np.arange(k_count) + 1, k_count - 1)
     seg_ok = same_next & (sr == sl[nxt]) & (ec != ec[nxt]) & (xc[nxt] > xc)
-    seg_ok &= ~_spans_a_depth_edge(seg_ok, xc, min_extrapolation_stripe_px, x_noise)
+    seg_ok &= ~_spans_a_depth_edge(seg_ok, xc, uc, min_extrapolation_stripe_px, x_noise)
     seg_ok &= ~_broken_runs(s, li, pi, seg_ok, nxt)
     with np.errstate(divide="ignore", invalid="ignore"):
         slope = np.where(seg_ok, (uc[nxt] - uc) / (xc[nxt] - xc), np.nan)
@@ -292,30 +292,43 @@ def _broken_runs(s, li, pi, seg_ok, nxt) -> np.ndarray:
     return inside > 0
 
 
-def _spans_a_depth_edge(seg_ok, xc, min_width: float, x_noise=None) -> np.ndarray:
-    """Stripes (by first crossing) much narrower than both whole stripes beside them.
+def _spans_a_depth_edge(seg_ok, xc, uc, min_width: float, x_noise=None) -> np.ndarray:
+    """Stripes (by first crossing) whose run is narrower than both whole stripes beside it,
+    for their projector width.
 
     A depth edge inside a stripe hides part of it: the camera sees the near surface's
     crossing on one side and the far surface's on the other, and the line between them
     belongs to neither (on the simulated bracket these runs held nearly every coordinate off
-    by more than 0.5 projector px). Widths change gradually over a surface, and at a fold
-    between two faces the stripe across it is as wide as one of them or in between; a stripe
-    under half the width of both neighbours (each at least ``min_width`` camera px wide, and
-    the shortfall beyond 2 sigmas of the crossings' noise) has lost part of itself.
+    by more than 0.5 projector px). What a stripe's run shows is its camera px per projector
+    px (its width over its stripe's projector width: a projector draws stripes a whole number
+    of its pixels wide, so neighbours' widths alternate where its stripes are not). That
+    changes gradually over a surface, and at a fold between two faces the stripe across it
+    lies between the two faces' values. A run under ``_HIDDEN_SHARE`` of both neighbours'
+    (each at least ``min_width`` camera px wide, and the camera px it lacks beyond 2 sigmas
+    of the crossings' noise) has lost part of itself. With wide stripes a step may hide only
+    a tenth of one (the simulated bracket with 5-bit codes, ~20 camera px a stripe: its runs
+    over a step held 0.8-0.9 of their neighbours' widths); on the simulated vessel, at
+    1280 x 960 and with 5-bit codes, no run falls under 0.9 of both neighbours'.
     """
     k, prev, nxt, nxt2 = _around(xc.size)
     w = np.where(seg_ok, xc[nxt] - xc, np.nan)                  # NaN: no whole stripe
-    w_prev = np.where(k > 0, w[prev], np.nan)
-    w_next = np.where(k < xc.size - 1, w[nxt], np.nan)
-    beside = np.minimum(w_prev, w_next)                         # NaN unless both are whole
+    du = np.abs(uc[nxt] - uc)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rho = w / du                                            # camera px per projector px
+    rho_prev = np.where(k > 0, rho[prev], np.nan)
+    rho_next = np.where(k < xc.size - 1, rho[nxt], np.nan)
+    beside = np.minimum(rho_prev, rho_next)                     # NaN unless both are whole
+    w_beside = np.minimum(np.where(k > 0, w[prev], np.nan), np.where(k < xc.size - 1, w[nxt], np.nan))
     with np.errstate(invalid="ignore"):
-        short = (w < 0.5 * beside) & (beside >= max(min_width, 1.0))
+        lost = (beside - rho) * du                              # camera px
+        short = (rho < _HIDDEN_SHARE * beside) & (w_beside >= max(min_width, 1.0))
         if x_noise is not None:
             noise = np.hypot(x_noise, x_noise[nxt]) + np.hypot(x_noise[prev], x_noise[nxt2])
-            short &= beside - w > _BEND_SIGMAS * noise
+            short &= lost > _BEND_SIGMAS * noise
     return short
 
 
+_HIDDEN_SHARE = 0.9  # see _spans_a_depth_edge
 _BEND_SIGMAS = 2.0   # a stripe's bend is followed where it exceeds this many of its noise sigmas
 
 

@@ -27,9 +27,9 @@ around them (shadow or depth edges) are not used, and pixels whose ``W - B`` dif
 more than ``max_amplitude_step`` from a neighbour along the axis, and by more than the
 noise makes it differ (``n_sigma`` times 2 sigma), (mixed pixels at depth and shading
 edges) get no coordinate (their index stays), nor do the stripes whose run between their
-two crossings holds such a pixel (it may span two faces) or is under half the width of
-both whole stripes beside it (a depth edge hides part of it: its crossings lie on two
-surfaces). A stripe with only one located boundary
+two crossings holds such a pixel (it may span two faces) or has under 0.9 of the camera
+px per projector px of both whole stripes beside it (a depth edge hides part of it: its
+crossings lie on two surfaces). A stripe with only one located boundary
 (cut by a silhouette, a shadow, a mixed pixel or a rejected crossing) gets, with
 ``extrapolate`` (the default), the parabola through that boundary and the two beyond it:
 over the stripe's own run of pixels (up to its first other pixel), within
