@@ -86,7 +86,11 @@ pose's extra time is not the first touch of memory (a second pass in the same pr
 heap already grown, is no faster) but the work two poses or more share or overlap: a lone
 pose's serial parts (decode's frames read and maps written, triangulate's PLY written, ~0.27 s
 for 98 MB into fresh page cache) leave a core idle, and each camera's lookup, calibrate's check
-and each stage's setting-up are paid by one pose.
+and each stage's setting-up are paid by one pose. Then: decode's per-pixel pass and its
+coordinates, and match_fine, worked over the whole width of every band, though the vessel
+leaves ~60 % of a 256-row band dark (now over the columns from a band's first to its last
+pixel with data, slscan.spans, the same bytes: one paper-size camera's decode ~1.15-1.44 ->
+~1.0 CPU s).
 
 Usage: python bench/pipeline.py [--poses 1 2 4 8] [--width 3856 --height 2764] [--repeat 3]
 Writes bench/out/pipeline.json.

@@ -19,7 +19,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from . import reasons
+from . import reasons, spans
 
 _RECT_KEYS = ("R1", "R2", "P1", "P2", "Q")
 
@@ -401,10 +401,10 @@ class _Sampler:
         outs = [np.full(self.shape, np.nan, np.float32) for _ in planes]
         for r0 in range(0, self.shape[0], _BAND_ROWS):
             r1 = min(r0 + _BAND_ROWS, self.shape[0])
-            used = np.flatnonzero(any_ok[r0:r1].any(axis=0))
-            if not used.size:
+            span = spans.column_span(any_ok[r0:r1].any(axis=0))
+            if span is None:
                 continue
-            c0, c1 = int(used[0]), int(used[-1]) + 1
+            c0, c1 = span
             corners, weights = self._parts(r0, r1, c0, c1)
             for plane, out in zip(planes, outs):
                 band = np.zeros((r1 - r0, c1 - c0), np.float32)

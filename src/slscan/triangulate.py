@@ -5,6 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from . import spans
+
 
 def disparity_to_points(disparity, Q, R1) -> np.ndarray:
     """Reproject a rectified disparity map to 3D points.
@@ -146,10 +148,10 @@ def point_normals(points) -> np.ndarray:
         # so the span gives the same bytes as the whole width, for a fraction of the work
         # where the part does not fill the view.
         empty = np.isnan(block[..., 0]) & np.isnan(block[..., 1]) & np.isnan(block[..., 2])
-        cols = np.flatnonzero(~empty.all(axis=0))
+        span = spans.column_span(~empty.all(axis=0))
         out[r0:r1] = np.nan
-        if cols.size:
-            c0, c1 = cols[0], cols[-1] + 1
+        if span is not None:
+            c0, c1 = span
             out[r0:r1, c0:c1] = _normals(block[:, c0:c1])[r0 - lo:r1 - lo]
     return out
 
