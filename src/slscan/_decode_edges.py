@@ -151,7 +151,6 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
 _SPAN_MARGIN = 3   # pixels: a crossing's tests read pi - 1 .. pi + 2
 
 
-
 def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linearize,
                  amplitude, signal_noise, plateau_sigmas, max_amplitude_change, max_jump,
                  max_extrapolation_px, max_extrapolation_curvature, max_extrapolation_reach,

@@ -113,8 +113,7 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 
-from . import reasons
-from . import spans
+from . import reasons, spans
 from ._decode_edges import flat_index, line_coords, take_at, transition_bits
 from .patterns import PatternSet, gray_decode, stripe_edges
 
@@ -680,9 +679,9 @@ def _decode_rows(ctx: _Context, a0, a1):
     # W - B, a difference of two frames, has noise sqrt(2) sigma, and two neighbours' differ
     # by sqrt(2) times that: a step within n_sigma of 2 sigma is no edge (over the whole band)
     step_floor = dn(2.0 * p["n_sigma"] * sigma) if p["max_amplitude_step"] is not None else None
-    # A shadow pixel's code is not read: every test below is reason-free only off shadow, so
-    # the codes are worked out over the columns that hold lit pixels (on a part before a
-    # dark background, ~40 % of a band). Margin: the 3 x 3 neighbour test.
+    # A shadow pixel keeps SHADOW whatever its bits read, so the codes are worked out over
+    # the columns from the band's first to its last lit pixel only (on a part before a dark
+    # background, ~40 % of a band); the margin holds what the 3 x 3 neighbour test reads.
     span = spans.column_span(cv2.reduce(dark, 0, cv2.REDUCE_MIN).ravel() == 0, 2)
     if span is None:
         none = {ax: np.full(amp.shape, -1, np.int16) for ax in plan.axes}
