@@ -853,12 +853,18 @@ def test_working_on_the_lit_columns_only_changes_nothing(wide_stripe_scenes, pap
         return span
     scenes = [(sc["frames"], sc["pset"]) for sc in wide_stripe_scenes.values()]
     scenes.append((paper_view["frames"], PAPER))
+    # and a view whose first band of rows (and its halo) is all shadow
+    dark = wide_stripe_scenes["vessel"]["frames"].copy()
+    black = wide_stripe_scenes["vessel"]["pset"].sequence.index("black")
+    dark[:, :300] = dark[black, :300]
+    scenes.append((dark, wide_stripe_scenes["vessel"]["pset"]))
     monkeypatch.setattr(slscan.spans, "column_span", record)
     cropped = [decode(f, p) for f, p in scenes]
     # the parts stand before a dark background: most bands are worked on in part
     assert sum(s is not None and s[1] - s[0] < 0.8 * n for s, n in seen) > 0.5 * len(seen)
-    monkeypatch.setattr(slscan.spans, "column_span",
-                        lambda hit, margin=0: (0, hit.size) if hit.any() else None)
+    assert any(s is None for s, n in seen)               # and some bands have nothing lit
+    # the whole width even where a band has nothing lit: its shortcut is checked too
+    monkeypatch.setattr(slscan.spans, "column_span", lambda hit, margin=0: (0, hit.size))
     for (f, p), got in zip(scenes, cropped):
         whole = decode(f, p)
         for k, v in whole.items():
