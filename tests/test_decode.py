@@ -414,28 +414,34 @@ def test_default_extrapolation_where_stripes_are_wide(paper_view, paper_decoded)
     assert paper_decoded["quality"]["x"]["extrapolated_fraction_of_valid"] < 0.005
 
 
-def _cut_line(cut_at: int, slope: float = 0.7, u0: float = 10.3, n: int = 60, period: float = 6.0,
-              u=None):
-    """One line seeing ``u = u0 + slope x`` (projector px; or the given ``u``, increasing)
-    through stripes ``period`` projector px wide, cut (s = -1: a shadow) from ``cut_at`` on.
-    Each Gray bit's signal is linear in u within 2 projector px of the boundaries where it
-    changes, so that the crossings (without ``linearize``) are exact where u is linear."""
-    n_stripes = 16
-    edges = np.arange(n_stripes + 1) * period
-    trans = transition_bits(n_stripes)
-    if u is None:
-        u = u0 + slope * np.arange(n, dtype=np.float64)
-    s = np.floor(u / period).astype(np.int16)[None, :]
-    s[0, cut_at:] = -1
+def _line_through(u, edges):
+    """One line seeing projector column ``u`` (increasing) through stripes with boundaries
+    ``edges``: (s, transition bits, signal). Each Gray bit's signal is linear in u within 2
+    projector px of the boundaries where it changes, so that the crossings (without
+    ``linearize``) are exact where u is linear."""
+    trans = transition_bits(edges.size - 1)
+
+    def stripe(x):
+        return np.searchsorted(edges, x, side="right") - 1
 
     def signal(li, pi, bit):
-        m = np.floor(u[pi] / period).astype(np.int64)
+        m = stripe(u[pi]).astype(np.int64)
         value = (gray_encode(m) >> bit) & 1
         # the boundary of the pixel's own stripe where ``bit`` changes: its lower or upper
         k = np.where(trans[np.clip(m - 1, 0, trans.size - 1)] == bit, m, m + 1)
-        d = np.abs(u[pi] - edges[k])
-        return ((2 * value - 1) * np.minimum(d / 2.0, 1.0)).astype(np.float32)
+        return ((2 * value - 1) * np.minimum(np.abs(u[pi] - edges[k]) / 2.0, 1.0)).astype(np.float32)
+    return stripe(u).astype(np.int16)[None, :], trans, signal
 
+
+def _cut_line(cut_at: int, slope: float = 0.7, u0: float = 10.3, n: int = 60, period: float = 6.0,
+              u=None):
+    """:func:`_line_through` ``u = u0 + slope x`` (projector px; or the given ``u``) with
+    stripes ``period`` projector px wide, cut (s = -1: a shadow) from ``cut_at`` on."""
+    edges = np.arange(17) * period
+    if u is None:
+        u = u0 + slope * np.arange(n, dtype=np.float64)
+    s, trans, signal = _line_through(u, edges)
+    s[0, cut_at:] = -1
     return s, edges, trans, signal, u
 
 
@@ -587,20 +593,6 @@ def test_a_stripe_that_hides_a_depth_edge_gets_no_coordinate(monkeypatch):
     rest = np.isfinite(chord[0]) & ~hidden
     np.testing.assert_array_equal(got[0, rest], chord[0, rest])
     np.testing.assert_allclose(got[0, rest], u[rest], atol=2e-4)
-
-
-def _line_through(u, edges):
-    """One line seeing projector column ``u`` (increasing) through stripes with boundaries
-    ``edges``; each Gray bit's signal linear in u within 2 projector px of its boundaries."""
-    trans = transition_bits(edges.size - 1)
-    s = (np.searchsorted(edges, u, side="right") - 1).astype(np.int16)[None, :]
-
-    def signal(li, pi, bit):
-        m = s[0, pi].astype(np.int64)
-        value = (gray_encode(m) >> bit) & 1
-        k = np.where(trans[np.clip(m - 1, 0, trans.size - 1)] == bit, m, m + 1)
-        return ((2 * value - 1) * np.minimum(np.abs(u[pi] - edges[k]) / 2.0, 1.0)).astype(np.float32)
-    return s, trans, signal
 
 
 def test_a_step_that_hides_a_seventh_of_a_wide_stripe_is_found(monkeypatch):

@@ -314,16 +314,15 @@ def _spans_a_depth_edge(seg_ok, xc, uc, min_width: float, x_noise=None) -> np.nd
     du = np.abs(uc[nxt] - uc)
     with np.errstate(invalid="ignore", divide="ignore"):
         rho = w / du                                            # camera px per projector px
-    rho_prev = np.where(k > 0, rho[prev], np.nan)
-    rho_next = np.where(k < xc.size - 1, rho[nxt], np.nan)
-    beside = np.minimum(rho_prev, rho_next)                     # NaN unless both are whole
-    w_beside = np.minimum(np.where(k > 0, w[prev], np.nan), np.where(k < xc.size - 1, w[nxt], np.nan))
+
+    def beside(a):                          # the smaller of both neighbours'; NaN unless both are whole
+        return np.minimum(np.where(k > 0, a[prev], np.nan), np.where(k < xc.size - 1, a[nxt], np.nan))
+    rho_beside = beside(rho)
     with np.errstate(invalid="ignore"):
-        lost = (beside - rho) * du                              # camera px
-        short = (rho < _HIDDEN_SHARE * beside) & (w_beside >= max(min_width, 1.0))
+        short = (rho < _HIDDEN_SHARE * rho_beside) & (beside(w) >= max(min_width, 1.0))
         if x_noise is not None:
             noise = np.hypot(x_noise, x_noise[nxt]) + np.hypot(x_noise[prev], x_noise[nxt2])
-            short &= lost > _BEND_SIGMAS * noise
+            short &= (rho_beside - rho) * du > _BEND_SIGMAS * noise    # the camera px it lacks
     return short
 
 
