@@ -6,8 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from slscan.calibrate import (blurred_views, board_points, calibrate_from_corners,
-                              calibrate_stereo, detect_board, field_coverage, outlier_views)
+from slscan import calibrate as calibrate_module
+from slscan.calibrate import (_relocate_misplaced, _to_gray8, blurred_views, board_points,
+                              calibrate_from_corners, calibrate_stereo, corner_offsets,
+                              detect_board, field_coverage, misplaced_corners, outlier_views)
 from slscan.errors import SlscanError
 
 INNER = (9, 6)
@@ -185,6 +187,24 @@ def test_blur_and_outlier_rules_come_from_the_distribution():
     assert outlier_views({"a": 0.05, "b": 0.09, "c": 0.07}) == {}
 
 
+def test_a_misplaced_corner_stands_out_of_its_grid_neighbours():
+    _, left, right = _corners(12)
+    # tilted up to 40 deg, with the lens's distortion: no good corner is misplaced
+    for views in (left, right):
+        for pts in views.values():
+            offset, _ = corner_offsets(pts, INNER)
+            assert misplaced_corners(offset).size == 0, float(offset.max())
+            assert np.median(offset) < 0.15
+    pts = left["v3"].copy()
+    truth = pts.copy()
+    for i, shift in ((0, (0.0, 4.0)), (31, (-3.0, 2.0)), (53, (2.5, 0.0))):   # a corner, inside, the end
+        pts[i] += shift
+        offset, predicted = corner_offsets(pts, INNER)
+        assert list(misplaced_corners(offset)) == [i]
+        assert np.abs(predicted[i] - truth[i]).max() < 0.6     # a start well inside the window
+        pts[i] = truth[i]
+
+
 # -- detection on rendered boards -----------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -218,6 +238,49 @@ def test_detect_board_subpixel(rendered):
         assert err < 0.3, (name, err)
         assert 0.5 < width < 3.0
     assert detect_board(np.full((360, 480), 128, np.uint8), INNER) == (None, pytest.approx(np.nan, nan_ok=True))
+
+
+def test_a_corner_on_a_squares_edge_is_located_again(rendered, caplog):
+    image = rendered["left"]["p0"]
+    corners, _ = detect_board(image, INNER)
+    truth = rendered["truth"]["p0"]
+    if np.abs(corners - truth).max() > np.abs(corners[::-1] - truth).max():
+        truth = truth[::-1]
+    gray = _to_gray8(image)
+    # the detector's failure: a corner half-way along the edge to its neighbour, where the
+    # saddle refinement alone does not move it off the edge
+    i = 22
+    bad = corners.copy()
+    bad[i] = (corners[i] + corners[i + 1]) / 2
+    win = 5
+    stuck = cv2.cornerSubPix(gray, bad[i].reshape(1, 1, 2).copy(), (win, win), (-1, -1),
+                             (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-5)).ravel()
+    assert np.abs(stuck - truth[i]).max() > 3
+    with caplog.at_level(logging.INFO, logger="slscan.calibrate"):
+        fixed = _relocate_misplaced(gray, bad, INNER, win)
+    assert np.abs(fixed[i] - truth[i]).max() < 0.3
+    np.testing.assert_array_equal(np.delete(fixed, i, 0), np.delete(bad, i, 0))
+    assert "board corner (col 4, row 2) was" in caplog.text
+
+
+def test_a_view_with_a_corner_not_located_is_left_out_and_named(rendered, monkeypatch, caplog):
+    found = calibrate_module.detect_board
+
+    def detect(image, inner):                     # as if relocation had failed in one view
+        pts, width = found(image, inner)
+        if image is rendered["right"]["p2"]:
+            pts = pts.copy()
+            pts[10] += (6.0, 0.0)
+        return pts, width
+
+    monkeypatch.setattr(calibrate_module, "detect_board", detect)
+    with caplog.at_level(logging.WARNING):
+        out = calibrate_stereo(rendered["left"], rendered["right"], INNER, SQUARE)
+    rec = [r for r in out["per_view"] if r["camera"] == "right" and r["name"] == "p2"]
+    assert rec[0]["used"] is False
+    assert rec[0]["reason"].startswith("corner (col 1, row 1) not located: 6.")
+    assert "calib/right/p2: corner (col 1, row 1) not located" in caplog.text
+    assert "right/p2" in out["left_out"]
 
 
 def test_calibrate_stereo_reports_every_view(rendered, caplog):

@@ -4,7 +4,9 @@ The pipeline is the one OpenCV's stereo samples follow, with the checks a metrol
 needs around it:
 
 1. find the board in every view (:func:`detect_board`: the sector-based detector, the
-   classic one as fallback, corners refined by ``cornerSubPix``) and measure how sharp it is;
+   classic one as fallback, corners refined by ``cornerSubPix``, a corner far from where
+   its grid neighbours put it refined again from there) and measure how sharp it is; a
+   view with a corner still misplaced is left out;
 2. leave out views whose board edges are much wider than the camera's other views
    (:func:`blurred_views`), and say so;
 3. intrinsics of each camera from all its views, paired or not (``cv2.calibrateCamera``),
@@ -45,7 +47,17 @@ MAX_PRINCIPAL_POINT_STD_PX = 1.0
 #: ... and a focal length known to worse than this share of itself
 MAX_FOCAL_STD_SHARE = 1e-3
 
+#: a corner is misplaced (:func:`misplaced_corners`) when it lies more than this many times
+#: the view's median distance from where its grid neighbours put it, and more than
+#: CORNER_MIN_PX: a detector's failure puts a corner on a square's edge, pixels away, while
+#: the good corners differ by their noise and the distortion's curvature (median
+#: ~0.1 px, the largest ~0.3 px in the simulated 800 x 600 views). Within a pixel the
+#: per-view error check decides.
+CORNER_FACTOR = 10.0
+CORNER_MIN_PX = 1.0
+
 _CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-10)
+_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-5)
 # a quick pass first; the exhaustive, accurate pass only for views the quick one misses
 _SB_PASSES = (cv2.CALIB_CB_NORMALIZE_IMAGE,
               cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE)
@@ -131,11 +143,86 @@ def detect_board(image: np.ndarray, inner_corners) -> tuple:
     corners = np.asarray(corners, np.float32).reshape(-1, 1, 2)
     square = _min_corner_spacing(corners.reshape(-1, 2), size)
     win = int(np.clip(square / 3, 2, 15))
-    corners = cv2.cornerSubPix(gray, corners, (win, win), (-1, -1),
-                               (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-5))
-    corners = corners.reshape(-1, 2).astype(np.float32)
+    corners = cv2.cornerSubPix(gray, corners, (win, win), (-1, -1), _SUBPIX_CRITERIA)
+    corners = _relocate_misplaced(gray, corners.reshape(-1, 2).astype(np.float32), size, win)
     sharp = cv2.estimateChessboardSharpness(gray, size, corners.reshape(-1, 1, 2))
     return corners, float(sharp[0][0])
+
+
+def corner_offsets(corners: np.ndarray, inner_corners) -> tuple:
+    """How far each corner lies from where its grid neighbours put it.
+
+    A homography from the board grid to the corners takes the perspective; what it leaves
+    (lens distortion, noise) changes smoothly from corner to corner, so each corner's
+    residual is compared with the median residual of its up to 8 grid neighbours. A corner
+    the detector placed on a square's edge or on another saddle stands out by pixels; the
+    others by the noise and the distortion's curvature over one square (~0.1-0.3 px).
+
+    Parameters
+    ----------
+    corners : (cols * rows, 2) float
+        Corners in px, in :func:`board_points` order.
+    inner_corners : (cols, rows)
+
+    Returns
+    -------
+    offset : (cols * rows,) float64
+        px.
+    predicted : (cols * rows, 2) float64
+        Where the neighbours put each corner, px.
+    """
+    cols, rows = _board_size(inner_corners)
+    grid = np.mgrid[0:cols, 0:rows].T.reshape(-1, 1, 2).astype(np.float64)
+    pts = np.asarray(corners, np.float64).reshape(-1, 2)
+    # least squares, not RANSAC: deterministic, and the neighbours' median below takes out
+    # the smooth pull of a misplaced corner on the fit
+    H, _ = cv2.findHomography(grid, pts, 0)
+    if H is None:
+        return np.zeros(len(pts)), pts.copy()
+    fit = cv2.perspectiveTransform(grid, H).reshape(rows, cols, 2)
+    res = pts.reshape(rows, cols, 2) - fit
+    pad = np.pad(res, ((1, 1), (1, 1), (0, 0)), constant_values=np.nan)
+    around = np.stack([pad[1 + dy:1 + dy + rows, 1 + dx:1 + dx + cols]
+                       for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx])
+    local = np.nanmedian(around, axis=0)
+    offset = np.linalg.norm(res - local, axis=2).ravel()
+    return offset, (fit + local).reshape(-1, 2)
+
+
+def misplaced_corners(offset: np.ndarray) -> np.ndarray:
+    """Indices of the corners whose :func:`corner_offsets` offset is far above the view's
+    others: more than :data:`CORNER_FACTOR` times their median and more than
+    :data:`CORNER_MIN_PX`."""
+    offset = np.asarray(offset, np.float64)
+    limit = max(CORNER_FACTOR * float(np.median(offset)), CORNER_MIN_PX)
+    return np.flatnonzero(offset > limit)
+
+
+def _relocate_misplaced(gray, corners, size, win) -> np.ndarray:
+    """Refine each misplaced corner again from where its neighbours put it.
+
+    The sector-based detector now and then returns a corner on a square's edge, ~10 px
+    from the X-corner; the saddle refinement cannot move it along the edge. Started from
+    the neighbours' prediction it finds the X-corner. A corner that still stands out is
+    left as is: the view's own check (:func:`calibrate_stereo`) leaves the view out.
+    """
+    offset, predicted = corner_offsets(corners, size)
+    bad = misplaced_corners(offset)
+    if bad.size == 0:
+        return corners
+    start = predicted[bad].astype(np.float32).reshape(-1, 1, 2)
+    moved = cv2.cornerSubPix(gray, start, (win, win), (-1, -1), _SUBPIX_CRITERIA).reshape(-1, 2)
+    out = corners.copy()
+    out[bad] = moved
+    after, _ = corner_offsets(out, size)
+    fixed = bad[np.isin(bad, misplaced_corners(after), invert=True)]
+    result = corners.copy()
+    result[fixed] = out[fixed]
+    cols = size[0]
+    for i in fixed:
+        log.info("board corner (col %d, row %d) was %.1f px off its grid neighbours; "
+                 "located again, now %.2f px", i % cols, i // cols, offset[i], after[i])
+    return result
 
 
 def _saddle_scores(gray: np.ndarray, H: np.ndarray, grid_pts: np.ndarray) -> np.ndarray:
@@ -281,6 +368,15 @@ def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_
                 rec["reason"] = "board not found"
                 log.warning("calib/%s/%s: no %d x %d checkerboard found; view left out",
                             camera, name, *_board_size(inner_corners))
+                continue
+            offset, _ = corner_offsets(pts, inner_corners)
+            bad = misplaced_corners(offset)
+            if bad.size:
+                i = int(bad[np.argmax(offset[bad])])
+                cols = _board_size(inner_corners)[0]
+                rec["reason"] = (f"corner (col {i % cols}, row {i // cols}) not located: "
+                                 f"{offset[i]:.1f} px off its grid neighbours")
+                log.warning("calib/%s/%s: %s; view left out", camera, name, rec["reason"])
                 continue
             corners[camera][name] = pts
             widths[name] = width
