@@ -8,6 +8,9 @@ measured against the ground-truth mesh of its pose (left camera frame):
 * coverage: share of the true surface that both cameras and the projector see with a
   measured point within 0.5 mm, or 0.75 point spacings where the scan samples coarser
   (``slscan.evaluate.COVERAGE_SPACINGS``; at this size 0.5 mm holds) (target >= 95 %);
+* completeness: share of that surface (left camera pixels) that a measured point projects
+  to within 1 px, however far off the point is (``slscan.evaluate.truth_completeness``):
+  the coverage counts a biased point as a hole, this does not;
 * filled points, reported separately: RMS and share of all points.
 
 Usage: python bench/accuracy.py [--width W --height H --poses N] [--scenes ...]
@@ -35,6 +38,7 @@ def cloud_figures(results, archive) -> dict:
     truth = zarr.open_group(str(archive) + ".truth/truth.zarr", mode="r")
     truth_dir = archive.parent / (archive.name + ".truth")
     per_pose, all_meas, all_fill, cov, n_gt, n_pts, n_filled = {}, [], [], 0.0, 0, 0, 0
+    complete, n_seen = 0.0, 0
     for i, pose in enumerate(zarr.open_group(str(results / "work" / "ingest.zarr"), mode="r").attrs["poses"]):
         c = read_ply(results / "clouds" / f"{pose}.ply")
         pts = np.column_stack([c["x"], c["y"], c["z"]])
@@ -43,6 +47,9 @@ def cloud_figures(results, archive) -> dict:
         per_pose[pose] = acc
         cov += acc["coverage"] * acc["gt_points"]
         n_gt += acc["gt_points"]
+        if acc["completeness"] is not None:     # weighed by the pose's true surface pixels
+            complete += acc["completeness"] * acc["gt_points"]
+            n_seen += acc["gt_points"]
         n_pts += len(pts)
         n_filled += int(filled.sum())
         all_meas.append(acc["measured"]["rms_mm"] ** 2 * acc["measured"]["n"])
@@ -53,6 +60,7 @@ def cloud_figures(results, archive) -> dict:
     return {"measured_rms_mm": float(np.sqrt(sum(all_meas) / max(n_meas, 1))),
             "measured_p99_mm": float(max(a["measured"]["p99_mm"] for a in per_pose.values())),
             "coverage": cov / max(n_gt, 1),
+            "completeness": complete / n_seen if n_seen else None,
             "filled_rms_mm": float(np.sqrt(sum(all_fill) / n_fill)) if n_fill else None,
             "filled_share": n_filled / max(n_pts, 1), "points": n_pts, "per_pose": per_pose}
 
@@ -85,10 +93,11 @@ def main():
             f = cloud_figures(res, archive)
             out["results"][f"{scene}/{mode}"] = f
             rows.append([scene, mode, f["measured_rms_mm"], f["measured_p99_mm"], f["coverage"],
+                         f["completeness"] if f["completeness"] is not None else "-",
                          f["filled_rms_mm"] if f["filled_rms_mm"] is not None else "-", f["filled_share"], f["points"]])
     print(f"{a.width} x {a.height}, {a.poses} poses per scene"
           f"{' (' + ', '.join(a.set) + ')' if a.set else ''}: distance of every point to the true surface")
-    print(table(rows, ["scene", "mode", "measured RMS (mm)", "p99 (mm)", "coverage",
+    print(table(rows, ["scene", "mode", "measured RMS (mm)", "p99 (mm)", "coverage", "completeness",
                        "filled RMS (mm)", "filled share", "points"]))
     write_json("accuracy", out)
 

@@ -101,6 +101,44 @@ def truth_surface_points(truth, pose_index: int, step: int = 1) -> np.ndarray:
     return np.column_stack([ray[:, 0] * z, ray[:, 1] * z, z])
 
 
+def truth_completeness(points: np.ndarray, truth, pose_index: int) -> float | None:
+    """Share of the left camera's pixels on the true surface seen by both cameras and the
+    projector that a point of ``points`` projects to, within 1 px.
+
+    Unlike the coverage, it does not depend on how far the points are off: a point is
+    projected into the left camera along its own ray (the true K1, D1), and a depth error
+    moves it along that ray. The 1 px tolerance takes the rectified grid's sampling of the
+    raw one, a little finer or coarser, which leaves raw pixels with no point on an exact
+    scan.
+
+    Parameters
+    ----------
+    points : (N, 3) float, mm, left camera frame
+
+    Returns
+    -------
+    completeness : float in [0, 1], or None where the truth has no such pixel
+    """
+    depth = truth["depth"][pose_index]
+    seen = truth["left/lit"][pose_index] & truth["left/seen_by_right"][pose_index]
+    seen &= np.isfinite(depth)
+    if not seen.any():
+        return None
+    h, w = seen.shape
+    hit = np.zeros((h, w), np.uint8)
+    pts = np.asarray(points, np.float64)
+    pts = pts[np.isfinite(pts).all(axis=1) & (pts[:, 2] > 0)]
+    if len(pts):
+        K = np.asarray(truth.attrs["K1"], float)
+        D = np.asarray(truth.attrs["D1"], float)
+        uv = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, D)[0].reshape(-1, 2)
+        col, row = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+        inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        hit[row[inside], col[inside]] = 1
+        hit = cv2.dilate(hit, np.ones((3, 3), np.uint8))
+    return float(np.mean(hit[seen] > 0))
+
+
 def summary(d: np.ndarray) -> dict:
     """RMS, mean, median, 99th percentile and count of distances (mm)."""
     d = np.asarray(d, np.float64)
@@ -127,7 +165,10 @@ def pose_accuracy(points: np.ndarray, filled: np.ndarray, truth, truth_dir: Path
     dict with ``measured`` and ``filled`` distance summaries, ``filled_share`` (of all points),
     ``coverage`` (share of the GT surface seen by both cameras and the projector that has
     a measured point within ``coverage_mm``: :data:`COVERAGE_MM`, or
-    :data:`COVERAGE_SPACINGS` median point spacings where that is more).
+    :data:`COVERAGE_SPACINGS` median point spacings where that is more: a point farther
+    off than that leaves its surface uncovered), and ``completeness``
+    (:func:`truth_completeness` of the measured points: how much of that surface has a
+    point at all, however far off).
     """
     verts, tris = mesh if mesh is not None else read_mesh(truth_dir / "meshes" / f"{pose}.ply")
     d = distances_to_mesh(points, verts, tris)
@@ -138,7 +179,8 @@ def pose_accuracy(points: np.ndarray, filled: np.ndarray, truth, truth_dir: Path
     return {"measured": summary(d[~filled]), "filled": summary(d[filled]),
             "filled_share": float(filled.mean()) if len(filled) else 0.0,
             "coverage": float(np.mean(near <= radius)) if len(gt) else None,
-            "coverage_mm": float(radius), "gt_points": int(len(gt))}
+            "coverage_mm": float(radius), "gt_points": int(len(gt)),
+            "completeness": truth_completeness(measured, truth, pose_index)}
 
 
 def coverage_radius(points: np.ndarray) -> float:

@@ -263,14 +263,18 @@ def build_report(stores: dict, archive, out_dir: Path, results_dir: Path) -> Pat
     sections.append(("merged", "Merged model", _merge_section(st["merge"], st, out_dir, truth, meshes)))
     if truth is not None:
         rows = [[p, a["measured"]["rms_mm"], a["measured"]["p99_mm"], a["coverage"], a["coverage_mm"],
-                 a["filled"]["rms_mm"], a["filled_share"]] for p, a in accuracy.items() if a]
+                 a["completeness"], a["filled"]["rms_mm"], a["filled_share"]]
+                for p, a in accuracy.items() if a]
         sections.append(("truth", "Accuracy against ground truth",
                          "<p class=note>Distance of every point to the true surface (simulated archive); "
                          "coverage: share of the surface both cameras and the projector see with a "
                          "measured point within the radius (0.5 mm, or 0.75 point spacings where the "
-                         "scan samples coarser).</p>" +
+                         "scan samples coarser); completeness: share of that surface's left camera "
+                         "pixels that a measured point projects to (within 1 px), however far off "
+                         "the point is.</p>" +
                          table(["pose", "measured RMS (mm)", "measured p99 (mm)", "coverage",
-                                "coverage radius (mm)", "filled RMS (mm)", "filled share"], rows)))
+                                "coverage radius (mm)", "completeness", "filled RMS (mm)",
+                                "filled share"], rows)))
     sections.append(("timings", "Stage timings", _timings(results_dir / "benchmarks")))
     html_path = out_dir / "index.html"
     html_path.write_text(page(f"slscan report: {name}", sections))
