@@ -155,6 +155,22 @@ def test_low_contrast_and_out_of_range_and_outliers(paper_view):
     assert np.all(r[y - 1:y + 2, x - 2:x] == reasons.VALID)
 
 
+@pytest.mark.parametrize("inverses", [True, False])
+def test_the_noise_quoted_is_that_of_the_lit_pixels(inverses):
+    """Shot noise (sigma^2 = 0.5 + 0.04 level) on a view two thirds in shadow: the noise is
+    quoted at the lit pixels' median level, whichever pixels the estimator sampled."""
+    pset = make_pattern_set(inverses=inverses)
+    view = render_views(pset, H, W, noise_dn=0.0, shadow_box=(0, H, 0, 200), seed=3)
+    rng = np.random.default_rng(5)
+    f = view["frames"].astype(np.float64)
+    f = np.clip(np.rint(f + rng.standard_normal(f.shape) * np.sqrt(0.5 + 0.04 * f)), 0, 255)
+    q = decode(f.astype(np.uint8), pset)["quality"]
+    lit = view["lit"]
+    level = np.median((f[0] + f[1])[lit] / 2)            # white and black come first
+    assert q["noise_level_dn"] == pytest.approx(level, rel=0.05)
+    assert q["noise_dn"] == pytest.approx(np.sqrt(0.5 + 0.04 * level), rel=0.1)
+
+
 def test_no_inverses_is_flagged_lower_quality():
     pset = make_pattern_set(inverses=False)
     view = _view(pset)

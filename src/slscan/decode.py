@@ -181,7 +181,9 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
 
     and ``quality``: dict with ``x`` and ``y`` (each: ``mode`` -- "inverse",
     "threshold (no inverses: lower quality)", "mixed (...)" or "none (no row code)" -- and
-    statistics), ``noise_dn``, ``shadow_threshold_dn``, ``saturation_dn``, ``white``,
+    statistics), ``noise_dn`` and ``shadow_threshold_dn`` (one frame's noise and the shadow
+    threshold at ``noise_level_dn``, the median (W + B) / 2 of the pixels not in shadow, so
+    that they compare between pattern sets), ``saturation_dn``, ``white``,
     ``black`` (where they came from), ``notes`` (what was missing and what was done) and
     ``overexposed_fraction_of_lit`` (:func:`_overexposed_share`).
 
@@ -202,7 +204,6 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
         model = NoiseModel(float(p["noise"]) ** 2, 0.0, 0.0)
     else:
         model = _estimate_noise(frames, plan, sat)
-    noise = model.sigma(model.level)
     ctx = _Context(frames, plan, p, model, sat)
     ctx.tol, ctx.both_edges = _neighbour_tols(ctx)
 
@@ -219,8 +220,9 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
         out["coord_y"], counts["y"] = _coords_y(ctx, out)
 
     result = {"white": out["white"], "contrast": out["contrast"]}
-    quality = {"noise_dn": noise, "noise_model": model.as_dict(),
-               "shadow_threshold_dn": ctx.shadow_threshold(model.level), "saturation_dn": sat,
+    level = _lit_level(out, model.level)
+    quality = {"noise_dn": model.sigma(level), "noise_level_dn": level, "noise_model": model.as_dict(),
+               "shadow_threshold_dn": ctx.shadow_threshold(level), "saturation_dn": sat,
                "white": plan.white_source, "black": plan.black_source, "notes": list(plan.notes)}
     for ax, name, key in (("x", "col", "reason"), ("y", "row", "row_reason")):
         if ax not in plan.axes:       # only the row code can be missing
@@ -494,6 +496,21 @@ class NoiseModel:
 
 
 _QUANT_VAR = 1.0 / 12.0    # variance of rounding to integer DN
+
+
+def _lit_level(out: dict, fallback: float) -> float:
+    """Median (W + B) / 2 (DN) of the pixels not in shadow, on every 8th row; ``fallback``
+    where every pixel is in shadow.
+
+    The noise model's own level is the median of the pixels its estimator sampled: all
+    pixels with inverses, lit ones without, so the noise quoted there did not compare
+    between pattern sets (0.33 DN against 1.87 for the same camera).
+    """
+    lit = out["rx"][::8] != reasons.SHADOW
+    if not lit.any():
+        return float(fallback)
+    white = out["white"][::8][lit].astype(np.float64)
+    return float(np.median(white - out["contrast"][::8][lit] / 2.0))
 
 
 def _estimate_noise(frames: np.ndarray, plan: _Plan, sat: float) -> NoiseModel:
