@@ -36,13 +36,15 @@ FAILED_POSE_SHARE = 0.002
 OVEREXPOSED_SHARE = 0.05
 
 
-def pose_verdict(reason: np.ndarray, white: np.ndarray) -> tuple:
+def pose_verdict(reason_counts: dict, white: np.ndarray) -> tuple:
     """(failed, why) of one camera: a pose fails when almost nothing decodes.
 
+    ``reason_counts``: pixels per reason name (the decoder's ``quality["x"]["reason_counts"]``).
     Why is told from the white frame: mostly at the sensor's maximum is overexposure (every
     frame saturated reads as white = black, i.e. as a shadow), else a dark scene.
     """
-    valid = float(np.mean(reason == reasons.VALID))
+    valid_name = reasons.NAMES[reasons.VALID]
+    valid = reason_counts.get(valid_name, 0) / max(white.size, 1)
     if valid >= FAILED_POSE_SHARE:
         return False, None
     full = np.iinfo(white.dtype).max if white.dtype.kind in "ui" else float(np.nanmax(white))
@@ -51,8 +53,8 @@ def pose_verdict(reason: np.ndarray, white: np.ndarray) -> tuple:
     elif float(np.percentile(white, 99)) < 0.1 * full:
         hint = "all dark: projector off or not aimed at the part?"
     else:
-        codes, counts = np.unique(reason[reason != reasons.VALID], return_counts=True)
-        hint = reasons.NAMES.get(int(codes[np.argmax(counts)]), "?") if codes.size else "?"
+        others = {k: n for k, n in reason_counts.items() if k != valid_name and n}
+        hint = max(others, key=others.get) if others else "?"
     return True, f"{100 * valid:.2f}% of pixels decoded ({hint})"
 
 
@@ -67,9 +69,9 @@ def _decode_cameras(item, ingest, tmp_store, params):
         for name in MAPS:
             out[f"{cam}/{name}"][index] = res[name]
         out[f"{cam}/white"][index] = res["white"]
-        failed, why = pose_verdict(res["reason"], res["white"])
-        counts = np.bincount(res["reason"].ravel(), minlength=32)
-        by_reason = {reasons.NAMES.get(i, str(i)): int(c) for i, c in enumerate(counts) if c}
+        # the column code's reasons are the pixels' reasons: the decoder has counted them
+        by_reason = dict(res["quality"]["x"]["reason_counts"])
+        failed, why = pose_verdict(by_reason, res["white"])
         summaries.append({"failed": failed, "why": why, "quality": res.get("quality"),
                           "reason_counts": by_reason})
         del res      # before the next camera's frames: its memory serves them
