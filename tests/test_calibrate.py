@@ -257,17 +257,17 @@ def test_a_corner_on_a_squares_edge_is_located_again(rendered, caplog):
                              (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-5)).ravel()
     assert np.abs(stuck - truth[i]).max() > 3
     with caplog.at_level(logging.INFO, logger="slscan.calibrate"):
-        fixed = _relocate_misplaced(gray, bad, INNER, win)
+        fixed = _relocate_misplaced(gray, bad, INNER, win, "calib/left/p0")
     assert np.abs(fixed[i] - truth[i]).max() < 0.3
     np.testing.assert_array_equal(np.delete(fixed, i, 0), np.delete(bad, i, 0))
-    assert "board corner (col 4, row 2) was" in caplog.text
+    assert "calib/left/p0: board corner (col 4, row 2) was" in caplog.text
 
 
 def test_a_view_with_a_corner_not_located_is_left_out_and_named(rendered, monkeypatch, caplog):
     found = calibrate_module.detect_board
 
-    def detect(image, inner):                     # as if relocation had failed in one view
-        pts, width = found(image, inner)
+    def detect(image, inner, view):               # as if relocation had failed in one view
+        pts, width = found(image, inner, view)
         if image is rendered["right"]["p2"]:
             pts = pts.copy()
             pts[10] += (6.0, 0.0)

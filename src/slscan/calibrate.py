@@ -108,7 +108,7 @@ def _to_gray8(image: np.ndarray) -> np.ndarray:
     return img
 
 
-def detect_board(image: np.ndarray, inner_corners) -> tuple:
+def detect_board(image: np.ndarray, inner_corners, view: str = "board view") -> tuple:
     """Find the checkerboard's inner corners to sub-pixel accuracy.
 
     Parameters
@@ -116,6 +116,8 @@ def detect_board(image: np.ndarray, inner_corners) -> tuple:
     image : (H, W) or (H, W, 3) uint8 or uint16
         One board view.
     inner_corners : (cols, rows)
+    view : str
+        What the log calls the view (e.g. ``calib/left/view03``).
 
     Returns
     -------
@@ -144,7 +146,7 @@ def detect_board(image: np.ndarray, inner_corners) -> tuple:
     square = _min_corner_spacing(corners.reshape(-1, 2), size)
     win = int(np.clip(square / 3, 2, 15))
     corners = cv2.cornerSubPix(gray, corners, (win, win), (-1, -1), _SUBPIX_CRITERIA)
-    corners = _relocate_misplaced(gray, corners.reshape(-1, 2).astype(np.float32), size, win)
+    corners = _relocate_misplaced(gray, corners.reshape(-1, 2).astype(np.float32), size, win, view)
     sharp = cv2.estimateChessboardSharpness(gray, size, corners.reshape(-1, 1, 2))
     return corners, float(sharp[0][0])
 
@@ -198,7 +200,7 @@ def misplaced_corners(offset: np.ndarray) -> np.ndarray:
     return np.flatnonzero(offset > limit)
 
 
-def _relocate_misplaced(gray, corners, size, win) -> np.ndarray:
+def _relocate_misplaced(gray, corners, size, win, view: str) -> np.ndarray:
     """Refine each misplaced corner again from where its neighbours put it.
 
     The sector-based detector now and then returns a corner on a square's edge, ~10 px
@@ -220,8 +222,8 @@ def _relocate_misplaced(gray, corners, size, win) -> np.ndarray:
     result[fixed] = out[fixed]
     cols = size[0]
     for i in fixed:
-        log.info("board corner (col %d, row %d) was %.1f px off its grid neighbours; "
-                 "located again, now %.2f px", i % cols, i // cols, offset[i], after[i])
+        log.info("%s: board corner (col %d, row %d) was %.1f px off its grid neighbours; "
+                 "located again, now %.2f px", view, i % cols, i // cols, offset[i], after[i])
     return result
 
 
@@ -361,7 +363,7 @@ def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_
     for camera, views in (("left", left_views), ("right", right_views)):
         widths = {}
         for name, image in views.items():
-            pts, width = detect_board(image, inner_corners)
+            pts, width = detect_board(image, inner_corners, f"calib/{camera}/{name}")
             rec = {"name": str(name), "camera": camera, "rms_px": None, "used": False, "reason": None}
             records[camera, name] = rec
             if pts is None:
