@@ -1,7 +1,7 @@
 """Accuracy bench: every point of every pose against the true surface, precise vs paper mode.
 
-On simulated archives with noise (the paper's rig geometry, 1280 x 960 by default; vessel
-and bracket), the pipeline runs end to end in each mode and every per-pose PLY point is
+On simulated archives with noise (the paper's rig geometry, 1280 x 960 by default; vessel,
+bracket and welded T-joint), the pipeline runs end to end in each mode and every per-pose PLY point is
 measured against the ground-truth mesh of its pose (left camera frame):
 
 * measured points (not filled): RMS (target <= 0.10 mm precise) and 99th percentile;
@@ -70,7 +70,7 @@ def main():
     ap.add_argument("--width", type=int, default=1280)
     ap.add_argument("--height", type=int, default=960)
     ap.add_argument("--poses", type=int, default=2)
-    ap.add_argument("--scenes", nargs="+", default=["vessel", "bracket"])
+    ap.add_argument("--scenes", nargs="+", default=["vessel", "bracket", "tjoint"])
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
                     help="scene spec overrides (YAML values), e.g. specular=1.0")
     ap.add_argument("--modes", nargs="+", default=["precise", "paper"], choices=["precise", "paper"])

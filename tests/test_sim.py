@@ -257,9 +257,9 @@ def test_failed_simulation_leaves_nothing(tmp_path):
 
 
 def test_scene_specs(tmp_path):
-    for name in ("vessel", "bracket", "tiny"):
+    for name in ("vessel", "bracket", "tjoint", "tiny"):
         scene = load_scene(SCENES / f"{name}.yaml")
-        assert scene["workpiece"] in ("vessel", "bracket") and scene["bits"] == [7, 7]
+        assert scene["workpiece"] in ("vessel", "bracket", "tjoint") and scene["bits"] == [7, 7]
     assert check_scene({"bits": 6})["bits"] == [6, 6]
     with pytest.raises(SlscanError, match="unknown key.*'colour'"):
         check_scene({"colour": "red"})
@@ -273,12 +273,24 @@ def test_scene_specs(tmp_path):
         load_scene(bad)
 
 
-@pytest.mark.parametrize("name", ["vessel", "bracket"])
+@pytest.mark.parametrize("name", ["vessel", "bracket", "tjoint"])
 def test_workpieces_fit_the_field(name):
     mesh = make_workpiece(name)
     ext = mesh.get_axis_aligned_bounding_box().get_extent()
     assert ext[0] < 270 and ext[1] < 190 and mesh.is_edge_manifold()
     assert np.allclose(mesh.get_axis_aligned_bounding_box().get_center(), 0, atol=1e-9)
+
+
+def test_tjoint_pieces_are_closed_with_the_right_volumes():
+    from slscan.sim.workpieces import _box, _prism
+    box = _box((-5.0, 5.0), (-75.0, 75.0), (-60.0, 0.0))
+    weld = _prism([(5.0, 0.0), (13.0, 0.0), (5.0, -8.0)], (-75.0, 75.0))
+    assert box.is_watertight() and weld.is_watertight()
+    assert box.get_volume() == pytest.approx(10 * 150 * 60)
+    assert weld.get_volume() == pytest.approx(0.5 * 8 * 8 * 150)
+    # the weld's 45 degree face: its normal bisects the plate's and the web's
+    n = np.asarray(weld.compute_triangle_normals().triangle_normals)
+    assert np.isclose(np.abs(n @ np.array([1.0, 0.0, -1.0]) / np.sqrt(2)), 1.0).sum() == 2
 
 
 def test_extruded_plate_is_closed_with_the_right_volume():

@@ -1,4 +1,5 @@
-"""Workpiece meshes in their own part frame (mm): a pressure vessel and a machined bracket.
+"""Workpiece meshes in their own part frame (mm): a pressure vessel, a machined bracket and a
+welded T-joint.
 
 Part frame: origin at the centre of the part's bounding box, x along the baseline, y down,
 z away from the cameras (at turntable angle 0). Both parts fit the ~270 x 190 mm field at
@@ -73,7 +74,35 @@ def bracket() -> o3d.geometry.TriangleMesh:
     return _centred(_join([plate, pad]))
 
 
-WORKPIECES = {"vessel": vessel, "bracket": bracket}
+def tjoint() -> o3d.geometry.TriangleMesh:
+    """A welded T-joint: a 10 mm web standing 60 mm out of a 200 x 150 x 10 mm base plate,
+    with an 8 mm fillet weld along each side of its foot.
+
+    The base plate faces the cameras; the web stands towards them, upright (along y), so
+    that the turntable shows one side of it and then the other, and the concave corners
+    where the welds meet the plate and the web are seen at steep angles, half hidden.
+    """
+    plate = _box((-100.0, 100.0), (-75.0, 75.0), (0.0, 10.0))
+    web = _box((-5.0, 5.0), (-75.0, 75.0), (-60.0, 0.0))
+    welds = [_prism([(side * 5.0, 0.0), (side * 13.0, 0.0), (side * 5.0, -8.0)], (-75.0, 75.0))
+             for side in (1, -1)]
+    return _centred(_join([plate, web] + welds))
+
+
+def _box(xs, ys, zs) -> o3d.geometry.TriangleMesh:
+    """Closed box between the given (min, max) bounds along x, y and z (mm)."""
+    (x0, x1), (y0, y1), (z0, z1) = xs, ys, zs
+    return o3d.geometry.TriangleMesh.create_box(x1 - x0, y1 - y0, z1 - z0).translate((x0, y0, z0))
+
+
+def _prism(profile_xz, ys) -> o3d.geometry.TriangleMesh:
+    """Closed prism: a convex polygon in the x-z plane (mm) extruded from y = ys[0] to ys[1]."""
+    pts = np.array([(x, y, z) for y in ys for x, z in profile_xz], np.float64)
+    hull, _ = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).compute_convex_hull()
+    return hull
+
+
+WORKPIECES = {"vessel": vessel, "bracket": bracket, "tjoint": tjoint}
 
 
 def make_workpiece(name: str) -> o3d.geometry.TriangleMesh:
