@@ -1,4 +1,5 @@
-"""The DAG end to end on the tiny simulated archive: outputs, frames, reruns, schedulers."""
+"""The DAG end to end on the tiny simulated archive (outputs, frames, reruns, schedulers) and on
+the welded T-joint."""
 
 import os
 import signal
@@ -275,3 +276,44 @@ def test_killed_stage_recovers(tiny_results, tiny_archive, tmp_path):
     proc.wait()
     slscan("run", tiny_archive, "--results", results)
     assert digests(results / "tiny") == digests(tiny_results)
+
+
+def _weld_faces(points, part_to_left):
+    """Masks of the measured points on the T-joint's two 45 degree weld faces, and on the two
+    sides of its web, by their position in the part's centred frame (tjoint() in
+    slscan.sim.workpieces: plate front at z = 25, web x in [-5, 5] standing to z = -35, weld
+    faces x - z = -12 and -x - z = -12 between |x| = 5 and 13)."""
+    A = np.asarray(part_to_left, np.float64)
+    part = (np.asarray(points, np.float64) - A[:3, 3]) @ A[:3, :3]
+    x, z = part[:, 0], part[:, 2]
+    out = {}
+    for side, name in ((1, "+x"), (-1, "-x")):
+        weld = (np.abs(side * x - z + 12) / np.sqrt(2) < 1.0) & (side * x > 5.5) & (side * x < 12.5)
+        web = (np.abs(side * x - 5) < 1.0) & (z > -33) & (z < 15)
+        out[name] = (weld, web)
+    return out
+
+
+def test_a_welded_tjoint_is_measured_on_both_welds(tmp_path):
+    """The third scene end to end (480 x 360, 12 board views, -30, 0 and +30 degrees): each
+    side of the web and its weld, at steep angles beside concave corners, is measured from
+    the pose that turns it to the cameras, to a fifth of a pixel of disparity (~3.7 mm a px
+    here)."""
+    archive = tmp_path / "tjoint"
+    slscan("simulate", "--scene", REPO / "data/scenes/tjoint.yaml", "--out", archive,
+           "--width", 480, "--height", 360, "--poses", 3, "--board-views", 12)
+    slscan("run", archive, "--results", tmp_path / "results", "--cores", "2")
+    truth = zarr.open_group(str(archive) + ".truth/truth.zarr", mode="r")
+    seen = {}
+    for pose in ("pose00", "pose01", "pose02"):
+        c = read_ply(tmp_path / "results" / "tjoint" / "clouds" / f"{pose}.ply")
+        pts = np.column_stack([c["x"], c["y"], c["z"]])[c["filled"] == 0]
+        d = distances_to_mesh(pts, *read_mesh(Path(str(archive) + ".truth") / "meshes" / f"{pose}.ply"))
+        assert np.sqrt(np.mean(d ** 2)) < 0.8, (pose, np.sqrt(np.mean(d ** 2)))
+        for side, (weld, web) in _weld_faces(pts, truth.attrs["part_to_left"][pose]).items():
+            if weld.sum() > 1000:
+                seen[side] = pose
+                assert np.sqrt(np.mean(d[weld] ** 2)) < 0.8, (pose, side, np.sqrt(np.mean(d[weld] ** 2)))
+                assert web.sum() > weld.sum()          # the web's side beside it, too
+    # -30 degrees turns the -x side to the cameras, +30 degrees the +x side
+    assert seen == {"-x": "pose00", "+x": "pose02"}, seen
