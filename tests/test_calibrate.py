@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from slscan import calibrate as calibrate_module
-from slscan.calibrate import (_relocate_misplaced, _to_gray8, blurred_views, board_points,
-                              calibrate_from_corners, calibrate_stereo, corner_offsets,
-                              detect_board, field_coverage, misplaced_corners, outlier_views)
+from slscan.calibrate import (_SUBPIX_CRITERIA, _relocate_misplaced, _to_gray8, blurred_views,
+                              board_points, calibrate_from_corners, calibrate_stereo,
+                              corner_saddles, detect_board, field_coverage, misplaced_corners,
+                              outlier_views, predicted_corners)
 from slscan.errors import SlscanError
 
 INNER = (9, 6)
@@ -187,22 +188,22 @@ def test_blur_and_outlier_rules_come_from_the_distribution():
     assert outlier_views({"a": 0.05, "b": 0.09, "c": 0.07}) == {}
 
 
-def test_a_misplaced_corner_stands_out_of_its_grid_neighbours():
+def test_the_grid_neighbours_predict_a_corner():
     _, left, right = _corners(12)
-    # tilted up to 40 deg, with the lens's distortion: no good corner is misplaced
+    # tilted up to 40 deg, with the lens's distortion, at the board's edge and corners too:
+    # a start well within the refinement's window
     for views in (left, right):
         for pts in views.values():
-            offset, _ = corner_offsets(pts, INNER)
-            assert misplaced_corners(offset).size == 0, float(offset.max())
-            assert np.median(offset) < 0.15
+            assert np.abs(predicted_corners(pts, INNER) - pts).max() < 0.6
     pts = left["v3"].copy()
     truth = pts.copy()
-    for i, shift in ((0, (0.0, 4.0)), (31, (-3.0, 2.0)), (53, (2.5, 0.0))):   # a corner, inside, the end
-        pts[i] += shift
-        offset, predicted = corner_offsets(pts, INNER)
-        assert list(misplaced_corners(offset)) == [i]
-        assert np.abs(predicted[i] - truth[i]).max() < 0.6     # a start well inside the window
-        pts[i] = truth[i]
+    pts[31] += (-6.0, 4.0)
+    # its own prediction does not use it; its neighbours' do not once it is excluded
+    assert np.abs(predicted_corners(pts, INNER)[31] - truth[31]).max() < 0.6
+    assert np.abs(predicted_corners(pts, INNER, exclude=[31]) - truth).max() < 0.6
+    assert np.abs(predicted_corners(pts, INNER) - truth).max() > 1.0
+    with pytest.raises(ValueError, match="53 corners, the 9 x 6 board has 54"):
+        predicted_corners(pts[:-1], INNER)
 
 
 # -- detection on rendered boards -----------------------------------------------------------
@@ -247,20 +248,23 @@ def test_a_corner_on_a_squares_edge_is_located_again(rendered, caplog):
     if np.abs(corners - truth).max() > np.abs(corners[::-1] - truth).max():
         truth = truth[::-1]
     gray = _to_gray8(image)
+    assert corner_saddles(gray, corners, INNER).min() > 0.8          # every true corner
     # the detector's failure: a corner half-way along the edge to its neighbour, where the
     # saddle refinement alone does not move it off the edge
     i = 22
     bad = corners.copy()
     bad[i] = (corners[i] + corners[i + 1]) / 2
-    win = 5
+    win = int(np.clip(np.linalg.norm(corners[1] - corners[0]) / 3, 2, 15))   # as detect_board
     stuck = cv2.cornerSubPix(gray, bad[i].reshape(1, 1, 2).copy(), (win, win), (-1, -1),
-                             (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-5)).ravel()
+                             _SUBPIX_CRITERIA).ravel()
     assert np.abs(stuck - truth[i]).max() > 3
+    assert list(misplaced_corners(corner_saddles(gray, bad, INNER))) == [i]
     with caplog.at_level(logging.INFO, logger="slscan.calibrate"):
         fixed = _relocate_misplaced(gray, bad, INNER, win, "calib/left/p0")
     assert np.abs(fixed[i] - truth[i]).max() < 0.3
     np.testing.assert_array_equal(np.delete(fixed, i, 0), np.delete(bad, i, 0))
-    assert "calib/left/p0: board corner (col 4, row 2) was" in caplog.text
+    assert ("calib/left/p0: board corner (col 4, row 2 in the detector's numbering) was not on an "
+            "X-corner") in caplog.text
 
 
 def test_a_view_with_a_corner_not_located_is_left_out_and_named(rendered, monkeypatch, caplog):
@@ -270,7 +274,7 @@ def test_a_view_with_a_corner_not_located_is_left_out_and_named(rendered, monkey
         pts, width = found(image, inner, view)
         if image is rendered["right"]["p2"]:
             pts = pts.copy()
-            pts[10] += (6.0, 0.0)
+            pts[10] = (pts[10] + pts[11]) / 2        # on the edge to its neighbour
         return pts, width
 
     monkeypatch.setattr(calibrate_module, "detect_board", detect)
@@ -278,8 +282,9 @@ def test_a_view_with_a_corner_not_located_is_left_out_and_named(rendered, monkey
         out = calibrate_stereo(rendered["left"], rendered["right"], INNER, SQUARE)
     rec = [r for r in out["per_view"] if r["camera"] == "right" and r["name"] == "p2"]
     assert rec[0]["used"] is False
-    assert rec[0]["reason"].startswith("corner (col 1, row 1) not located: 6.")
-    assert "calib/right/p2: corner (col 1, row 1) not located" in caplog.text
+    assert rec[0]["reason"].startswith("corner (col 1, row 1 in the detector's numbering) not "
+                                       "located: no X-corner there (score ")
+    assert "calib/right/p2: corner (col 1, row 1 in the detector's numbering) not located" in caplog.text
     assert "right/p2" in out["left_out"]
 
 

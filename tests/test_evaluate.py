@@ -9,12 +9,12 @@ from slscan.evaluate import (COVERAGE_MM, coverage_radius, read_mesh, truth_comp
 
 
 def _truth(h=60, w=80):
-    """A truth group: a plane 500 mm away, seen by both cameras on its left 3/4."""
+    """A truth group: a plane 500 mm away, seen by both cameras in columns 5-59 of 80."""
     g = zarr.group(store=zarr.storage.MemoryStore())
     g.attrs.update(K1=[[200.0, 0, 40.0], [0, 200.0, 30.0], [0, 0, 1]],
                    D1=[-0.1, 0.02, 0.0, 0.0, 0.0])
     depth = np.full((1, h, w), 500.0, np.float32)
-    depth[:, :5] = np.nan                     # no surface there
+    depth[:, :, :5] = np.nan                  # no surface in the first 5 columns
     seen = np.zeros((1, h, w), bool)
     seen[:, :, : 3 * w // 4] = True
     g.create_array("depth", data=depth)

@@ -4,9 +4,9 @@ The pipeline is the one OpenCV's stereo samples follow, with the checks a metrol
 needs around it:
 
 1. find the board in every view (:func:`detect_board`: the sector-based detector, the
-   classic one as fallback, corners refined by ``cornerSubPix``, a corner far from where
-   its grid neighbours put it refined again from there) and measure how sharp it is; a
-   view with a corner still misplaced is left out;
+   classic one as fallback, corners refined by ``cornerSubPix``, a corner that does not
+   look like a checker X-corner refined again from where its grid neighbours put it) and
+   measure how sharp it is; a view with a corner still misplaced is left out;
 2. leave out views whose board edges are much wider than the camera's other views
    (:func:`blurred_views`), and say so;
 3. intrinsics of each camera from all its views, paired or not (``cv2.calibrateCamera``),
@@ -47,14 +47,14 @@ MAX_PRINCIPAL_POINT_STD_PX = 1.0
 #: ... and a focal length known to worse than this share of itself
 MAX_FOCAL_STD_SHARE = 1e-3
 
-#: a corner is misplaced (:func:`misplaced_corners`) when it lies more than this many times
-#: the view's median distance from where its grid neighbours put it, and more than
-#: CORNER_MIN_PX: a detector's failure puts a corner on a square's edge, pixels away, while
-#: the good corners differ by their noise and the distortion's curvature (median
-#: ~0.1 px, the largest ~0.3 px in the simulated 800 x 600 views). Within a pixel the
-#: per-view error check decides.
-CORNER_FACTOR = 10.0
-CORNER_MIN_PX = 1.0
+#: a corner is misplaced (:func:`misplaced_corners`) where its normalised X-corner score
+#: (:func:`corner_saddles`: 1 at an X-corner, -1 on a square's edge or inside a square) is
+#: below this. The detector's failure on the simulated rig with a 50 mm baseline (right
+#: view07) left a corner on a square's edge 10 px from the X-corner, where the samples
+#: straddle both: 0.06. True corners scored 0.76 or more in 1120 simulated board views, and
+#: 0.51 or more on boards rendered through a lens with k1 = -0.3 at f = 800 px (1280 px
+#: wide), tilted up to 40 degrees.
+MIN_SADDLE = 0.25
 
 _CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-10)
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-5)
@@ -151,53 +151,95 @@ def detect_board(image: np.ndarray, inner_corners, view: str = "board view") -> 
     return corners, float(sharp[0][0])
 
 
-def corner_offsets(corners: np.ndarray, inner_corners) -> tuple:
-    """How far each corner lies from where its grid neighbours put it.
+def corner_saddles(gray: np.ndarray, corners: np.ndarray, inner_corners) -> np.ndarray:
+    """How much the image around each corner looks like a checker X-corner.
 
-    A homography from the board grid to the corners takes the perspective; what it leaves
-    (lens distortion, noise) changes smoothly from corner to corner, so each corner's
-    residual is compared with the median residual of its up to 8 grid neighbours. A corner
-    the detector placed on a square's edge or on another saddle stands out by pixels; the
-    others by the noise and the distortion's curvature over one square (~0.1-0.3 px).
+    :func:`_saddle_scores` at the corner itself, normalised: four samples a third of a
+    square diagonally around it, the board's directions there taken from a homography of
+    its neighbours (:func:`_local_homographies`: the lens's distortion turns and stretches
+    the squares towards the image's edges). Near 1 at an X-corner, near -1 on a square's
+    edge or inside a square, whatever the light (the board's contrast falls towards the
+    image's edges and at steep angles).
 
     Parameters
     ----------
+    gray : (H, W) uint8
+        The view (:func:`_to_gray8`).
     corners : (cols * rows, 2) float
-        Corners in px, in :func:`board_points` order.
+        Corners in px, in :func:`board_points` order (the detector's numbering).
     inner_corners : (cols, rows)
 
     Returns
     -------
-    offset : (cols * rows,) float64
-        px.
-    predicted : (cols * rows, 2) float64
-        Where the neighbours put each corner, px.
+    score : (cols * rows,) float32
+        In [-1, 1]; NaN where a sample falls outside the image, too few neighbours fix the
+        directions, or the four samples are equal.
     """
+    pts, grid, Hs = _local_homographies(corners, inner_corners)
+    score = np.full(len(pts), np.nan, np.float32)
+    blurred = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 1.0)
+    for i, H in enumerate(Hs):
+        if H is not None:
+            # the neighbours' corner position, moved onto the detected one
+            shift = pts[i] - cv2.perspectiveTransform(grid[i].reshape(1, 1, 2), H).ravel()
+            score[i] = _saddle_scores(blurred, H, grid[i:i + 1], shift=shift[None], blur=False,
+                                      normalise=True)[0]
+    return score
+
+
+def misplaced_corners(score: np.ndarray) -> np.ndarray:
+    """Indices of the corners whose :func:`corner_saddles` score is under
+    :data:`MIN_SADDLE`: the image there looks more like a square's edge or inside than like
+    an X-corner (a NaN score is not judged)."""
+    score = np.asarray(score, np.float64)
+    with np.errstate(invalid="ignore"):      # NaN (a sample off the image): not judged
+        return np.flatnonzero(score < MIN_SADDLE)
+
+
+def predicted_corners(corners: np.ndarray, inner_corners, exclude=()) -> np.ndarray:
+    """Where its grid neighbours put each corner (:func:`_local_homographies` without the
+    corners in ``exclude``, at the corner's grid position).
+
+    Parameters
+    ----------
+    corners : (cols * rows, 2) float
+        px, :func:`board_points` order.
+    inner_corners : (cols, rows)
+    exclude : sequence of int
+        Corners no prediction may use (the misplaced ones).
+
+    Returns
+    -------
+    predicted : (cols * rows, 2) float64
+        px; the corner itself where too few neighbours are left.
+    """
+    pts, grid, Hs = _local_homographies(corners, inner_corners, exclude)
+    predicted = pts.copy()
+    for i, H in enumerate(Hs):
+        if H is not None:
+            predicted[i] = cv2.perspectiveTransform(grid[i].reshape(1, 1, 2), H).ravel()
+    return predicted
+
+
+def _local_homographies(corners, inner_corners, exclude=()) -> tuple:
+    """(corners (n, 2) float64, grid (n, 2) float64, [H or None] * n): per corner, the
+    homography from the board grid to the other corners within two grid steps of it (up
+    to 24, not those in ``exclude``); None where fewer than 4 are left. Over two squares
+    perspective and the lens distortion are close to projective."""
     cols, rows = _board_size(inner_corners)
-    grid = np.mgrid[0:cols, 0:rows].T.reshape(-1, 1, 2).astype(np.float64)
     pts = np.asarray(corners, np.float64).reshape(-1, 2)
-    # least squares, not RANSAC: deterministic, and the neighbours' median below takes out
-    # the smooth pull of a misplaced corner on the fit
-    H, _ = cv2.findHomography(grid, pts, 0)
-    if H is None:
-        return np.zeros(len(pts)), pts.copy()
-    fit = cv2.perspectiveTransform(grid, H).reshape(rows, cols, 2)
-    res = pts.reshape(rows, cols, 2) - fit
-    pad = np.pad(res, ((1, 1), (1, 1), (0, 0)), constant_values=np.nan)
-    around = np.stack([pad[1 + dy:1 + dy + rows, 1 + dx:1 + dx + cols]
-                       for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx])
-    local = np.nanmedian(around, axis=0)
-    offset = np.linalg.norm(res - local, axis=2).ravel()
-    return offset, (fit + local).reshape(-1, 2)
-
-
-def misplaced_corners(offset: np.ndarray) -> np.ndarray:
-    """Indices of the corners whose :func:`corner_offsets` offset is far above the view's
-    others: more than :data:`CORNER_FACTOR` times their median and more than
-    :data:`CORNER_MIN_PX`."""
-    offset = np.asarray(offset, np.float64)
-    limit = max(CORNER_FACTOR * float(np.median(offset)), CORNER_MIN_PX)
-    return np.flatnonzero(offset > limit)
+    if len(pts) != cols * rows:
+        raise ValueError(f"{len(pts)} corners, the {cols} x {rows} board has {cols * rows}")
+    grid = np.mgrid[0:cols, 0:rows].T.reshape(-1, 2).astype(np.float64)
+    usable = np.isfinite(pts).all(axis=1)
+    usable[np.asarray(exclude, np.intp)] = False
+    Hs = []
+    for i, g in enumerate(grid):
+        near = usable & (np.abs(grid - g).max(axis=1) <= 2)
+        near[i] = False
+        # least squares, not RANSAC: deterministic
+        Hs.append(cv2.findHomography(grid[near], pts[near], 0)[0] if near.sum() >= 4 else None)
+    return pts, grid, Hs
 
 
 def _relocate_misplaced(gray, corners, size, win, view: str) -> np.ndarray:
@@ -205,44 +247,59 @@ def _relocate_misplaced(gray, corners, size, win, view: str) -> np.ndarray:
 
     The sector-based detector now and then returns a corner on a square's edge, ~10 px
     from the X-corner; the saddle refinement cannot move it along the edge. Started from
-    the neighbours' prediction it finds the X-corner. A corner that still stands out is
-    left as is: the view's own check (:func:`calibrate_stereo`) leaves the view out.
+    the neighbours' prediction it finds the X-corner. A corner that still does not look
+    like one is left as is: :func:`calibrate_stereo` leaves its view out.
     """
-    offset, predicted = corner_offsets(corners, size)
-    bad = misplaced_corners(offset)
+    score = corner_saddles(gray, corners, size)
+    bad = misplaced_corners(score)
     if bad.size == 0:
         return corners
-    start = predicted[bad].astype(np.float32).reshape(-1, 1, 2)
+    start = predicted_corners(corners, size, exclude=bad)[bad].astype(np.float32).reshape(-1, 1, 2)
     moved = cv2.cornerSubPix(gray, start, (win, win), (-1, -1), _SUBPIX_CRITERIA).reshape(-1, 2)
     out = corners.copy()
     out[bad] = moved
-    after, _ = corner_offsets(out, size)
-    fixed = bad[np.isin(bad, misplaced_corners(after), invert=True)]
+    after = corner_saddles(gray, out, size)
+    fixed = bad[after[bad] >= MIN_SADDLE]
     result = corners.copy()
     result[fixed] = out[fixed]
     cols = size[0]
     for i in fixed:
-        log.info("%s: board corner (col %d, row %d) was %.1f px off its grid neighbours; "
-                 "located again, now %.2f px", view, i % cols, i // cols, offset[i], after[i])
+        log.info("%s: board corner (col %d, row %d in the detector's numbering) was not on an "
+                 "X-corner (score %.2f of -1 to 1); located again %.1f px away, now %.2f",
+                 view, i % cols, i // cols, score[i], float(np.hypot(*(result[i] - corners[i]))),
+                 after[i])
     return result
 
 
-def _saddle_scores(gray: np.ndarray, H: np.ndarray, grid_pts: np.ndarray) -> np.ndarray:
+def _saddle_scores(gray: np.ndarray, H: np.ndarray, grid_pts: np.ndarray, shift=None,
+                   blur: bool = True, normalise: bool = False) -> np.ndarray:
     """How much each board-grid point looks like a checker X-corner in the image.
 
     Four samples sit a third of a square diagonally around the point (board coordinates
     mapped by ``H``): at an X-corner the diagonal pairs agree and the pairs differ. The score
     is ``|(a + b) - (c + d)| / 2 - |a - b| - |c - d|`` in DN: about the board's contrast at
     an inner corner, negative at the board's outer edge, near 0 on a plain margin.
+    ``shift`` ((N, 2) px, optional) moves each point's four samples by as much in the image;
+    ``blur=False``: ``gray`` is float32 and already blurred (sigma 1 px), as this blurs it.
+    ``normalise``: the score over ``|(a + b) - (c + d)| / 2 + |a - b| + |c - d|``, in
+    [-1, 1] whatever the light: near 1 at an X-corner, near -1 on a square's edge or a
+    plain square (where only the noise differs).
     """
     offs = np.array([[1, 1], [-1, -1], [1, -1], [-1, 1]], np.float64) / 3.0
     pts = (grid_pts[:, None, :] + offs[None]).reshape(-1, 1, 2)
-    img_pts = cv2.perspectiveTransform(pts, H).reshape(-1, 4, 2).astype(np.float32)
-    blurred = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 1.0)
+    img_pts = cv2.perspectiveTransform(pts, H).reshape(-1, 4, 2)
+    if shift is not None:
+        img_pts = img_pts + np.asarray(shift, np.float64)[:, None, :]
+    img_pts = img_pts.astype(np.float32)
+    blurred = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 1.0) if blur else gray
     v = cv2.remap(blurred, img_pts[..., 0], img_pts[..., 1], cv2.INTER_LINEAR,
                   borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
     a, b, c, d = v[:, 0], v[:, 1], v[:, 2], v[:, 3]
-    return np.abs((a + b) - (c + d)) / 2 - np.abs(a - b) - np.abs(c - d)
+    cross, within = np.abs((a + b) - (c + d)) / 2, np.abs(a - b) + np.abs(c - d)
+    if not normalise:
+        return cross - within
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (cross - within) / (cross + within)
 
 
 def board_continues(image: np.ndarray, corners: np.ndarray, inner_corners) -> bool:
@@ -371,13 +428,13 @@ def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_
                 log.warning("calib/%s/%s: no %d x %d checkerboard found; view left out",
                             camera, name, *_board_size(inner_corners))
                 continue
-            offset, _ = corner_offsets(pts, inner_corners)
-            bad = misplaced_corners(offset)
+            score = corner_saddles(_to_gray8(image), pts, inner_corners)
+            bad = misplaced_corners(score)
             if bad.size:
-                i = int(bad[np.argmax(offset[bad])])
+                i = int(bad[np.argmin(score[bad])])
                 cols = _board_size(inner_corners)[0]
-                rec["reason"] = (f"corner (col {i % cols}, row {i // cols}) not located: "
-                                 f"{offset[i]:.1f} px off its grid neighbours")
+                rec["reason"] = (f"corner (col {i % cols}, row {i // cols} in the detector's numbering) "
+                                 f"not located: no X-corner there (score {score[i]:.2f} of -1 to 1)")
                 log.warning("calib/%s/%s: %s; view left out", camera, name, rec["reason"])
                 continue
             corners[camera][name] = pts

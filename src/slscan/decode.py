@@ -500,7 +500,7 @@ _QUANT_VAR = 1.0 / 12.0    # variance of rounding to integer DN
 
 def _lit_level(out: dict, fallback: float) -> float:
     """Median (W + B) / 2 (DN) of the pixels not in shadow, on every 8th row; ``fallback``
-    where every pixel is in shadow.
+    where every pixel of those rows is in shadow.
 
     The noise model's own level is the median of the pixels its estimator sampled: all
     pixels with inverses, lit ones without, so the noise quoted there did not compare

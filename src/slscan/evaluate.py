@@ -114,10 +114,16 @@ def truth_completeness(points: np.ndarray, truth, pose_index: int) -> float | No
     Parameters
     ----------
     points : (N, 3) float, mm, left camera frame
+    truth : zarr group
+        The archive's truth.zarr (``depth``, ``left/lit``, ``left/seen_by_right`` (P, H, W),
+        attributes ``K1``, ``D1``).
+    pose_index : int
 
     Returns
     -------
     completeness : float in [0, 1], or None where the truth has no such pixel
+        Each point marks the pixel it projects to and the 8 around it (a 3 x 3 dilation), so
+        a gap of up to 2 pixels between points counts as complete.
     """
     depth = truth["depth"][pose_index]
     seen = truth["left/lit"][pose_index] & truth["left/seen_by_right"][pose_index]

@@ -2,7 +2,7 @@
 welded T-joint.
 
 Part frame: origin at the centre of the part's bounding box, x along the baseline, y down,
-z away from the cameras (at turntable angle 0). Both parts fit the ~270 x 190 mm field at
+z away from the cameras (at turntable angle 0). All three fit the ~270 x 190 mm field at
 500 mm. Meshes are compositions of closed, outward-facing pieces (no booleans): where pieces
 overlap, their hidden inner faces are never hit by a ray from outside.
 """
