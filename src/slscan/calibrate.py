@@ -154,7 +154,7 @@ def detect_board(image: np.ndarray, inner_corners, view: str = "board view") -> 
 def corner_saddles(gray: np.ndarray, corners: np.ndarray, inner_corners) -> np.ndarray:
     """How much the image around each corner looks like a checker X-corner.
 
-    :func:`_saddle_scores` at the corner itself, normalised: four samples a third of a
+    :func:`_saddle_value` at the corner itself, normalised: four samples a third of a
     square diagonally around it, the board's directions there taken from a homography of
     its neighbours (:func:`_local_homographies`: the lens's distortion turns and stretches
     the squares towards the image's edges). Near 1 at an X-corner, near -1 on a square's
@@ -176,14 +176,17 @@ def corner_saddles(gray: np.ndarray, corners: np.ndarray, inner_corners) -> np.n
         directions, or the four samples are equal.
     """
     pts, grid, Hs = _local_homographies(corners, inner_corners)
+    judged = [i for i, H in enumerate(Hs) if H is not None]
     score = np.full(len(pts), np.nan, np.float32)
-    blurred = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 1.0)
-    for i, H in enumerate(Hs):
-        if H is not None:
-            # the neighbours' corner position, moved onto the detected one
-            shift = pts[i] - cv2.perspectiveTransform(grid[i].reshape(1, 1, 2), H).ravel()
-            score[i] = _saddle_scores(blurred, H, grid[i:i + 1], shift=shift[None], blur=False,
-                                      normalise=True)[0]
+    if not judged:
+        return score
+    # each corner's samples by its own homography, moved with the neighbours' position of
+    # the corner onto the detected one
+    samples = np.stack([cv2.perspectiveTransform(np.vstack([grid[i], grid[i] + _SADDLE_OFFSETS])
+                                                 .reshape(-1, 1, 2), Hs[i]).reshape(-1, 2)
+                        for i in judged])
+    samples = samples[:, 1:] + (pts[judged] - samples[:, 0])[:, None, :]
+    score[judged] = _saddle_value(gray, samples, normalise=True)
     return score
 
 
@@ -262,36 +265,44 @@ def _relocate_misplaced(gray, corners, size, win, view: str) -> np.ndarray:
     fixed = bad[after[bad] >= MIN_SADDLE]
     result = corners.copy()
     result[fixed] = out[fixed]
-    cols = size[0]
     for i in fixed:
-        log.info("%s: board corner (col %d, row %d in the detector's numbering) was not on an "
-                 "X-corner (score %.2f of -1 to 1); located again %.1f px away, now %.2f",
-                 view, i % cols, i // cols, score[i], float(np.hypot(*(result[i] - corners[i]))),
-                 after[i])
+        log.info("%s: board %s was not on an X-corner (score %.2f of -1 to 1); located again %.1f px "
+                 "away, now %.2f", view, _corner_name(i, size), score[i],
+                 float(np.hypot(*(result[i] - corners[i]))), after[i])
     return result
 
 
-def _saddle_scores(gray: np.ndarray, H: np.ndarray, grid_pts: np.ndarray, shift=None,
-                   blur: bool = True, normalise: bool = False) -> np.ndarray:
+def _corner_name(i: int, inner_corners) -> str:
+    """How messages name corner ``i`` (:func:`board_points` order)."""
+    cols = _board_size(inner_corners)[0]
+    return f"corner (col {i % cols}, row {i // cols} in the detector's numbering)"
+
+
+def _saddle_scores(gray: np.ndarray, H: np.ndarray, grid_pts: np.ndarray) -> np.ndarray:
     """How much each board-grid point looks like a checker X-corner in the image.
 
     Four samples sit a third of a square diagonally around the point (board coordinates
     mapped by ``H``): at an X-corner the diagonal pairs agree and the pairs differ. The score
     is ``|(a + b) - (c + d)| / 2 - |a - b| - |c - d|`` in DN: about the board's contrast at
     an inner corner, negative at the board's outer edge, near 0 on a plain margin.
-    ``shift`` ((N, 2) px, optional) moves each point's four samples by as much in the image;
-    ``blur=False``: ``gray`` is float32 and already blurred (sigma 1 px), as this blurs it.
-    ``normalise``: the score over ``|(a + b) - (c + d)| / 2 + |a - b| + |c - d|``, in
-    [-1, 1] whatever the light: near 1 at an X-corner, near -1 on a square's edge or a
-    plain square (where only the noise differs).
     """
-    offs = np.array([[1, 1], [-1, -1], [1, -1], [-1, 1]], np.float64) / 3.0
-    pts = (grid_pts[:, None, :] + offs[None]).reshape(-1, 1, 2)
-    img_pts = cv2.perspectiveTransform(pts, H).reshape(-1, 4, 2)
-    if shift is not None:
-        img_pts = img_pts + np.asarray(shift, np.float64)[:, None, :]
-    img_pts = img_pts.astype(np.float32)
-    blurred = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 1.0) if blur else gray
+    pts = (grid_pts[:, None, :] + _SADDLE_OFFSETS[None]).reshape(-1, 1, 2)
+    return _saddle_value(gray, cv2.perspectiveTransform(pts, H).reshape(-1, 4, 2))
+
+
+#: the four samples of an X-corner test, in board squares from the point: a, b on one
+#: diagonal, c, d on the other
+_SADDLE_OFFSETS = np.array([[1, 1], [-1, -1], [1, -1], [-1, 1]], np.float64) / 3.0
+
+
+def _saddle_value(gray, samples, normalise: bool = False) -> np.ndarray:
+    """``|(a + b) - (c + d)| / 2 - |a - b| - |c - d|`` of the image (blurred, sigma 1 px) at
+    ``samples`` ((N, 4, 2) px, :data:`_SADDLE_OFFSETS` order); NaN where one is off the
+    image. ``normalise``: over ``|(a + b) - (c + d)| / 2 + |a - b| + |c - d|``, in [-1, 1]
+    whatever the light: near 1 at an X-corner, near -1 on a square's edge or a plain square
+    (where only the noise differs)."""
+    img_pts = np.asarray(samples).astype(np.float32)
+    blurred = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 1.0)
     v = cv2.remap(blurred, img_pts[..., 0], img_pts[..., 1], cv2.INTER_LINEAR,
                   borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
     a, b, c, d = v[:, 0], v[:, 1], v[:, 2], v[:, 3]
@@ -432,9 +443,8 @@ def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_
             bad = misplaced_corners(score)
             if bad.size:
                 i = int(bad[np.argmin(score[bad])])
-                cols = _board_size(inner_corners)[0]
-                rec["reason"] = (f"corner (col {i % cols}, row {i // cols} in the detector's numbering) "
-                                 f"not located: no X-corner there (score {score[i]:.2f} of -1 to 1)")
+                rec["reason"] = (f"{_corner_name(i, inner_corners)} not located: no X-corner "
+                                 f"there (score {score[i]:.2f} of -1 to 1)")
                 log.warning("calib/%s/%s: %s; view left out", camera, name, rec["reason"])
                 continue
             corners[camera][name] = pts
