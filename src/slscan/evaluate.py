@@ -89,9 +89,8 @@ def truth_surface_points(truth, pose_index: int, step: int = 1) -> np.ndarray:
     Taken at the raw left pixel centres (every ``step``-th pixel each way): depth times the
     pixel's undistorted ray, where ``left/lit`` and ``left/seen_by_right`` hold.
     """
-    depth = truth["depth"][pose_index][::step, ::step]
-    mask = truth["left/lit"][pose_index][::step, ::step] & truth["left/seen_by_right"][pose_index][::step, ::step]
-    mask &= np.isfinite(depth)
+    depth, mask = _seen_surface(truth, pose_index)
+    depth, mask = depth[::step, ::step], mask[::step, ::step]
     ys, xs = np.nonzero(mask)
     pix = np.stack([xs * step, ys * step], axis=1).astype(np.float64).reshape(-1, 1, 2)
     K = np.asarray(truth.attrs["K1"], float)
@@ -125,9 +124,7 @@ def truth_completeness(points: np.ndarray, truth, pose_index: int) -> float | No
         Each point marks the pixel it projects to and the 8 around it (a 3 x 3 dilation), so
         a gap of up to 2 pixels between points counts as complete.
     """
-    depth = truth["depth"][pose_index]
-    seen = truth["left/lit"][pose_index] & truth["left/seen_by_right"][pose_index]
-    seen &= np.isfinite(depth)
+    _, seen = _seen_surface(truth, pose_index)
     if not seen.any():
         return None
     h, w = seen.shape
@@ -143,6 +140,15 @@ def truth_completeness(points: np.ndarray, truth, pose_index: int) -> float | No
         hit[row[inside], col[inside]] = 1
         hit = cv2.dilate(hit, np.ones((3, 3), np.uint8))
     return float(np.mean(hit[seen] > 0))
+
+
+def _seen_surface(truth, pose_index: int) -> tuple:
+    """(depth (H, W) mm, mask (H, W) bool) of a pose's left camera: the pixels on the true
+    surface that both cameras and the projector see."""
+    depth = truth["depth"][pose_index]
+    mask = truth["left/lit"][pose_index] & truth["left/seen_by_right"][pose_index]
+    mask &= np.isfinite(depth)
+    return depth, mask
 
 
 def summary(d: np.ndarray) -> dict:
