@@ -63,6 +63,13 @@ def evaluate(clouds, normals, p2l, meshes, truth_pts, frame, hint, bad_pose=None
                inlier_rmse_mm=res["inlier_rmse_mm"].tolist(), turntable=res["turntable"],
                voxel_mm=res["voxel_mm"], register_s=t_reg,
                all_good_registered=bool(ok[good].all() and (bad_pose is None or not ok[bad_pose])))
+    if not ok.any():   # nothing to merge: the row says so
+        nan = float("nan")
+        out.update({k: [nan] * len(ok) for k in ("rot_err_frame_deg", "centroid_err_frame_mm")})
+        out.update({k: nan for k in ("cloud_rms_mm", "cloud_rms_frame_mm", "cloud_p95_mm", "coverage",
+                                     "coverage_frame", "mesh_rms_mm", "mesh_rms_frame_mm", "mesh_p95_mm")},
+                   merged_points=0, mesh_vertices=0, mesh_s=0.0)
+        return out
     ref = res["reference"]
     verts0, tris0 = meshes[ref]
     pts, nrm = merge_clouds(clouds, res["transforms"], voxel_mm=res["spacing_mm"], normals=normals)
@@ -88,6 +95,12 @@ def evaluate(clouds, normals, p2l, meshes, truth_pts, frame, hint, bad_pose=None
                mesh_rms_frame_mm=rms(distances_to_mesh(moved(a, verts), verts0, tris0)),
                mesh_s=time.perf_counter() - t0)
     return out
+
+
+def _worst(errors):
+    """The largest of the registered poses' errors; NaN when none registered."""
+    e = np.asarray(errors, np.float64)
+    return float(np.nanmax(e)) if np.isfinite(e).any() else float("nan")
 
 
 def floor_rms(clouds, meshes, frame=np.eye(4)):
@@ -197,8 +210,7 @@ def main(argv=None):
                 for tag, sfx in (("", ""), ("frame", "_frame")):
                     rows.append([name, run, tag, f"{sum(r['registered'])}/{len(r['registered'])}",
                                  "yes" if r["all_good_registered"] else "NO",
-                                 float(np.nanmax(r[f"rot_err{sfx}_deg"])),
-                                 float(np.nanmax(r[f"centroid_err{sfx}_mm"])),
+                                 _worst(r[f"rot_err{sfx}_deg"]), _worst(r[f"centroid_err{sfx}_mm"]),
                                  r[f"cloud_rms{sfx}_mm"], report[name][f"floor_rms{sfx}_mm"],
                                  r[f"coverage{sfx}"], r[f"mesh_rms{sfx}_mm"], r["mesh_p95_mm"],
                                  round(r["register_s"], 1)])

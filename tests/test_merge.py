@@ -237,3 +237,73 @@ def test_turntable_consensus_from_multi_step_edges():
     # single steps only (the default) still work, the outlier left out
     tt1 = turntable_consensus([_screw(axis, point, 60.0), wrong, _screw(axis, point, 60.0)])
     assert tt1["inliers"] == [0, 2] and abs(abs(tt1["step_deg"]) - 60.0) < 1e-6, tt1
+
+
+def _true_turntable(part_to_left):
+    """Axis (3,), a point of the axis line (3,) mm and the step (deg) of the simulated
+    turntable, from the true motion of pose 0 into pose 1."""
+    from slscan.merge_register import turntable_consensus
+    return turntable_consensus([part_to_left[1] @ np.linalg.inv(part_to_left[0])])
+
+
+def _line_offset(axis, point, true):
+    """Distance (mm) between a point of an axis line and the true line, across the axis."""
+    off = np.asarray(point) - true["point"]
+    return float(np.linalg.norm(off - (off @ true["axis"]) * true["axis"]))
+
+
+@pytest.fixture(scope="module")
+def bracket_poses(bracket):
+    from slscan.merge_register import DEFAULTS, _check_clouds, _Poses, voxel_levels
+    pts, nrm = _check_clouds(bracket[0], None)
+    return _Poses(pts, nrm, voxel_levels(pts)[0], dict(DEFAULTS))
+
+
+def test_the_axis_line_is_fitted_to_every_pose(bracket, bracket_poses):
+    # The consensus places the axis line by single steps, which slide in a plate's plane
+    # (the bracket at 800 x 600: 11-12 mm, and every pair then disagreed with it); fitted
+    # to the coarse levels of all poses at once, it comes back to the table's own line.
+    # The rotation is the consensus's (single steps that slide still turn right).
+    from slscan.merge_register import _coarse_turntable
+    true = _true_turntable(bracket[1])
+    across = np.cross(true["axis"], [1.0, 0.0, 0.0])
+    start = {**true, "point": true["point"] + 12.0 * across / np.linalg.norm(across)}
+    axis, point, angles = _coarse_turntable(bracket_poses, start)
+    assert _line_offset(axis, point, true) < 0.3, point
+    assert np.degrees(np.arccos(min(1.0, abs(axis @ true["axis"])))) < 0.05, axis
+    assert np.allclose(np.degrees(angles), -60.0 * np.arange(6)), angles   # the consensus's
+
+
+def test_a_pair_turned_about_the_axis_only(bracket, bracket_poses):
+    # Front and back views of the bracket (poses 2 and 4) share a plate: turning about the
+    # true axis alone from a start 1.5 deg off, the pair lands on its true motion. About a
+    # line 12 mm off, it fits worse than about the true one: what register_poses tells a
+    # line it cannot trust by.
+    true = _true_turntable(bracket[1])
+    truth = bracket[1][4] @ np.linalg.inv(bracket[1][2])
+    start = 2 * true["step_deg"] + 1.5
+    t, fit, rmse, angle = bracket_poses.refine_on_turntable(2, 4, true["axis"], true["point"], start)
+    assert abs(angle - 2 * true["step_deg"]) < 0.02, angle
+    assert np.abs(t[:3, 3] - truth[:3, 3]).max() < 0.1 and fit > 0.5, (t, truth, fit)
+    across = np.cross(true["axis"], [1.0, 0.0, 0.0])
+    off = true["point"] + 12.0 * across / np.linalg.norm(across)
+    _, fit_off, rmse_off, _ = bracket_poses.refine_on_turntable(2, 4, true["axis"], off, start)
+    assert rmse_off > 2 * rmse or fit_off < 0.5 * fit, (rmse, rmse_off, fit, fit_off)
+
+
+@pytest.fixture(scope="module")
+def tjoint(tmp_path_factory):
+    return truth_clouds(render_truth(tmp_path_factory.mktemp("merge"), "tjoint", 6, (640, 480)))
+
+
+def test_a_welded_tjoint_turned_a_full_turn(tjoint):
+    # The T-joint's front views share the plate and the web, both long along the table's
+    # axis, and its front and back views only the plate's rims: pairs slide along what they
+    # share, and with the axis line placed by those steps, four poses registered, one of
+    # them 1.3 mm off. On the turntable every pose is held.
+    clouds, part_to_left, _ = tjoint
+    res = register_poses(clouds)
+    assert res["registered"].all(), res["reasons"]
+    err = pose_errors(res["transforms"], part_to_left, clouds)
+    assert err[:, 0].max() < 0.05, err
+    assert err[:, 1].max() < 0.1, err

@@ -12,10 +12,14 @@ Every pose's cloud is in its own left camera frame. The steps:
    ranked by the fraction of points with a partner within a tight distance.
 3. **Turntable consensus.** All relative motions of a turntable are rotations about one
    line. The consensus axis and step angle are the ones most neighbour pairs agree with;
-   pairs that disagree are registered again from the consensus prediction (rotation
-   about the axis by the step), so a symmetric part cannot pick a wrong rotation.
+   the axis line is then fitted to the coarse levels of all poses at once, turned by
+   that step (the single steps' translations slide where views share a plate). Pairs
+   that disagree are registered again from the turntable's prediction, so a symmetric
+   part cannot pick a wrong rotation.
 4. **More pairs.** Every other pair whose predicted overlap is large enough is refined by
-   ICP from the prediction; edges inconsistent with the chain of poses are dropped.
+   ICP from the prediction. An edge inconsistent with the turntable is registered again
+   turning about the axis only, and kept where that fits no worse than its free motion;
+   else it is dropped.
 5. **Pose graph** (open3d, Levenberg-Marquardt): the data edges carry point-to-plane
    information matrices, so a pair that only constrains some directions (two views
    sharing only a flat strip) adds only those; weak turntable-prediction edges between
@@ -637,6 +641,27 @@ class _Poses:
         fit, rmse = _pair_overlap(self.fine(i), self.fine(j), t, self.d_fine)
         return t, fit, rmse
 
+    def refine_on_turntable(self, i, j, axis, point, angle_deg):
+        """ICP i -> j turning about a known axis line only (one angle), from the rotation by
+        ``angle_deg``, over all levels; (transform, fitness, rmse, angle_deg).
+
+        Why: two views that share only a plate or an extruded profile leave free ICP
+        directions to slide along (a plate's own plane, the profile's length: 49 mm on the
+        welded T-joint's front views); a pose on the turntable can only turn.
+        """
+        p = self.p
+        min_cos = np.cos(np.deg2rad(p["normal_max_deg"]))
+        angles = [np.deg2rad(angle_deg), 0.0]
+        for lv, v in enumerate(self.levels):
+            pair, dist = [self.pcd[i][lv], self.pcd[j][lv]], p["corr_factor"] * v
+            angles = turntable_adjust(pair, axis, point, angles, dist, dist, p["icp_iterations"],
+                                      min_cos, 0.0, shrink=1.0, fixed=1, fit_axis=False)[2]
+        angles = turntable_adjust(pair, axis, point, angles, dist, v, p["icp_iterations"], min_cos,
+                                  p["tukey_sigmas"], fixed=1, fit_axis=False)[2]
+        t = _quantise(_screw(axis, point, np.degrees(angles[0])))
+        return (t, *_pair_overlap(self.fine(i), self.fine(j), t, self.d_fine),
+                float(np.degrees(angles[0])))
+
     def guesses(self, i, j, steps, hint):
         """Initial transforms i -> j: RANSAC and FGR on the features of the two coarsest
         levels, the identity and, with a hint, the hinted rotations."""
@@ -807,6 +832,36 @@ def _chain_poses(n, consecutive, tt):
     return poses
 
 
+def _coarse_turntable(data, tt):
+    """The consensus's axis line fitted to every usable pose at once, over all levels but
+    the finest (:func:`turntable_adjust`, the poses turned by the consensus step).
+
+    The angles stay: a step's rotation is what a sliding pair still gets right, and freed
+    here, a group of poses tied to the others only by thin rims (a plate's back views)
+    turned 15 deg away while the line came back from 12 mm off (the bracket, 320 x 240).
+
+    Returns
+    -------
+    axis (3,), point (3,) mm, and ``angles`` (P,) rad: each pose's rotation into the first
+    usable pose's frame, the consensus step's multiples.
+    """
+    p = data.p
+    n = len(data.pcd)
+    nodes = [k for k in range(n) if data.usable[k]]
+    angles = np.deg2rad(-(np.arange(n) - nodes[0]) * tt["step_deg"])
+    axis, point = tt["axis"], tt["point"]
+    min_cos = np.cos(np.deg2rad(p["normal_max_deg"]))
+    # The kernel is the partners' distance, and stays: from a line mm off, the residuals are
+    # alike, their spread (what the final fit narrows its kernel to) small, and a kernel
+    # narrowed to it stalled half-way (6 of 12 mm).
+    for lv, v in enumerate(data.levels[:-1]):
+        dist = p["corr_factor"] * v
+        axis, point, _, _ = turntable_adjust(
+            [data.pcd[k][lv] for k in nodes], axis, point, angles[nodes], dist, dist,
+            p["icp_iterations"], min_cos, 0.0, shrink=1.0, fit_angles=False)
+    return axis, point, angles
+
+
 # ----------------------------------------------------------------------------- the graph
 
 def _optimise(nodes, edges, init, prior, prior_weight, ref):
@@ -934,7 +989,7 @@ def _partners_among(clouds, poses, i, dist, min_cos):
 
 
 def turntable_adjust(clouds, axis, point, angles, dist, kernel, iterations=20, min_cos=None,
-                     noise_sigmas=2.5, shrink=0.7, fixed=0):
+                     noise_sigmas=2.5, shrink=0.7, fixed=0, fit_axis=True, fit_angles=True):
     """All poses at once on one turntable: robust point-to-plane ICP of every pose against
     every other, over the turntable's parameters only (axis line, one angle per pose).
 
@@ -952,6 +1007,9 @@ def turntable_adjust(clouds, axis, point, angles, dist, kernel, iterations=20, m
         to ``noise_sigmas`` times the robust noise of the residuals.
     min_cos : float, optional: partners whose normals differ more are rejected.
     fixed : int: index of the pose whose angle stays (the reference frame's own pose).
+    fit_axis : bool: False keeps the axis line as given and moves the angles only (two
+        poses alone cannot tell a tilted axis from a slide along what they share).
+    fit_angles : bool: False keeps the angles and moves the axis line only.
 
     Returns
     -------
@@ -966,6 +1024,9 @@ def turntable_adjust(clouds, axis, point, angles, dist, kernel, iterations=20, m
     for _ in range(int(iterations)):
         poses = _turntable_poses(axis, point, angles)
         centre = np.mean([transform_points(t, c.pts).mean(axis=0) for t, c in zip(poses, clouds)], axis=0)
+        # the same line, its point level with the part: a tilt then pivots there, and does
+        # not swing the part about a point far along the axis (where it drifted to 15 m)
+        point = point + axis * (axis @ (centre - point))
         jac = _turntable_jacobians(axis, point, angles, centre)
         rows = [(i, *_partners_among(clouds, poses, i, dist, min_cos)) for i in range(k)]
         r_all = np.concatenate([np.einsum("ij,ij->i", x - y, nn) for _, x, y, nn, _ in rows])
@@ -983,7 +1044,7 @@ def turntable_adjust(clouds, axis, point, angles, dist, kernel, iterations=20, m
                 gq = np.einsum("nk,kq->nq", g[sel], jac[i] - jac[j])  # einsum: fixed order of sums
                 h += np.einsum("n,ni,nj->ij", w[sel], gq, gq)
                 b += np.einsum("n,ni,n->i", w[sel], gq, r[sel])
-        free = [m for m in range(4 + k) if m != 4 + fixed]
+        free = [m for m in range(4 + k) if (fit_axis if m < 4 else fit_angles and m != 4 + fixed)]
         step = np.zeros(4 + k)
         step[free] = np.linalg.lstsq(h[np.ix_(free, free)], -b[free], rcond=1e-12)[0]
         u, v = _perpendicular_basis(axis)
@@ -993,7 +1054,7 @@ def turntable_adjust(clouds, axis, point, angles, dist, kernel, iterations=20, m
         angles = angles + step[4:]
         # how far the step moves the points (mm): angles and tilts act at the part's radius
         moved = (np.abs(step[:2]).max() + np.abs(step[4:]).max()) * radius + np.abs(step[2:4]).max()
-        if moved < 1e-4 * dist and width_used > width:
+        if moved < 1e-4 * dist and (width_used > width or shrink >= 1.0):
             break
         width *= shrink
     return axis, point, angles, _turntable_poses(axis, point, angles)
@@ -1026,7 +1087,8 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
         poses left out. ``registered`` (P,) bool. ``fitness`` (P,) float64: overlap fraction
         with the other registered poses. ``inlier_rmse_mm`` (P,) float64: RMS point-to-plane
         distance of those overlapping points. ``reasons`` list of P strings ('' when
-        registered). ``edges`` list of dicts (source, target, kind, accepted, reason,
+        registered). ``edges`` list of dicts (source, target, kind: 'neighbour', 'loop',
+        or 'turntable' for a pair registered turning about the axis only, accepted, reason,
         pairwise_fitness, pairwise_rmse_mm, fitness, rmse_mm after the optimisation).
         ``turntable``: consensus ``axis`` (3,), ``point`` (3,) mm, ``step_deg``,
         ``loop_closure_deg`` (rotation left after chaining a full turn of neighbour pairs;
@@ -1080,52 +1142,68 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
     if tt is None:  # no single step registered: nothing to chain the poses with
         return _result(n, [None] * n, edges, data, spacing, 0, None, p)
     inliers = {single[m][0] for m in tt["inliers"]} if single else set()
-    step = _screw(tt["axis"], tt["point"], tt["step_deg"])
     full_turn = n > 2 and abs(abs(tt["step_deg"]) * n - 360.0) < 0.5 * abs(tt["step_deg"])
+    # 3b. The axis line from every pose at once: the consensus places it by the single
+    # steps' translations, and a step between two views that share a plate slides in its
+    # plane (the bracket at 800 x 600: the line 11-12 mm off, so that every edge then
+    # disagreed with it); on the turntable, all the overlaps measure the line together.
+    tt["axis"], tt["point"], turn = _coarse_turntable(data, tt)
+
+    def predicted(i, j):
+        """Pose i -> pose j on the turntable."""
+        return _screw(tt["axis"], tt["point"], np.degrees(turn[i] - turn[j]))
+
     for k in range(n if full_turn else n - 1):
         j = (k + 1) % n
         if k in inliers or not (data.usable[k] and data.usable[j]):
             continue
-        add(k, j, "neighbour", *data.refine(k, j, step))  # the check in 4b follows
+        add(k, j, "neighbour", *data.refine(k, j, predicted(k, j)))  # the check in 4c follows
     consecutive = {k: edges[(k, k + 1)]["transform"] for k in range(n - 1)
                    if edges[(k, k + 1)]["accepted"]}
-    init = _chain_poses(n, consecutive, tt)
     loop_deg = None
     if full_turn and len(consecutive) == n - 1 and edges[(n - 1, 0)]["accepted"]:
-        loop = init[n - 1] @ np.linalg.inv(edges[(n - 1, 0)]["transform"])
+        loop = _chain_poses(n, consecutive, tt)[n - 1] @ np.linalg.inv(edges[(n - 1, 0)]["transform"])
         loop_deg = _rotation_deg(loop[:3, :3])
 
-    # 4. every other pair (and the cyclic one) from the chain's prediction
+    # 4. every other pair (and the cyclic one) from the turntable's prediction
     for i in range(n):
         for j in range(i + 1, n):
             done = any(e["accepted"] for e in (edges.get((i, j)), edges.get((j, i))) if e)
             if done or not (data.usable[i] and data.usable[j]):
                 continue
-            pred = np.linalg.inv(init[j]) @ init[i]
+            pred = predicted(i, j)
             if _pair_overlap(data.pcd[i][0], data.pcd[j][0], pred, p["corr_factor"] * levels[0])[0] \
                     < p["min_fitness"]:
                 continue
             add(i, j, "neighbour" if j == i + 1 else "loop", *data.refine(i, j, pred))
-    # 4b. The consensus again, from every accepted edge: a lone single step can be off by a
-    # degree or more (a plate slides in its own plane), and the multi-step edges fix that.
-    def steps_of(i, j):
-        return j - i if j > i or not full_turn else j + n - i
-
-    found = [(pair, e["transform"]) for pair, e in edges.items() if e["accepted"]]
-    again = turntable_consensus([t for _, t in found], [steps_of(*pair) for pair, _ in found],
-                                p["axis_tol_deg"], p["step_tol_deg"], guess=tt)
-    if again is not None and len(again["inliers"]) > len(tt["inliers"]):
-        tt = again
     # 4c. loop consistency: every edge must agree with the turntable motion between its
-    # poses (a prediction that, unlike a chain of pairs, does not accumulate their errors)
+    # poses (a prediction that, unlike a chain of pairs, does not accumulate their errors).
+    # One that does not is registered again turning about the axis only: where two views
+    # share a plate or a profile, free ICP slid along it.
     for (i, j), e in edges.items():
-        pred = _screw(tt["axis"], tt["point"], tt["step_deg"] * steps_of(i, j))
+        pred_deg = float(np.degrees(turn[i] - turn[j]))
+        pred = _screw(tt["axis"], tt["point"], pred_deg)
         if not e["accepted"]:
             continue
         rot_deg, move_mm = _discrepancy(e["transform"], pred, centre)
         if rot_deg > p["step_tol_deg"] or move_mm > tol_mm:
-            e.update(accepted=False, reason=f"disagrees with the turntable motion by {rot_deg:.2f} "
-                     f"deg, {move_mm:.2f} mm (tolerances {p['step_tol_deg']} deg, {tol_mm:.2f} mm)")
+            why = (f"disagrees with the turntable motion by {rot_deg:.2f} deg, {move_mm:.2f} mm "
+                   f"(tolerances {p['step_tol_deg']} deg, {tol_mm:.2f} mm)")
+            # ... and taken where it fits the pair no worse than the free motion did: worse,
+            # the line itself is off (views that share only a plate cannot place it)
+            t, fit, rmse, angle = data.refine_on_turntable(i, j, tt["axis"], tt["point"], pred_deg)
+            off_deg = abs((angle - pred_deg + 180.0) % 360.0 - 180.0)
+            if not data.edge_ok(fit, rmse):
+                why += "; turning about the axis only: " + data.reject_reason(fit, rmse)
+            elif off_deg > p["step_tol_deg"]:
+                why += f"; turning about the axis only: {off_deg:.2f} deg away from the prediction"
+            elif rmse > e["rmse_mm"]:
+                why += (f"; turning about the axis only fits worse (point-to-plane RMS {rmse:.3f} "
+                        f"mm against {e['rmse_mm']:.3f} mm)")
+            else:
+                e.update(kind="turntable", transform=t, fitness=fit, rmse_mm=rmse)
+                continue
+            e.update(accepted=False, reason=why)
 
     accepted = [e for e in edges.values() if e["accepted"]]
     nodes = sorted({e["source"] for e in accepted} | {e["target"] for e in accepted})
@@ -1137,7 +1215,8 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
                                                 e["transform"], data.d_fine)
     # 5. pose graph with weak turntable edges between consecutive nodes
     pairs = list(zip(nodes[:-1], nodes[1:])) + ([(nodes[-1], nodes[0])] if full_turn and len(nodes) > 2 else [])
-    prior = [(s, t, _screw(tt["axis"], tt["point"], tt["step_deg"] * steps_of(s, t))) for s, t in pairs]
+    prior = [(s, t, predicted(s, t)) for s, t in pairs]
+    init = [_screw(tt["axis"], tt["point"], np.degrees(turn[k])) for k in range(n)]
     poses = _optimise(nodes, accepted, init, prior, p["prior_weight"], ref)
     # 6. all poses at once: on the turntable (axis line and one angle per pose), or free
     if p["motion"] == "turntable":
