@@ -260,7 +260,7 @@ def test_a_corner_on_a_squares_edge_is_located_again(rendered, caplog):
     assert np.abs(stuck - truth[i]).max() > 3
     assert list(misplaced_corners(corner_saddles(gray, bad, INNER))) == [i]
     with caplog.at_level(logging.INFO, logger="slscan.calibrate"):
-        fixed = _relocate_misplaced(gray, bad, INNER, win, "calib/left/p0")
+        fixed, _ = _relocate_misplaced(gray, bad, INNER, win, "calib/left/p0")
     assert np.abs(fixed[i] - truth[i]).max() < 0.3
     np.testing.assert_array_equal(np.delete(fixed, i, 0), np.delete(bad, i, 0))
     assert ("calib/left/p0: board corner (col 4, row 2 in the detector's numbering) was not on an "
@@ -268,16 +268,17 @@ def test_a_corner_on_a_squares_edge_is_located_again(rendered, caplog):
 
 
 def test_a_view_with_a_corner_not_located_is_left_out_and_named(rendered, monkeypatch, caplog):
-    found = calibrate_module.detect_board
+    found = calibrate_module._detect_board
 
     def detect(image, inner, view):               # as if relocation had failed in one view
-        pts, width = found(image, inner, view)
+        pts, width, score = found(image, inner, view)
         if image is rendered["right"]["p2"]:
             pts = pts.copy()
             pts[10] = (pts[10] + pts[11]) / 2        # on the edge to its neighbour
-        return pts, width
+            score = corner_saddles(_to_gray8(image), pts, inner)
+        return pts, width, score
 
-    monkeypatch.setattr(calibrate_module, "detect_board", detect)
+    monkeypatch.setattr(calibrate_module, "_detect_board", detect)
     with caplog.at_level(logging.WARNING):
         out = calibrate_stereo(rendered["left"], rendered["right"], INNER, SQUARE)
     rec = [r for r in out["per_view"] if r["camera"] == "right" and r["name"] == "p2"]

@@ -128,6 +128,12 @@ def detect_board(image: np.ndarray, inner_corners, view: str = "board view") -> 
         Mean width of the board's black/white edges in px (``cv2.estimateChessboardSharpness``;
         about 1-2 px for a sharp view, larger when blurred); NaN when not found.
     """
+    return _detect_board(image, inner_corners, view)[:2]
+
+
+def _detect_board(image: np.ndarray, inner_corners, view: str) -> tuple:
+    """:func:`detect_board`'s (corners, edge_width) and each corner's :func:`corner_saddles`
+    score ((cols * rows,) float32; None when the board is not found)."""
     size = _board_size(inner_corners)
     gray = _to_gray8(image)
     found, corners = False, None
@@ -138,7 +144,7 @@ def detect_board(image: np.ndarray, inner_corners, view: str = "board view") -> 
     if not found:
         found, corners = cv2.findChessboardCorners(gray, size, flags=_CLASSIC_FLAGS)
         if not found:
-            return None, float("nan")
+            return None, float("nan"), None
     # The sector-based detector finds boards robustly, but its corners were 0.2-0.4 px RMS
     # off on rendered boards; the saddle-point refinement brings them to 0.05-0.1 px. Its
     # window spans two thirds of the smallest square, so it never reaches another corner.
@@ -146,9 +152,9 @@ def detect_board(image: np.ndarray, inner_corners, view: str = "board view") -> 
     square = _min_corner_spacing(corners.reshape(-1, 2), size)
     win = int(np.clip(square / 3, 2, 15))
     corners = cv2.cornerSubPix(gray, corners, (win, win), (-1, -1), _SUBPIX_CRITERIA)
-    corners = _relocate_misplaced(gray, corners.reshape(-1, 2).astype(np.float32), size, win, view)
+    corners, score = _relocate_misplaced(gray, corners.reshape(-1, 2).astype(np.float32), size, win, view)
     sharp = cv2.estimateChessboardSharpness(gray, size, corners.reshape(-1, 1, 2))
-    return corners, float(sharp[0][0])
+    return corners, float(sharp[0][0]), score
 
 
 def corner_saddles(gray: np.ndarray, corners: np.ndarray, inner_corners) -> np.ndarray:
@@ -245,8 +251,9 @@ def _local_homographies(corners, inner_corners, exclude=()) -> tuple:
     return pts, grid, Hs
 
 
-def _relocate_misplaced(gray, corners, size, win, view: str) -> np.ndarray:
-    """Refine each misplaced corner again from where its neighbours put it.
+def _relocate_misplaced(gray, corners, size, win, view: str) -> tuple:
+    """Refine each misplaced corner again from where its neighbours put it; (corners,
+    their :func:`corner_saddles` scores).
 
     The sector-based detector now and then returns a corner on a square's edge, ~10 px
     from the X-corner; the saddle refinement cannot move it along the edge. Started from
@@ -256,7 +263,7 @@ def _relocate_misplaced(gray, corners, size, win, view: str) -> np.ndarray:
     score = corner_saddles(gray, corners, size)
     bad = misplaced_corners(score)
     if bad.size == 0:
-        return corners
+        return corners, score
     start = predicted_corners(corners, size, exclude=bad)[bad].astype(np.float32).reshape(-1, 1, 2)
     moved = cv2.cornerSubPix(gray, start, (win, win), (-1, -1), _SUBPIX_CRITERIA).reshape(-1, 2)
     out = corners.copy()
@@ -269,7 +276,9 @@ def _relocate_misplaced(gray, corners, size, win, view: str) -> np.ndarray:
         log.info("%s: board %s was not on an X-corner (score %.2f of -1 to 1); located again %.1f px "
                  "away, now %.2f", view, _corner_name(i, size), score[i],
                  float(np.hypot(*(result[i] - corners[i]))), after[i])
-    return result
+    # every corner's score depends on its neighbours: ``after`` is the result's only
+    # where every misplaced corner moved
+    return result, (after if fixed.size == bad.size else corner_saddles(gray, result, size))
 
 
 def _corner_name(i: int, inner_corners) -> str:
@@ -431,7 +440,7 @@ def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_
     for camera, views in (("left", left_views), ("right", right_views)):
         widths = {}
         for name, image in views.items():
-            pts, width = detect_board(image, inner_corners, f"calib/{camera}/{name}")
+            pts, width, score = _detect_board(image, inner_corners, f"calib/{camera}/{name}")
             rec = {"name": str(name), "camera": camera, "rms_px": None, "used": False, "reason": None}
             records[camera, name] = rec
             if pts is None:
@@ -439,7 +448,6 @@ def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_
                 log.warning("calib/%s/%s: no %d x %d checkerboard found; view left out",
                             camera, name, *_board_size(inner_corners))
                 continue
-            score = corner_saddles(_to_gray8(image), pts, inner_corners)
             bad = misplaced_corners(score)
             if bad.size:
                 i = int(bad[np.argmin(score[bad])])

@@ -821,15 +821,13 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
     return {"axis": axis, "point": point, "step_deg": step, "inliers": inl.tolist()}
 
 
-def _chain_poses(n, consecutive, tt):
-    """Initial pose k -> pose 0 transforms along the chain 0, 1, ..., n-1: the accepted
-    consecutive edge where there is one, else one turntable step."""
-    poses = [np.eye(4)]
-    for k in range(1, n):
-        e = consecutive.get(k - 1)
-        step = e if e is not None else _screw(tt["axis"], tt["point"], tt["step_deg"])
-        poses.append(poses[-1] @ np.linalg.inv(step))
-    return poses
+def _chained(steps):
+    """The transform into pose 0 of the pose reached by ``steps`` (4x4 each, pose k ->
+    pose k + 1) from pose 0."""
+    pose = np.eye(4)
+    for step in steps:
+        pose = pose @ np.linalg.inv(step)
+    return pose
 
 
 def _coarse_turntable(data, tt):
@@ -1158,12 +1156,11 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
         if k in inliers or not (data.usable[k] and data.usable[j]):
             continue
         add(k, j, "neighbour", *data.refine(k, j, predicted(k, j)))  # the check in 4c follows
-    consecutive = {k: edges[(k, k + 1)]["transform"] for k in range(n - 1)
-                   if edges[(k, k + 1)]["accepted"]}
+    # what a full turn of neighbour pairs leaves: pose 0 chained around back onto itself
     loop_deg = None
-    if full_turn and len(consecutive) == n - 1 and edges[(n - 1, 0)]["accepted"]:
-        loop = _chain_poses(n, consecutive, tt)[n - 1] @ np.linalg.inv(edges[(n - 1, 0)]["transform"])
-        loop_deg = _rotation_deg(loop[:3, :3])
+    turn_edges = [edges[(k, (k + 1) % n)] for k in range(n)]
+    if full_turn and all(e["accepted"] for e in turn_edges):
+        loop_deg = _rotation_deg(_chained(e["transform"] for e in turn_edges)[:3, :3])
 
     # 4. every other pair (and the cyclic one) from the turntable's prediction
     for i in range(n):
