@@ -1158,8 +1158,8 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
         add(k, j, "neighbour", *data.refine(k, j, predicted(k, j)))  # the check in 4c follows
     # what a full turn of neighbour pairs leaves: pose 0 chained around back onto itself
     loop_deg = None
-    turn_edges = [edges[(k, (k + 1) % n)] for k in range(n)]
-    if full_turn and all(e["accepted"] for e in turn_edges):
+    turn_edges = [edges[(k, (k + 1) % n)] for k in range(n)] if full_turn else []
+    if turn_edges and all(e["accepted"] for e in turn_edges):
         loop_deg = _rotation_deg(_chained(e["transform"] for e in turn_edges)[:3, :3])
 
     # 4. every other pair (and the cyclic one) from the turntable's prediction
