@@ -15,7 +15,8 @@ measured against the ground-truth mesh of its pose (left camera frame):
 
 Usage: python bench/accuracy.py [--width W --height H --poses N] [--scenes ...]
 [--set KEY=VALUE ...] [--modes precise paper] [--results NAME] [--reuse]
-(``--set`` changes the scenes' specs, e.g. ``--set specular=1.0`` for a shinier part.)
+(``--set`` changes the scenes' specs, e.g. ``--set specular=1.0`` for a shinier part, or
+``--set interreflection=1`` for the light the part casts onto itself, one bounce.)
 (``--results results-x --reuse`` reads the board-calibration runs ``bench/match.py --results
 results-x`` just made: the same archives.)
 Writes bench/out/accuracy.json.

@@ -299,3 +299,55 @@ def test_extruded_plate_is_closed_with_the_right_volume():
     assert plate.is_watertight()
     ideal = 10.0 * (120 * 60 - np.pi * (36 + 81))
     assert plate.get_volume() == pytest.approx(ideal, rel=2e-3)   # polygonal holes: a bit more
+
+
+def test_bounce_rays_measure_view_factors():
+    """The one-bounce rays are cosine-weighted, so the share of them that meets a surface is
+    its view factor: from a floor point at distance x from a wall of height h (both long),
+    F = (1 - x / sqrt(x**2 + h**2)) / 2, whichever way the tangent frame turns."""
+    from slscan.sim.render import BOUNCE_RAYS, _hemisphere
+    d = _hemisphere(BOUNCE_RAYS)
+    assert np.allclose(np.linalg.norm(d, axis=1), 1.0) and (d[:, 2] > 0).all()
+    assert abs(d[:, 2].mean() - 2 / 3) < 0.005          # E[cos] under a cosine-weighted pdf
+    for x, h in ((5.0, 60.0), (20.0, 60.0), (60.0, 60.0), (100.0, 20.0)):
+        exact = 0.5 * (1 - x / np.hypot(x, h))
+        for turn in np.linspace(0, 2 * np.pi, 12, endpoint=False):
+            toward = np.cos(turn) * d[:, 0] - np.sin(turn) * d[:, 1]     # towards the wall: < 0
+            hits = (toward < 0) & (x * d[:, 2] <= h * -toward)
+            assert abs(hits.mean() - exact) < 0.04, (x, h, turn)
+
+
+@pytest.fixture(scope="module")
+def tjoint_bounce(tmp_path_factory):
+    """The T-joint without noise, rendered without and with one bounce of its own light."""
+    base = {"workpiece": "tjoint", "width": 320, "height": 240, "poses": 1, "start_deg": -30.0,
+            "board_views": 0, "noise": 0.0, "supersample": 1, "albedo": 0.5}
+    out = {}
+    for k in (0.0, 1.0):
+        out[k] = tmp_path_factory.mktemp("bounce") / f"tjoint-{k}"
+        simulate(out[k], {**base, "interreflection": k})
+    return out
+
+
+def test_interreflection_lights_the_inner_corners(tjoint_bounce):
+    """The bounce only adds light, and most where the base plate meets the web, whose lit
+    face it sees over a large solid angle; the truth (the geometry) does not change."""
+    plain, bounced = (_frames(tjoint_bounce[k], "left") for k in (0.0, 1.0))
+    added = bounced - plain
+    assert added.min() >= 0
+    g, g0 = _truth(tjoint_bounce[1.0]), _truth(tjoint_bounce[0.0])
+    assert np.array_equal(g["depth"][0], g0["depth"][0], equal_nan=True)
+    K1, D1, *_ = _calib(g)
+    pts, pix = _points(g["depth"][0], K1, D1)
+    to_left = np.array(g.attrs["part_to_left"]["pose00"], float)
+    part = (pts - to_left[:3, 3]) @ to_left[:3, :3]             # left frame -> part frame
+    face = np.percentile(part[:, 2], 90)     # the plate's face: most of the points
+    on_plate = np.abs(part[:, 2] - face) < 0.5
+    beyond_weld = np.abs(part[:, 0]) - 13.0  # mm from the weld's toe (web 10 mm, welds 8 mm)
+    near = on_plate & (beyond_weld > 1.0) & (beyond_weld < 15.0)
+    far = on_plate & (beyond_weld > 60.0)
+    assert near.sum() > 300 and far.sum() > 300
+    white = added[list(g.attrs["sequence"]).index("white")]
+    xy = pix.astype(int)
+    at_near, at_far = (white[xy[m, 1], xy[m, 0]].mean() for m in (near, far))
+    assert at_near > 5.0 and at_near > 4.0 * at_far, (at_near, at_far)   # ~10 and ~1 DN

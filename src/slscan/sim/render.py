@@ -5,6 +5,7 @@ them for anti-aliasing, plus one through the centre for the ground truth) -> sur
 (open3d RaycastingScene) -> shadow ray to the projector -> projector coordinates (u, v) ->
 blurred pattern value -> Lambertian shading (projector incidence, albedo, distance falloff),
 optional Blinn-Phong specular lobe, ambient light, lens vignetting -> average over the rays ->
+optionally one bounce of the part's own light onto itself (:func:`_interreflection`) ->
 sensor noise and quantisation. The geometry is cast once per pose and camera and reused for
 every frame of the sequence. Rays are processed in row bands so memory stays bounded at the
 paper's 3856 x 2764 px.
@@ -23,6 +24,11 @@ from .sensor import expose
 PROJECTOR_GAIN = 0.9        # white at normal incidence, working distance, albedo 1 -> 0.9 full scale
 SAMPLES_PER_BAND = 1 << 20  # rays per band (bounds memory: ~0.5 GB of temporaries)
 SHADOW_EPS_MM = 0.01        # a hit closer than this to the point itself is the point, not a shadow
+# One bounce: rays per pixel over its hemisphere (one fixed set, so that neighbouring pixels
+# sample nearly the same surfaces and the indirect light is as smooth as on a real part,
+# not Monte Carlo noise), and pixels per chunk (~0.2 GB of temporaries at 30 frames).
+BOUNCE_RAYS = 64
+BOUNCE_CHUNK = 4096
 
 
 def raycaster(mesh: o3d.geometry.TriangleMesh) -> o3d.t.geometry.RaycastingScene:
@@ -250,9 +256,70 @@ def render_camera(scene, geom: dict, pset: PatternSet, profiles: dict, scene_spe
         b = (b * rays["vignette"]).astype(np.float32)
         rad = _frame_radiance(pset, profiles, s_sub["u"], s_sub["v"], a, b,
                               scene_spec["projector_black"], ss * ss, (y1 - y0, w))
+        if scene_spec["interreflection"] > 0:
+            rad += _interreflection(scene, geom, pset, profiles, s, rays["centre"],
+                                    scene_spec).reshape(rad.shape)
         rng = np.random.default_rng(tuple(rng_key) + (bi,))
         frames[:, y0:y1] = expose(rad, rng, scene_spec["noise"], scene_spec["bit_depth"])
     return frames, truth
+
+
+def _hemisphere(k: int) -> np.ndarray:
+    """``k`` cosine-weighted directions over the hemisphere about +z, (k, 3): equal-area
+    rings on the unit disc (a Fibonacci spiral) lifted onto the hemisphere, so each carries
+    the same share of the irradiance."""
+    i = np.arange(k) + 0.5
+    r = np.sqrt(i / k)
+    phi = i * np.pi * (3.0 - np.sqrt(5.0))
+    return np.column_stack([r * np.cos(phi), r * np.sin(phi), np.sqrt(1.0 - r * r)])
+
+
+def _interreflection(scene, geom, pset, profiles, s: dict, rays_cam, scene_spec) -> np.ndarray:
+    """Radiance (F, n) float32 that one bounce of the part's light adds at the pixel centres.
+
+    A pixel's surface point p gathers the light of the points q it sees over its hemisphere
+    (:data:`BOUNCE_RAYS` cosine-weighted rays, the same set about every normal): q is lit
+    by the projector as a directly seen point is (shadow, falloff, Lambertian and the
+    specular lobe towards p), and p reflects the mean of what reaches it with its albedo
+    (a Lambertian p: ``albedo / pi`` times the cosine-weighted integral). Concave parts
+    (the inside of a T-joint, a vessel's wall) then carry a second, displaced copy of the
+    patterns, which moves a stripe boundary where the two overlap, as on a real part.
+    ``interreflection`` scales it (1: physical). Computed at pixel centres only: the
+    bounced light varies slowly.
+
+    Parameters
+    ----------
+    s : dict
+        The band's centre-ray surface (:func:`_surface`, float64).
+    rays_cam : (n, 3) float64
+        The centre rays in the camera frame (for the lens vignetting).
+    """
+    n_pix = s["hit"].size
+    out = np.zeros((len(pset.sequence), n_pix), np.float32)
+    idx = np.flatnonzero(s["hit"])
+    local = _hemisphere(BOUNCE_RAYS)
+    spec = {**scene_spec, "ambient": 0.0}
+    gain = np.float32(scene_spec["interreflection"] * scene_spec["albedo"])
+    vignette = 1.0 / (rays_cam[:, 0] ** 2 + rays_cam[:, 1] ** 2 + 1.0) ** 2
+    for c0 in range(0, idx.size, BOUNCE_CHUNK):
+        pix = idx[c0:c0 + BOUNCE_CHUNK]
+        n = s["n"][pix]
+        # a tangent frame about each normal (any one: the set of rays is symmetric enough)
+        helper = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        t1 = np.cross(n, helper)
+        t1 /= _norm(t1)[:, None]
+        t2 = np.cross(n, t1)
+        lx, ly, lz = (local[:, k, None, None] for k in range(3))               # (rays, 1, 1)
+        dirs = (lx * t1 + ly * t2 + lz * n).reshape(-1, 3).astype(np.float32)   # ray-major
+        origin = np.tile(s["p"][pix] + SHADOW_EPS_MM * n, (BOUNCE_RAYS, 1)).astype(np.float32)
+        q = _surface(scene, geom, origin, dirs)
+        _, b = _light(q, geom, origin, spec)
+        # q's light towards p, as the patterns vary it; p gathers the mean over its rays
+        gathered = _frame_radiance(pset, profiles, q["u"], q["v"], np.zeros_like(b),
+                                   b.astype(np.float32), scene_spec["projector_black"],
+                                   BOUNCE_RAYS, (1, pix.size)).reshape(len(pset.sequence), -1)
+        out[:, pix] = gathered * (gain * vignette[pix]).astype(np.float32)
+    return out
 
 
 def _fill_truth(truth, s, rays_cam, geom, scene, cam, other, y0, y1, w) -> None:

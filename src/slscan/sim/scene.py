@@ -29,6 +29,8 @@ SCENE_KEYS = {
     "ambient": (0.05, "ambient light, as a fraction of the projector's full white"),
     "albedo": (0.7, "diffuse reflectance of the part, 0..1"),
     "specular": (0.0, "strength of a Blinn-Phong specular lobe (metal), 0 none"),
+    "interreflection": (0.0, "light the part casts onto itself once (one bounce of its diffuse and "
+                             "specular light): 1 as physics has it, 0 none"),
     "shininess": (40.0, "exponent of the specular lobe"),
     "projector_blur_px": (0.6, "Gaussian blur sigma of the projected image, projector px"),
     "projector_black": (0.01, "light a projector leaks in its black pixels, fraction of white"),
@@ -40,13 +42,13 @@ SCENE_KEYS = {
 _RANGES = {
     "width": (16, 20000), "height": (16, 20000), "poses": (1, 360), "board_views": (0, 200),
     "working_distance": (200.0, 2000.0), "baseline": (10.0, 1000.0), "noise": (0.0, 100.0),
-    "ambient": (0.0, 1.0), "albedo": (0.0, 1.0), "specular": (0.0, 10.0),
+    "ambient": (0.0, 1.0), "albedo": (0.0, 1.0), "specular": (0.0, 10.0), "interreflection": (0.0, 4.0),
     "shininess": (1.0, 10000.0), "projector_blur_px": (0.0, 20.0),
     "projector_black": (0.0, 0.5), "supersample": (1, 8), "seed": (0, 2 ** 63 - 1),
 }
 _INTS = {"width", "height", "poses", "board_views", "supersample", "bit_depth", "seed"}
 _FLOATS = {"step_deg", "start_deg", "working_distance", "baseline", "noise", "ambient", "albedo",
-           "specular", "shininess", "projector_blur_px", "projector_black"}
+           "specular", "interreflection", "shininess", "projector_blur_px", "projector_black"}
 
 
 def default_scene() -> dict:
