@@ -127,14 +127,19 @@ def test_reasons_in_shadow_and_saturated_patch(paper_view, paper_decoded):
 
 def test_low_contrast_and_out_of_range_and_outliers(paper_view):
     frames = paper_view["frames"].copy()
-    # interreflection-like: pattern and inverse both near their mean (10 % modulation left)
-    box = (slice(100, 130), slice(20, 60))
-    f = frames[:, box[0], box[1]].astype(np.float32)
-    for k in range(7):
-        p, i = PAPER.index(f"x{k}"), PAPER.index(f"x{k}i")
-        m = 0.5 * (f[p] + f[i])
-        f[p], f[i] = m + 0.1 * (f[p] - m), m - 0.1 * (f[p] - m)
-    frames[:, box[0], box[1]] = np.rint(f).astype(np.uint8)
+
+    def flatten(box, bits):
+        # pattern and inverse of ``bits`` both near their mean (10 % modulation left)
+        f = frames[:, box[0], box[1]].astype(np.float32)
+        for k in bits:
+            p, i = PAPER.index(f"x{k}"), PAPER.index(f"x{k}i")
+            m = 0.5 * (f[p] + f[i])
+            f[p], f[i] = m + 0.1 * (f[p] - m), m - 0.1 * (f[p] - m)
+        frames[:, box[0], box[1]] = np.rint(f).astype(np.uint8)
+    # interreflection-like: every bit, the coarse ones too, loses its contrast
+    flatten((slice(100, 130), slice(20, 60)), range(7))
+    # the fine bits alone: too little contrast to trust, but no sign of bounced light
+    flatten((slice(140, 170), slice(20, 60)), range(3))
     # a code the projector does not have: 7 bits, 7 px stripes leave codes of stripes >= 122
     pset = make_pattern_set(854, 480, 7, 7, 7, 4)
     g = int(gray_encode(125))
@@ -149,7 +154,8 @@ def test_low_contrast_and_out_of_range_and_outliers(paper_view):
     frames[p, y, x], frames[i, y, x] = frames[i, y, x], frames[p, y, x]
     d = decode(frames, pset)
     r = d["reason"]
-    assert np.mean(r[102:128, 22:58] == reasons.LOW_CONTRAST) >= 0.99
+    assert np.mean(r[102:128, 22:58] == reasons.INDIRECT) >= 0.99
+    assert np.mean(r[142:168, 22:58] == reasons.LOW_CONTRAST) >= 0.99
     assert np.all(r[202:213, 22:38] == reasons.OUT_OF_RANGE)
     assert r[y, x] == reasons.INCONSISTENT
     assert np.all(r[y - 1:y + 2, x - 2:x] == reasons.VALID)
@@ -903,3 +909,32 @@ def test_the_span_worked_on_keeps_what_a_crossing_reads_beside_it():
     whole, whole_counts = _span_coords(s, 0, edges, trans, mirrored, **kw)
     assert counts == whole_counts and counts["crossings_rejected"] == 2
     assert got.tobytes() == whole.tobytes()
+
+
+def test_light_bounced_off_the_part_is_told_from_the_patterns(tmp_path):
+    """A shiny T-joint whose plate lights its web: where the bounced light outweighs the
+    direct patterns, the coarse bits lose their contrast and the pixels say INDIRECT.
+    Without the bounce (or with the test off), none says so."""
+    import cv2
+    from slscan.rig import load_rig, pattern_set
+    from slscan.sim import simulate
+    spec = {"workpiece": "tjoint", "width": 320, "height": 240, "poses": 1, "start_deg": -30.0,
+            "board_views": 0, "albedo": 0.8, "specular": 1.0, "supersample": 1}
+    decoded = {}
+    for k in (0.0, 2.0):
+        out = tmp_path / f"bounce-{k}"
+        simulate(out, {**spec, "interreflection": k})
+        frames = np.stack([cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+                           for f in sorted((out / "poses" / "pose00" / "left").glob("*.png"))])
+        decoded[k] = decode(frames, pattern_set(load_rig(out / "rig.yaml")))
+    plain, bounced = decoded[0.0]["reason"], decoded[2.0]["reason"]
+    assert not (plain == reasons.INDIRECT).any()
+    told = bounced == reasons.INDIRECT
+    assert told.sum() > 200
+    # on the part, where the plain render decodes (a compact region, not scattered noise)
+    assert (plain[told] == reasons.VALID).mean() > 0.9
+    assert decoded[2.0]["quality"]["x"]["reason_counts"][reasons.NAMES[reasons.INDIRECT]] == told.sum()
+    off = decode(np.stack([cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in sorted(
+        (tmp_path / "bounce-2.0" / "poses" / "pose00" / "left").glob("*.png"))]),
+        pattern_set(load_rig(tmp_path / "bounce-2.0" / "rig.yaml")), min_coarse_modulation=None)
+    assert not (off["reason"] == reasons.INDIRECT).any()

@@ -77,6 +77,17 @@ Validity, per pixel (codes of :mod:`slscan.reasons`):
   bit is one of its stripe's two boundary bits. Where stripes are under 2 camera px (from
   the data; ``both_edges_unsure``) a pixel can be near both boundaries of its stripe, and
   both boundary bits may be unsure. Any other unsure bit: LOW_CONTRAST.
+* INDIRECT: most of the coarser half of the bits that have an inverse (at least two) keep
+  less than ``min_coarse_modulation`` (0.5) of ``W - B`` between pattern and inverse. With
+  the projector's light alone a bit's ``|P - I|`` is ``W - B`` on its plateaus, and a
+  coarse bit's plateaus are wide, so at most one coarse bit (the one whose boundary is near)
+  loses it; blur and a sensor's own spread of light eat into the fine bits only. What
+  makes the coarse ones lose it is light that reaches the pixel after a bounce off the part
+  (a concave corner, a shiny face across it): it carries the patterns displaced, and where
+  it is more than the direct light it moves the stripe boundaries (simulated shiny T-joint,
+  one bounce at twice its physical strength: its points with a coarse-bit median below 0.5
+  were 0.37 mm RMS off, 13 % of them more than 0.5 mm; the rest ~0.08 mm. The real statue
+  capture's lit pixels: 1st percentile 0.77).
 * OUT_OF_RANGE: the code decodes to a stripe the projector does not have.
 * INCONSISTENT: the stripe differs by more than ``neighbour_tol`` from the 3 x 3 median of
   the valid codes, or the pixel has fewer than two valid 8-neighbours.
@@ -138,6 +149,7 @@ DEFAULTS = {
     "max_amplitude_step": 0.3,    # no coordinate where W - B steps more to a neighbour (and beyond its noise)
     "max_jump": 2,            # locate the boundaries between neighbours up to this many stripes apart
     "both_edges_unsure": None,  # both boundary bits of a stripe may be unsure; None: stripes < 2 px
+    "min_coarse_modulation": 0.5,  # INDIRECT: most coarse bits' |P - I| below this share of W - B (None: off)
 }
 
 MODE_INVERSE = "inverse"
@@ -709,7 +721,8 @@ def _decode_rows(ctx: _Context, a0, a1):
     mid = None
     # unsure-bit thresholds: against the inverse the amplitude is white - black and the
     # difference has the noise of two frames; against the mid-level, half and sqrt(1.5)
-    thr_inv = cv2.max(_scale(amp_s, p["min_modulation"]), dn(p["n_sigma"] * math.sqrt(2.0) * sigma))
+    noise_inv = dn(p["n_sigma"] * math.sqrt(2.0) * sigma)
+    thr_inv = cv2.max(_scale(amp_s, p["min_modulation"]), noise_inv)
     # Saturation, per bit: against its inverse a bit is still decided where one of P / I is
     # clipped and the other not (a saturated white only means the lit one is clipped); it
     # is undecidable where both are. Against (W + B) / 2, a clipped white moves the
@@ -722,6 +735,13 @@ def _decode_rows(ctx: _Context, a0, a1):
         g = [np.zeros(amp_s.shape, np.uint8), np.zeros(amp_s.shape, np.uint8)]   # low, high byte
         weak = [np.zeros(amp_s.shape, np.uint8), np.zeros(amp_s.shape, np.uint8)]
         clip = np.zeros(amp_s.shape, np.uint8)      # 255: some bit undecidable by saturation
+        coarse = _coarse_bits(plan.inv[ax]) if p["min_coarse_modulation"] is not None else []
+        kept = np.zeros(amp_s.shape, np.uint8)      # coarse bits that keep their modulation
+        if coarse:
+            half = _scale(amp_s, p["min_coarse_modulation"])
+            # only where that share of W - B stands out of the noise: below, noise alone
+            # takes the bits' contrast (LOW_CONTRAST tells those)
+            measurable = cv2.compare(half, noise_inv, cv2.CMP_GE)
         for k, (ip, ii) in enumerate(zip(plan.pos[ax], plan.inv[ax])):
             if ii >= 0:
                 ref, thr = f[ii], thr_inv
@@ -734,7 +754,10 @@ def _decode_rows(ctx: _Context, a0, a1):
             bit = 1 << (k % 8)
             cv2.bitwise_or(g[k // 8], cv2.bitwise_and(cv2.compare(f[ip], ref, cv2.CMP_GT), bit),
                            dst=g[k // 8])
-            unsure = cv2.compare(cv2.absdiff(f[ip], ref), thr, cv2.CMP_LT)
+            diff = cv2.absdiff(f[ip], ref)
+            unsure = cv2.compare(diff, thr, cv2.CMP_LT)
+            if k in coarse:
+                cv2.add(kept, 1, dst=kept, mask=cv2.compare(diff, half, cv2.CMP_GE))
             both = None
             if ii < 0:
                 both = white_clipped
@@ -756,6 +779,9 @@ def _decode_rows(ctx: _Context, a0, a1):
         # a clipped bit is not "near the boundary": the pixel may lie anywhere its light
         # clips both, so even a boundary bit clipped is SATURATED
         np.copyto(r, reasons.SATURATED, where=(r == 0) & (clip > 0))
+        if coarse:
+            np.copyto(r, reasons.INDIRECT, where=(r == 0) & (measurable > 0)
+                      & (2 * kept.astype(np.int16) < len(coarse)))
         np.copyto(r, reasons.LOW_CONTRAST, where=(r == 0) & _unsure_beyond_edges(
             s, wk, plan.edge_bits[ax], ctx.both_edges.get(ax, False)))
         np.copyto(r, reasons.OUT_OF_RANGE, where=(r == 0) & (s == np.iinfo(lut.dtype).max))
@@ -765,6 +791,14 @@ def _decode_rows(ctx: _Context, a0, a1):
         np.copyto(s_out[ax][:, c0:c1], s, where=r == 0, casting="unsafe")
         r_out[ax][:, c0:c1] = r
     return s_out, r_out, white, amp, step_floor
+
+
+def _coarse_bits(inv) -> list:
+    """Bit indices (0: the finest) of the coarser half of the bits that have an inverse; none
+    where fewer than two bits have one (no majority to tell bounced light by)."""
+    with_inverse = [k for k, i in enumerate(inv) if i >= 0]
+    coarse = with_inverse[len(with_inverse) // 2:]
+    return coarse if len(coarse) >= 2 else []
 
 
 def _unsure_beyond_edges(s, weak, edge_bits, both: bool) -> np.ndarray:

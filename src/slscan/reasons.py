@@ -1,9 +1,9 @@
 """Reason codes: why a pixel has no measurement.
 
 One table for every stage, stored as uint8 in the ``reason`` arrays. 0 means the
-pixel is valid. Codes below 10 are about decoding one camera (1-6 decode's own; 7 given
-by matching, from decode's maps, to a decoded stripe without a coordinate), 10-19 from
-matching, 20-29 from later stages.
+pixel is valid. Codes below 10 are about decoding one camera (1-5 and 8 decode's own, 6
+given by rectify, 7 by matching, from decode's maps, to a decoded stripe without a
+coordinate), 10-19 from matching, 20-29 from later stages.
 """
 
 VALID = 0
@@ -15,6 +15,7 @@ OUT_OF_RANGE = 4    # decoded code outside the projector's stripes
 INCONSISTENT = 5    # code disagrees with its neighbours (isolated outlier)
 OUTSIDE_VIEW = 6    # rectified pixel maps outside the camera image
 NO_COORD = 7        # stripe decoded, its boundaries not located (clipped, cut, mixed): no sub-stripe coordinate
+INDIRECT = 8        # most coarse bits lose their pattern/inverse contrast: light bounced off the part competes
 # match, per left rectified pixel
 NO_CODE = 10        # left pixel decoded, but nothing with its code on the right row
 OCCLUDED = 11       # left-right check failed: seen by the left camera only
@@ -33,6 +34,7 @@ NAMES = {
     INCONSISTENT: "inconsistent neighbours",
     OUTSIDE_VIEW: "outside camera view",
     NO_COORD: "stripe boundaries not located",
+    INDIRECT: "mostly bounced light (interreflection)",
     NO_CODE: "no match on the right row",
     OCCLUDED: "occluded (left-right check)",
     ROW_MISMATCH: "row code mismatch",
