@@ -209,14 +209,14 @@ def test_rectify_uses_the_calibrate_stores_rectification(tiny_results):
 
 
 def test_decode_tasks_per_camera_or_per_pose_give_the_same_bytes(tiny_results, tmp_path, monkeypatch):
-    """Fewer poses than cores: a task per pose decodes its cameras one after the other on
-    several threads; else a task per camera on one thread. The store is the same."""
+    """A task per pose and camera, on one thread where they fill the cores, else sharing out
+    the idle ones. The store is the same whatever the threads."""
     from slscan.steps import decode
 
-    assert decode.camera_tasks(2, 2) == ([(0, ("left",)), (0, ("right",)), (1, ("left",)),
-                                          (1, ("right",))], 1)
-    assert decode.camera_tasks(1, 2) == ([(0, ("left", "right"))], 2)
-    assert decode.camera_tasks(2, 8) == ([(0, ("left", "right")), (1, ("left", "right"))], 4)
+    per_camera = [(0, ("left",)), (0, ("right",)), (1, ("left",)), (1, ("right",))]
+    assert decode.camera_tasks(2, 2) == (per_camera, 1)
+    assert decode.camera_tasks(1, 2) == (per_camera[:2], 1)
+    assert decode.camera_tasks(2, 8) == (per_camera, 2)
     ingest = tiny_results / "work" / "ingest.zarr"
     stored = {}
     for cores in (1, 8):

@@ -116,16 +116,17 @@ def camera_tasks(n_poses: int, cores: int) -> tuple:
     """(items, threads): the decode tasks, ``(pose index, cameras)`` each, and the threads
     inside each task.
 
-    A task per pose and camera, on one thread each, when the poses fill the cores. Fewer
-    poses than cores (a lone pose on two cores): a task per pose, its cameras one after the
-    other on the pose's share of the cores. Two cameras at once would each first touch
-    their own ~0.5 GB of frames and maps (paper size); one after the other, the second
-    reuses the first's (one pose, 2 cores: peak 1.08 -> ~0.8 GB, ~0.15 s faster in 6 of 7
-    paired runs). The bytes are the same either way.
+    A task per pose and camera; where they are fewer than the cores, each shares out the
+    idle ones (:func:`~slscan.parallel.threads_per_task`). A lone pose on two cores used to
+    decode its cameras one after the other on both cores, so that the second reused the
+    first's memory (peak ~0.8 GB): but each camera's frames are read and its maps written
+    on one thread, and the other core waited (~0.4 s a camera at paper size). Side by side
+    the two cameras fill both cores: the decode stage of one paper-size pose took 2.45 s
+    against 2.75 s (mean of 8 paired runs, faster in 7; peak memory about that of two
+    poses). The bytes are the same either way.
     """
-    if n_poses >= cores:
-        return [(i, (cam,)) for i in range(n_poses) for cam in CAMERAS], 1
-    return [(i, CAMERAS) for i in range(n_poses)], threads_per_task(n_poses, cores)
+    items = [(i, (cam,)) for i in range(n_poses) for cam in CAMERAS]
+    return items, threads_per_task(len(items), cores)
 
 
 def run(inputs: dict, outputs: dict, params: dict) -> None:
