@@ -55,3 +55,16 @@ def test_the_calibration_says_what_its_own_scatter_means_in_mm(tiny_results):
     assert 0 < u["shape_mm"] < u["position_mm"] and 0 < u["depth_mm"] < u["position_mm"]
     html = (tiny_results / "report" / "index.html").read_text()
     assert "Calibration uncertainty at the board" in html and f"{u['shape_mm']:.3f} mm" in html
+
+
+def test_every_reason_has_its_own_colour_in_the_maps():
+    """A reason without a colour would be painted in a neighbouring code's and left out of
+    the legend: every code maps onto its own colour, and no two share one."""
+    import matplotlib.colors as mcolors
+    from slscan import reasons
+    from slscan.report import figures
+    assert set(figures._REASON_COLOURS) == set(reasons.NAMES)
+    _, cmap, norm = figures._reason_colour_map()
+    for code, colour in figures._REASON_COLOURS.items():
+        assert mcolors.to_hex(cmap(norm(code))) == mcolors.to_hex(colour), reasons.NAMES[code]
+    assert len({mcolors.to_hex(c) for c in figures._REASON_COLOURS.values()}) == len(reasons.NAMES)

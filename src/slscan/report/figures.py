@@ -19,7 +19,7 @@ _REASON_COLOURS = {
     reasons.SATURATED: "#ff00ff", reasons.OUT_OF_RANGE: "#8c564b", reasons.INCONSISTENT: "#e377c2",
     reasons.OUTSIDE_VIEW: "#ffffff", reasons.NO_CODE: "#1f77b4", reasons.OCCLUDED: "#ff7f0e",
     reasons.ROW_MISMATCH: "#d62728", reasons.DISPARITY_RANGE: "#9467bd", reasons.BREAKS_ROW: "#bcbd22",
-    reasons.NO_COORD: "#17becf", reasons.POSE_FAILED: "#000000",
+    reasons.NO_COORD: "#17becf", reasons.INDIRECT: "#ffbb78", reasons.POSE_FAILED: "#000000",
 }
 
 
@@ -63,13 +63,18 @@ def scalar_map(path, values: np.ndarray, title: str, units: str, cmap: str = "vi
     return _save(fig, path)
 
 
+def _reason_colour_map() -> tuple:
+    """(codes, colour map, norm) that paint each reason code in its own colour."""
+    codes = sorted(_REASON_COLOURS)
+    cmap = ListedColormap([_REASON_COLOURS[c] for c in codes])
+    return codes, cmap, BoundaryNorm(np.array(codes + [codes[-1] + 1]) - 0.5, cmap.N)
+
+
 def reason_map(path, reason: np.ndarray, title: str) -> str:
     """Reason codes in fixed colours, with a legend of the codes present."""
     s = _step(reason.shape)
     r = reason[::s, ::s]
-    codes = sorted(_REASON_COLOURS)
-    cmap = ListedColormap([_REASON_COLOURS[c] for c in codes])
-    norm = BoundaryNorm(np.array(codes + [codes[-1] + 1]) - 0.5, cmap.N)
+    codes, cmap, norm = _reason_colour_map()
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     ax.imshow(r, cmap=cmap, norm=norm, interpolation="nearest")
     present = [c for c in codes if np.any(r == c)]
