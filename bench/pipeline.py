@@ -90,7 +90,9 @@ and each stage's setting-up are paid by one pose. Then: decode's per-pixel pass 
 coordinates, and match_fine, worked over the whole width of every band, though the vessel
 leaves ~60 % of a 256-row band dark (now over the columns from a band's first to its last
 pixel with data, slscan.spans, the same bytes: one paper-size camera's decode ~1.15-1.44 ->
-~1.0 CPU s).
+~1.0 CPU s). Then: a lone pose decoded its cameras one after the other, so each camera's frame
+read and map write left a core idle (now side by side, a task each: the decode stage of one
+pose 2.75 -> 2.45 s, 8 paired runs; peak ~0.86 -> ~1.1 GB).
 
 Usage: python bench/pipeline.py [--poses 1 2 4 8] [--width 3856 --height 2764] [--repeat 3]
 Writes bench/out/pipeline.json.
