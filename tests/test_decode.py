@@ -920,13 +920,14 @@ def test_light_bounced_off_the_part_is_told_from_the_patterns(tmp_path):
     from slscan.sim import simulate
     spec = {"workpiece": "tjoint", "width": 320, "height": 240, "poses": 1, "start_deg": -30.0,
             "board_views": 0, "albedo": 0.8, "specular": 1.0, "supersample": 1}
-    decoded = {}
+    decoded, frames = {}, {}
     for k in (0.0, 2.0):
         out = tmp_path / f"bounce-{k}"
         simulate(out, {**spec, "interreflection": k})
-        frames = np.stack([cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-                           for f in sorted((out / "poses" / "pose00" / "left").glob("*.png"))])
-        decoded[k] = decode(frames, pattern_set(load_rig(out / "rig.yaml")))
+        frames[k] = np.stack([cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+                              for f in sorted((out / "poses" / "pose00" / "left").glob("*.png"))])
+        pset = pattern_set(load_rig(out / "rig.yaml"))
+        decoded[k] = decode(frames[k], pset)
     plain, bounced = decoded[0.0]["reason"], decoded[2.0]["reason"]
     assert not (plain == reasons.INDIRECT).any()
     told = bounced == reasons.INDIRECT
@@ -934,7 +935,5 @@ def test_light_bounced_off_the_part_is_told_from_the_patterns(tmp_path):
     # on the part, where the plain render decodes (a compact region, not scattered noise)
     assert (plain[told] == reasons.VALID).mean() > 0.9
     assert decoded[2.0]["quality"]["x"]["reason_counts"][reasons.NAMES[reasons.INDIRECT]] == told.sum()
-    off = decode(np.stack([cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in sorted(
-        (tmp_path / "bounce-2.0" / "poses" / "pose00" / "left").glob("*.png"))]),
-        pattern_set(load_rig(tmp_path / "bounce-2.0" / "rig.yaml")), min_coarse_modulation=None)
+    off = decode(frames[2.0], pset, min_coarse_modulation=None)
     assert not (off["reason"] == reasons.INDIRECT).any()

@@ -213,7 +213,7 @@ def test_decode_tasks_per_camera_or_per_pose_give_the_same_bytes(tiny_results, t
     the idle ones. The store is the same whatever the threads."""
     from slscan.steps import decode
 
-    per_camera = [(0, ("left",)), (0, ("right",)), (1, ("left",)), (1, ("right",))]
+    per_camera = [(0, "left"), (0, "right"), (1, "left"), (1, "right")]
     assert decode.camera_tasks(2, 2) == (per_camera, 1)
     assert decode.camera_tasks(1, 2) == (per_camera[:2], 1)
     assert decode.camera_tasks(2, 8) == (per_camera, 2)

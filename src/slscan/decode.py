@@ -736,8 +736,8 @@ def _decode_rows(ctx: _Context, a0, a1):
         weak = [np.zeros(amp_s.shape, np.uint8), np.zeros(amp_s.shape, np.uint8)]
         clip = np.zeros(amp_s.shape, np.uint8)      # 255: some bit undecidable by saturation
         coarse = _coarse_bits(plan.inv[ax]) if p["min_coarse_modulation"] is not None else []
-        kept = np.zeros(amp_s.shape, np.uint8)      # coarse bits that keep their modulation
         if coarse:
+            kept = np.zeros(amp_s.shape, np.uint8)  # coarse bits that keep their modulation
             half = _scale(amp_s, p["min_coarse_modulation"])
             # only where that share of W - B stands out of the noise: below, noise alone
             # takes the bits' contrast (LOW_CONTRAST tells those)

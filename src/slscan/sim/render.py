@@ -180,8 +180,13 @@ def band_rays(geom: dict, camera: str, supersample: int, y0: int, y1: int) -> di
     else:
         rs = rc
     out["sub"] = rotate(cam["to_left"], rs).astype(np.float32)
-    out["vignette"] = (1.0 / (rs[:, 0] ** 2 + rs[:, 1] ** 2 + 1.0) ** 2).astype(np.float32)
+    out["vignette"] = _vignette(rs).astype(np.float32)
     return out
+
+
+def _vignette(rays) -> np.ndarray:
+    """cos^4 lens falloff of camera-frame rays (x_n, y_n, 1), (n, 3) -> (n,)."""
+    return 1.0 / (rays[:, 0] ** 2 + rays[:, 1] ** 2 + 1.0) ** 2
 
 
 def ray_bytes(geom: dict, supersample: int) -> int:
@@ -300,7 +305,7 @@ def _interreflection(scene, geom, pset, profiles, s: dict, rays_cam, scene_spec)
     local = _hemisphere(BOUNCE_RAYS)
     spec = {**scene_spec, "ambient": 0.0}
     gain = np.float32(scene_spec["interreflection"] * scene_spec["albedo"])
-    vignette = 1.0 / (rays_cam[:, 0] ** 2 + rays_cam[:, 1] ** 2 + 1.0) ** 2
+    vignette = _vignette(rays_cam)
     for c0 in range(0, idx.size, BOUNCE_CHUNK):
         pix = idx[c0:c0 + BOUNCE_CHUNK]
         n = s["n"][pix]

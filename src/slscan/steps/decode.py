@@ -58,24 +58,19 @@ def pose_verdict(reason_counts: dict, white: np.ndarray) -> tuple:
     return True, f"{100 * valid:.2f}% of pixels decoded ({hint})"
 
 
-def _decode_cameras(item, ingest, tmp_store, params):
-    """Decode cameras of one pose, one after the other; one task. Returns a summary each."""
-    index, cams = item
+def _decode_camera(item, ingest, tmp_store, params):
+    """Decode one camera of one pose; one task. Returns its summary."""
+    index, cam = item
     ing = zarr.open_group(ingest, mode="r")
     out = task_output(tmp_store)
-    summaries = []
-    for cam in cams:
-        res = decode(ing[f"{cam}/frames"][index], from_rig(ing.attrs["rig"]), **params)
-        for name in MAPS:
-            out[f"{cam}/{name}"][index] = res[name]
-        out[f"{cam}/white"][index] = res["white"]
-        # the column code's reasons are the pixels' reasons: the decoder has counted them
-        by_reason = dict(res["quality"]["x"]["reason_counts"])
-        failed, why = pose_verdict(by_reason, res["white"])
-        summaries.append({"failed": failed, "why": why, "quality": res.get("quality"),
-                          "reason_counts": by_reason})
-        del res      # before the next camera's frames: its memory serves them
-    return summaries
+    res = decode(ing[f"{cam}/frames"][index], from_rig(ing.attrs["rig"]), **params)
+    for name in MAPS:
+        out[f"{cam}/{name}"][index] = res[name]
+    out[f"{cam}/white"][index] = res["white"]
+    # the column code's reasons are the pixels' reasons: the decoder has counted them
+    by_reason = dict(res["quality"]["x"]["reason_counts"])
+    failed, why = pose_verdict(by_reason, res["white"])
+    return {"failed": failed, "why": why, "quality": res.get("quality"), "reason_counts": by_reason}
 
 
 def camera_quality(summary: dict, cam: str) -> dict:
@@ -113,7 +108,7 @@ def exposure_note(summaries) -> str | None:
 
 
 def camera_tasks(n_poses: int, cores: int) -> tuple:
-    """(items, threads): the decode tasks, ``(pose index, cameras)`` each, and the threads
+    """(items, threads): the decode tasks, ``(pose index, camera)`` each, and the threads
     inside each task.
 
     A task per pose and camera; where they are fewer than the cores, each shares out the
@@ -125,7 +120,7 @@ def camera_tasks(n_poses: int, cores: int) -> tuple:
     against 2.75 s (mean of 8 paired runs, faster in 7; peak memory about that of two
     poses). The bytes are the same either way.
     """
-    items = [(i, (cam,)) for i in range(n_poses) for cam in CAMERAS]
+    items = [(i, cam) for i in range(n_poses) for cam in CAMERAS]
     return items, threads_per_task(len(items), cores)
 
 
@@ -148,12 +143,12 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                          attrs={"legend": reasons.legend()} if name.endswith("reason") else None)
             w.create(f"{cam}/white", shape, frames.dtype, ("pose", "y", "x"), "DN",
                      description="white frame (gray level of the points)")
-        done = map_tasks(partial(_decode_cameras, ingest=inputs["ingest"],
+        done = map_tasks(partial(_decode_camera, ingest=inputs["ingest"],
                                  tmp_store=str(w.root.store.root), params=kernel_params),
-                         items, what="pose cameras" if len(items) > len(poses) else "poses")
+                         items, what="pose cameras")
         summaries = [{"pose": p} for p in poses]
-        for (i, cams), per_camera in zip(items, done):
-            summaries[i].update(zip(cams, per_camera))
+        for (i, cam), summary in zip(items, done):
+            summaries[i][cam] = summary
         notes = decode_notes(summaries)
         for note in notes:      # what the pattern set lacks holds for every pose: said once
             log.warning("archive %s: %s", ing.attrs["archive"], note)
