@@ -14,9 +14,13 @@ measured against the ground-truth mesh of its pose (left camera frame):
 * filled points, reported separately: RMS and share of all points.
 
 Usage: python bench/accuracy.py [--width W --height H --poses N] [--scenes ...]
-[--set KEY=VALUE ...] [--modes precise paper] [--results NAME] [--reuse]
+[--set KEY=VALUE ...] [--modes precise paper] [--results NAME] [--reuse] [--true-calibration]
 (``--set`` changes the scenes' specs, e.g. ``--set specular=1.0`` for a shinier part, or
-``--set interreflection=1`` for the light the part casts onto itself, one bounce.)
+``--set interreflection=1`` for the light the part casts onto itself, one bounce, or
+``--set right_scale=0.5`` for a right camera of half the left's pixels along each axis.)
+(``--true-calibration`` gives the pipeline each archive's true calibration as its calibration
+file instead of the board views: what the rest of the pipeline measures when the calibration
+is exact.)
 (``--results results-x --reuse`` reads the board-calibration runs ``bench/match.py --results
 results-x`` just made: the same archives.)
 Writes bench/out/accuracy.json.
@@ -30,7 +34,7 @@ import numpy as np
 import yaml
 import zarr
 
-from common import WORK, run_pipeline, simulated, table, write_json
+from common import WORK, given_calibration_copy, run_pipeline, simulated, table, write_json
 from slscan.evaluate import pose_accuracy
 from slscan.ply import read_ply
 
@@ -78,6 +82,8 @@ def main():
     ap.add_argument("--results", default="results",
                     help="runs go to WORK/NAME-<mode>")
     ap.add_argument("--reuse", action="store_true", help="read the runs already there (no rerun)")
+    ap.add_argument("--true-calibration", action="store_true",
+                    help="give the pipeline the true calibration instead of the board views")
     a = ap.parse_args()
     overrides = {}
     for kv in a.set:
@@ -85,10 +91,13 @@ def main():
         if not sep:
             raise SystemExit(f"--set {kv}: expected KEY=VALUE")
         overrides[key] = yaml.safe_load(value)
-    rows, out = [], {"size": [a.width, a.height], "scene_overrides": overrides, "results": {}}
+    rows, out = [], {"size": [a.width, a.height], "scene_overrides": overrides,
+                     "calibration": "true" if a.true_calibration else "board views", "results": {}}
     for scene in a.scenes:
         archive = simulated(scene, **{"width": a.width, "height": a.height, "poses": a.poses,
                                       "board_views": 40, **overrides})
+        if a.true_calibration:
+            archive = given_calibration_copy(archive)
         for mode in a.modes:
             res = run_pipeline(archive, WORK / f"{a.results}-{mode}", mode, fresh=not a.reuse)
             f = cloud_figures(res, archive)
@@ -97,7 +106,9 @@ def main():
                          f["completeness"] if f["completeness"] is not None else "-",
                          f["filled_rms_mm"] if f["filled_rms_mm"] is not None else "-", f["filled_share"], f["points"]])
     print(f"{a.width} x {a.height}, {a.poses} poses per scene"
-          f"{' (' + ', '.join(a.set) + ')' if a.set else ''}: distance of every point to the true surface")
+          f"{' (' + ', '.join(a.set) + ')' if a.set else ''}, calibrated from "
+          f"{'the true calibration' if a.true_calibration else '40 board views'}: distance of every point "
+          "to the true surface")
     print(table(rows, ["scene", "mode", "measured RMS (mm)", "p99 (mm)", "coverage", "completeness",
                        "filled RMS (mm)", "filled share", "points"]))
     write_json("accuracy", out)

@@ -109,7 +109,8 @@ def with_true_calibration(base: Path, out: Path, copy_poses) -> Path:
     t = zarr.open_group(str(base) + ".truth/truth.zarr", mode="r").attrs
     write_calibration_file(tmp / "calib" / "calibration.yml",
                            {k: np.asarray(t[k], float) for k in ("K1", "D1", "K2", "D2", "R", "T")} |
-                           {"image_size": tuple(t["image_size"])})
+                           {"image_size": tuple(t["image_size"]),
+                            "image_size_right": tuple(t.get("image_size_right") or t["image_size"])})
     copy_poses(tmp)
     tmp.rename(out)
     return out

@@ -32,7 +32,7 @@ def _project(K, D, pts):
     return cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, D)[0].reshape(-1, 2)
 
 
-def _board_poses(n, rng, rig):
+def _board_poses(n, rng, rig, right_size=SIZE):
     """Board poses (R, t) that both cameras see whole, filling much of the image, tilted up to 40 deg."""
     K1, D1, K2, D2, R, T = rig
     obj = board_points(INNER, SQUARE).astype(np.float64)
@@ -43,20 +43,23 @@ def _board_poses(n, rng, rig):
         t = np.array([rng.uniform(-40, 100), rng.uniform(-40, 40), rng.uniform(380, 520)]) - Rb @ centre
         pl = obj @ Rb.T + t
         pr = pl @ R.T + T
-        inside = all(((p := _project(K, D, q)) > 10).all() and (p < np.array(SIZE) - 10).all()
-                     for K, D, q in ((K1, D1, pl), (K2, D2, pr)))
+        inside = all(((p := _project(K, D, q)) > 10).all() and (p < np.array(size) - 10).all()
+                     for K, D, q, size in ((K1, D1, pl, SIZE), (K2, D2, pr, right_size)))
         if inside:
             poses.append((Rb, t))
     return poses
 
 
-def _corners(n, noise_px=0.05, seed=0):
+def _corners(n, noise_px=0.05, seed=0, right_scale=1.0):
+    """A rig (its right camera's pixel grid scaled by ``right_scale``) and its board corners."""
     rng = np.random.default_rng(seed)
-    rig = _rig()
-    K1, D1, K2, D2, R, T = rig
+    K1, D1, K2, D2, R, T = _rig()
+    K2 = np.diag([right_scale, right_scale, 1.0]) @ K2
+    rig = K1, D1, K2, D2, R, T
+    right_size = tuple(round(v * right_scale) for v in SIZE)
     obj = board_points(INNER, SQUARE).astype(np.float64)
     left, right = {}, {}
-    for i, (Rb, t) in enumerate(_board_poses(n, rng, rig)):
+    for i, (Rb, t) in enumerate(_board_poses(n, rng, rig, right_size)):
         pl = obj @ Rb.T + t
         left[f"v{i}"] = (_project(K1, D1, pl) + rng.normal(0, noise_px, (len(obj), 2))).astype(np.float32)
         right[f"v{i}"] = (_project(K2, D2, pl @ R.T + T)
@@ -102,6 +105,17 @@ def test_recovers_rig_from_projected_corners():
                                tx @ out["R"] / np.linalg.norm(tx @ out["R"]), atol=1e-6)
     cams = {(r["camera"], r["name"]) for r in out["per_view"]}
     assert len(cams) == 36 and ("stereo", "v0") in cams
+
+
+def test_recovers_a_rig_of_two_image_sizes_from_projected_corners():
+    """A right camera of 1.5 times the left's pixels along each axis (960 x 720): each
+    camera is calibrated on its own grid (the coverage is counted on it too)."""
+    rig, left, right = _corners(12, right_scale=1.5)
+    out = calibrate_from_corners(left, right, INNER, SQUARE, SIZE, fix_k3=True, image_size_right=(960, 720))
+    _check_rig(out, rig, c_tol_px=4.5)
+    assert out["image_size"] == SIZE and out["image_size_right"] == (960, 720)
+    assert 0.04 < out["rms"] < 0.1
+    assert out["field_coverage"]["right"] > 0.3
 
 
 def test_field_coverage_counts_the_cells_corners_reach():
@@ -306,6 +320,33 @@ def test_calibrate_stereo_reports_every_view(rendered, caplog):
     geom = rendered["geom"]
     assert _rotation_error_deg(out["R"], geom["R"]) < 0.5
     assert abs(np.linalg.norm(out["T"]) / np.linalg.norm(geom["T"]) - 1) < 0.02
+
+
+def test_calibrate_stereo_takes_each_cameras_size_from_its_views():
+    """Board views rendered for a 480 x 360 left and a 360 x 270 right camera (same field):
+    the sizes come from the views, and the rig is found as with two cameras of one size."""
+    from slscan.sim.board import board_poses, render_board_view
+    from slscan.sim.rig import left_to_right, make_rig_geometry
+
+    rng = np.random.default_rng(3)
+    geom = make_rig_geometry(480, 360, right_size=(360, 270))
+    to_right = left_to_right(geom)
+    views = {"left": {}, "right": {}}
+    for i, M in enumerate(board_poses(geom, 8, INNER, SQUARE, rng)):
+        for cam, K, D, size, to_cam in (("left", geom["K1"], geom["D1"], (480, 360), np.eye(4)),
+                                        ("right", geom["K2"], geom["D2"], (360, 270), to_right)):
+            views[cam][f"p{i}"] = render_board_view(K, D, size, to_cam @ M, INNER, SQUARE, rng, noise=1.0)
+    out = calibrate_stereo(views["left"], views["right"], INNER, SQUARE, fix_k3=True)
+    assert out["image_size"] == (480, 360) and out["image_size_right"] == (360, 270)
+    assert out["left_out"] == [] and out["rms"] < 0.3
+    assert np.abs(np.diag(out["K2"])[:2] / np.diag(geom["K2"])[:2] - 1).max() < 0.01
+    assert np.abs(out["K2"][:2, 2] - geom["K2"][:2, 2]).max() < 3.0
+    assert _rotation_error_deg(out["R"], geom["R"]) < 0.5
+    assert abs(np.linalg.norm(out["T"]) / np.linalg.norm(geom["T"]) - 1) < 0.02
+    odd = {**views["right"], "p1": cv2.resize(views["right"]["p1"], (480, 360))}
+    with pytest.raises(SlscanError, match=r"calib/right/p1 is 480 x 360 px but calib/right/p0 is "
+                                          r"360 x 270: all board views of one camera must have one size"):
+        calibrate_stereo(views["left"], odd, INNER, SQUARE)
 
 
 def test_calibrate_stereo_bad_input(rendered):

@@ -64,3 +64,30 @@ def test_plane_noise_of_a_noisy_plane():
     assert res["n_windows"] == 99
     # 81 points, 3 plane parameters: the residual RMS is sigma * sqrt(78 / 81)
     assert res["median_mm"] == pytest.approx(0.1 * np.sqrt(78 / 81), rel=0.1)
+
+
+def test_image_lists_of_two_sizes_are_paired_by_their_sizes(tmp_path):
+    """Cameras of two sizes: only one pairing fits the calibration's sizes, whichever list
+    comes first; lists that fit neither are refused, naming the sizes."""
+    import zarr
+
+    from slscan.errors import SlscanError
+    from slscan.importers.opencv import choose_pairing
+    from slscan.rig import load_rig, pattern_set
+    from slscan.sim import simulate
+
+    sim = simulate(tmp_path / "sim", {"width": 320, "height": 240, "right_scale": 0.75, "poses": 1,
+                                      "board_views": 0})
+    t = zarr.open_group(str(sim) + ".truth/truth.zarr", mode="r").attrs
+    calib = {k: np.asarray(t[k], float) for k in ("K1", "D1", "K2", "D2", "R", "T")}
+    calib.update(image_size=tuple(t["image_size"]), image_size_right=tuple(t["image_size_right"]))
+    pset = pattern_set(load_rig(sim / "rig.yaml"))
+    files = {cam: sorted((sim / "poses" / "pose00" / cam).glob("*.png")) for cam in ("left", "right")}
+    for lists, left in (({"cam1": files["left"], "cam2": files["right"]}, "cam1"),
+                        ({"cam1": files["right"], "cam2": files["left"]}, "cam2")):
+        got_left, got_right, checks, why = choose_pairing(lists, pset, calib)
+        assert (got_left, got_right) == (left, "cam2" if left == "cam1" else "cam1")
+        assert "image sizes fit the calibration" in why
+        assert checks[got_left, got_right]["ok"], checks
+    with pytest.raises(SlscanError, match=r"cam1 240 x 180 px, cam2 240 x 180 px\) do not fit"):
+        choose_pairing({"cam1": files["right"], "cam2": files["right"]}, pset, calib)

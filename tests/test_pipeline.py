@@ -317,3 +317,55 @@ def test_a_welded_tjoint_is_measured_on_both_welds(tmp_path):
                 assert web.sum() > weld.sum()          # the web's side beside it, too
     # -30 degrees turns the -x side to the cameras, +30 degrees the +x side
     assert seen == {"-x": "pose00", "+x": "pose02"}, seen
+
+
+def _cloud_rms(results: Path, archive: Path, pose: str) -> tuple:
+    """RMS distance (mm) of a pose's measured points to the true surface, and their count."""
+    c = read_ply(results / "clouds" / f"{pose}.ply")
+    pts = np.column_stack([c["x"], c["y"], c["z"]])[c["filled"] == 0]
+    d = distances_to_mesh(pts, *read_mesh(Path(str(archive) + ".truth") / "meshes" / f"{pose}.ply"))
+    return float(np.sqrt(np.mean(d ** 2))), len(pts)
+
+
+def test_cameras_of_two_sizes_measure_the_part(tiny_results, tiny_archive, tmp_path):
+    """The tiny scene with a right camera of 0.7 times the left's pixels along each axis
+    (224 x 168 beside 320 x 240), and again of 1.5 times (480 x 360).
+    * Given the true calibration, the clouds lie on the true surface about as well as
+      with two cameras of one size (0.09 / 0.10 mm RMS for 0.7 times, 0.05 / 0.04 for one size):
+      the rectified grid is the left camera's, and the right's coordinates are carried onto it.
+    * Calibrated from the board views of each camera at its own size, the report gives both
+      sizes; the 8 board views limit the accuracy as they do for two cameras of one size (0.4 /
+      0.5 mm RMS, against the tiny archive's 0.25 / 0.37)."""
+    import shutil
+
+    import yaml as _yaml
+
+    from slscan.calibfile import write_calibration_file
+
+    scene = _yaml.safe_load((REPO / "data/scenes/tiny.yaml").read_text())
+    for name, scale in (("small_right", 0.7), ("large_right", 1.5)):
+        (tmp_path / f"{name}.yaml").write_text(_yaml.safe_dump({**scene, "right_scale": scale}))
+        slscan("simulate", "--scene", tmp_path / f"{name}.yaml", "--out", tmp_path / name)
+    # the small right camera with its true calibration as the archive's calibration file
+    given = tmp_path / "given"
+    shutil.copytree(tmp_path / "small_right", given, ignore=shutil.ignore_patterns("calib"))
+    (given / "calib").mkdir()
+    t = zarr.open_group(str(tmp_path / "small_right") + ".truth/truth.zarr", mode="r").attrs
+    write_calibration_file(given / "calib" / "calibration.yml",
+                           {k: np.asarray(t[k], float) for k in ("K1", "D1", "K2", "D2", "R", "T")}
+                           | {"image_size": t["image_size"], "image_size_right": t["image_size_right"]})
+    shutil.copytree(str(tmp_path / "small_right") + ".truth", str(given) + ".truth")
+    for archive, limit in ((given, 0.15), (tmp_path / "large_right", 0.8)):
+        slscan("run", archive, "--results", tmp_path / "results", "--cores", "2")
+        res = tmp_path / "results" / archive.name
+        cal = zarr.open_group(str(res / "work" / "calibrate.zarr"), mode="r")
+        right = [224, 168] if archive == given else [480, 360]
+        assert cal.attrs["image_size"] == [320, 240] and cal.attrs["image_size_right"] == right
+        assert f"{right[0]} x {right[1]} px (right" in (res / "report" / "index.html").read_text()
+        depth = zarr.open_group(str(res / "work" / "triangulate.zarr"), mode="r")["depth"]
+        assert depth.shape[1:] == (240, 320)
+        for pose in ("pose00", "pose01"):
+            rms, n = _cloud_rms(res, archive, pose)
+            _, same_n = _cloud_rms(tiny_results, tiny_archive, pose)
+            assert rms < limit, (archive.name, pose, rms)
+            assert n > 0.9 * same_n, (archive.name, pose, n, same_n)

@@ -114,6 +114,27 @@ def test_both_key_styles(tmp_path):
     assert b["image_size"] == (320, 240)
 
 
+def test_a_right_camera_of_another_size_is_written_read_and_checked(tmp_path):
+    calib = {**_calib(), "image_size_right": (480, 360)}
+    back = read_calibration_file(write_calibration_file(tmp_path / "calibration.yml", calib))
+    assert back["image_size"] == (320, 240) and back["image_size_right"] == (480, 360)
+    assert read_calibration_file(tmp_path / "calibration.yml", image_size=(320, 240),
+                                 image_size_right=(480, 360))["image_size_right"] == (480, 360)
+    with pytest.raises(SlscanError, match="for a 480 x 360 px right camera but its frames are 320 x 240"):
+        read_calibration_file(tmp_path / "calibration.yml", image_size=(320, 240))
+    # a file that records one size (or none) is for frames as they are: the right's from its frames
+    c = _calib()
+    one = _write(tmp_path / "one.yml", {"M1": c["K1"], "D1": c["D1"], "M2": c["K2"], "D2": c["D2"],
+                                        "R": c["R"], "T": c["T"], "image_width": 320, "image_height": 240})
+    assert read_calibration_file(one)["image_size_right"] == (320, 240)
+    assert read_calibration_file(one, image_size=(320, 240),
+                                 image_size_right=(480, 360))["image_size_right"] == (480, 360)
+    kalibr_like = _write(tmp_path / "cams.yml", {**{k: c[k] for k in ("K1", "D1", "K2", "D2", "R", "T")},
+                                                 "cam1_size": np.array([320, 240]),
+                                                 "cam2_size": np.array([480, 360])})
+    assert read_calibration_file(kalibr_like)["image_size_right"] == (480, 360)
+
+
 def test_bad_files_name_the_key(tmp_path):
     c = _calib()
     good = {"K1": c["K1"], "D1": c["D1"], "K2": c["K2"], "D2": c["D2"], "R": c["R"], "T": c["T"],
@@ -169,6 +190,30 @@ def test_converging_rig_keeps_both_views_on_the_grid():
     offset = rect["P1"][0, 2] - rect["P2"][0, 2]
     z_rect = (pts @ rect["R1"].T)[:, 2]
     np.testing.assert_allclose(-rect["P2"][0, 3] / (left[:, 0] - right[:, 0] - offset), z_rect, rtol=1e-6)
+
+
+@pytest.mark.parametrize("scale", [0.6, 1.5])
+def test_a_right_camera_of_another_size_is_rectified_onto_the_left_cameras_grid(scale):
+    """The right camera of ``_calib`` with its pixel grid scaled (192 x 144 or 480 x 360 px
+    for the same field): the rectification is the one of the unscaled rig, so each view keeps
+    its place on the left camera's grid, and the right maps read the scaled raw pixels."""
+    same = _calib()
+    calib = {**same, "K2": np.diag([scale, scale, 1.0]) @ same["K2"],
+             "image_size_right": (round(320 * scale), round(240 * scale))}
+    rect, ref = rectification(calib), rectification(same)
+    for key in ("R1", "R2", "P1", "P2", "Q"):
+        np.testing.assert_allclose(rect[key], ref[key], rtol=1e-9, atol=1e-9, err_msg=key)
+    assert rect["rect_size"] == (320, 240) and rect["roi2"] == ref["roi2"]
+    rng = np.random.default_rng(2)
+    pts = np.column_stack([rng.uniform(-60, 60, 50), rng.uniform(-40, 40, 50), rng.uniform(400, 700, 50)])
+    left, right = _rect_rows(calib, rect, pts)
+    np.testing.assert_allclose(left[:, 1], right[:, 1], atol=1e-4)
+    lx, ly, rx, ry = rectify_maps({**calib, **rect})
+    _, _, rx_ref, ry_ref = rectify_maps({**same, **ref})
+    assert rx.shape == (240, 320)
+    # the scaled K2 puts the unscaled camera's raw pixel (x, y) at (s x, s y)
+    np.testing.assert_allclose(rx, scale * rx_ref, atol=1e-3)
+    np.testing.assert_allclose(ry, scale * ry_ref, atol=1e-3)
 
 
 @pytest.mark.parametrize("sense", [1, -1])

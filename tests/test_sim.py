@@ -29,6 +29,26 @@ def tiny(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def unequal(tmp_path_factory):
+    """As ``tiny``, with a right camera of 0.75 times the pixels along each axis (240 x 180)."""
+    out = tmp_path_factory.mktemp("sim") / "unequal"
+    simulate(out, {"width": 320, "height": 240, "right_scale": 0.75, "poses": 1, "start_deg": 30.0,
+                   "board_views": 2})
+    return out
+
+
+def test_a_right_camera_of_another_size_renders_at_its_size(unequal):
+    for folder, shape in (("poses/pose00/left", (240, 320)), ("poses/pose00/right", (180, 240)),
+                          ("calib/left", (240, 320)), ("calib/right", (180, 240))):
+        files = sorted((unequal / folder).glob("*.png"))
+        assert files and all(cv2.imread(str(f), cv2.IMREAD_UNCHANGED).shape == shape for f in files), folder
+    g = _truth(unequal)
+    assert g.attrs["image_size"] == [320, 240] and g.attrs["image_size_right"] == [240, 180]
+    assert g["depth"].shape == (1, 240, 320) and g["right/depth"].shape == (1, 180, 240)
+    assert g["right/seen_by_left"].shape == (1, 180, 240)
+
+
+@pytest.fixture(scope="module")
 def clean(tmp_path_factory):
     """640 x 480, no noise, no projector blur: pattern bits are exact away from edges."""
     out = tmp_path_factory.mktemp("sim") / "clean"
@@ -58,9 +78,10 @@ def _points(depth, K, D):
     return np.column_stack([n, np.ones(len(n))]) * depth[yy, xx, None], pix
 
 
+@pytest.mark.parametrize("archive", ["tiny", "unequal"])
 @pytest.mark.parametrize("camera", ["left", "right"])
-def test_truth_points_project_onto_their_pixels(tiny, camera):
-    g = _truth(tiny)
+def test_truth_points_project_onto_their_pixels(archive, camera, request):
+    g = _truth(request.getfixturevalue(archive))
     K1, D1, K2, D2, R, T = _calib(g)
     depth = g["depth"][0] if camera == "left" else g["right/depth"][0]
     assert np.isfinite(depth).sum() > 5000
@@ -74,8 +95,9 @@ def test_truth_points_project_onto_their_pixels(tiny, camera):
     assert np.abs(px.reshape(-1, 2) - pix).max() < 0.01
 
 
-def test_left_points_seen_by_right_carry_the_same_projector_coordinate(tiny):
-    g = _truth(tiny)
+@pytest.mark.parametrize("archive", ["tiny", "unequal"])
+def test_left_points_seen_by_right_carry_the_same_projector_coordinate(archive, request):
+    g = _truth(request.getfixturevalue(archive))
     K1, D1, K2, D2, R, T = _calib(g)
     depth = g["depth"][0]
     pts, pix = _points(depth, K1, D1)

@@ -44,7 +44,7 @@ MAX_SHAPE_UNCERTAINTY_MM = 0.05
 
 def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corners,
                             square_mm: float, image_size, calib: dict, fix_k3: bool = False,
-                            threads: int = 1) -> dict:
+                            threads: int = 1, image_size_right=None) -> dict:
     """Leave-one-view-out jackknife of the 3D points a board calibration gives.
 
     Parameters
@@ -54,7 +54,8 @@ def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corne
         takes them.
     inner_corners, square_mm, fix_k3
         As :func:`slscan.calibrate.calibrate_stereo`.
-    image_size : (w, h)
+    image_size, image_size_right : (w, h)
+        The left and the right camera's image size (the right's default: the left's).
     calib : dict
         The full calibration of these corners (``K1 D1 K2 D2 R T``, ``per_view``): the views
         it left out stay out.
@@ -78,7 +79,8 @@ def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corne
     if len(names) < MIN_JACKKNIFE_VIEWS:
         return {"status": "not estimated",
                 "why": f"{len(names)} board views used; the jackknife needs {MIN_JACKKNIFE_VIEWS}"}
-    pl, pr, depth = board_pixel_pairs(left, calib, inner_corners, square_mm, image_size)
+    pl, pr, depth = board_pixel_pairs(left, calib, inner_corners, square_mm, image_size,
+                                      image_size_right)
     if len(depth) < 3:
         return {"status": "not estimated", "why": "no board corner lies in both images"}
     ref = triangulate(calib, pl, pr)
@@ -87,7 +89,8 @@ def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corne
         try:
             cal = calibrate_from_corners({n: c for n, c in left.items() if n != name},
                                          {n: c for n, c in right.items() if n != name},
-                                         inner_corners, square_mm, image_size, fix_k3=fix_k3)
+                                         inner_corners, square_mm, image_size, fix_k3=fix_k3,
+                                         image_size_right=image_size_right)
             pts = triangulate(cal, pl, pr)
         except (SlscanError, cv2.error):    # e.g. the view was a camera's last but MIN_VIEWS
             return None
@@ -131,9 +134,10 @@ def used_views(corners: dict, calib: dict, camera: str) -> dict:
 
 
 def board_pixel_pairs(left_corners: dict, calib: dict, inner_corners, square_mm: float,
-                      image_size) -> tuple:
+                      image_size, image_size_right=None) -> tuple:
     """The jackknife's test points: the board corners of the left views ``calib`` used, placed
-    in the left frame with it and projected into both cameras, those inside both images.
+    in the left frame with it and projected into both cameras, those inside both images
+    (``image_size``, ``image_size_right`` (w, h); the right's default: the left's).
 
     Returns
     -------
@@ -157,9 +161,10 @@ def board_pixel_pairs(left_corners: dict, calib: dict, inner_corners, square_mm:
     pl = cv2.projectPoints(X, np.zeros(3), np.zeros(3), K1, D1)[0].reshape(-1, 2)
     pr = cv2.projectPoints(X, cv2.Rodrigues(R)[0], T, K2, D2)[0].reshape(-1, 2)
     w, h = (float(v) for v in image_size)
+    wr, hr = (float(v) for v in (image_size_right or image_size))
     inside = ((X[:, 2] > 0) & ((X @ R.T + T)[:, 2] > 0)
               & (pl[:, 0] >= 0) & (pl[:, 0] <= w - 1) & (pl[:, 1] >= 0) & (pl[:, 1] <= h - 1)
-              & (pr[:, 0] >= 0) & (pr[:, 0] <= w - 1) & (pr[:, 1] >= 0) & (pr[:, 1] <= h - 1))
+              & (pr[:, 0] >= 0) & (pr[:, 0] <= wr - 1) & (pr[:, 1] >= 0) & (pr[:, 1] <= hr - 1))
     return pl[inside], pr[inside], X[inside, 2]
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .calibrate import camera_size
 from .errors import SlscanError
 
 log = logging.getLogger(__name__)
@@ -31,11 +32,13 @@ KEYS = {
 }
 _RT_KEYS = ("RT_cam1_2_cam2", "RT")
 _SIZE_KEYS = ("image_size", "imageSize", "size", "cam1_size", "img_size")
+# the right camera's, where the cameras differ (absent: the same size as the left's)
+_RIGHT_SIZE_KEYS = ("image_size_right", "imageSize2", "cam2_size", "image_size2")
 _RMS_KEYS = ("rms", "stereo_error", "reprojection_error")
 _DIST_LENGTHS = (4, 5, 8, 12, 14)
 
 
-def read_calibration_file(path, image_size=None) -> dict:
+def read_calibration_file(path, image_size=None, image_size_right=None) -> dict:
     """Read a stereo calibration.
 
     Parameters
@@ -43,14 +46,18 @@ def read_calibration_file(path, image_size=None) -> dict:
     path : str or Path
         OpenCV FileStorage file (``.yml``/``.yaml``/``.xml``/``.json``).
     image_size : (w, h), optional
-        Size of the frames the calibration is for: used when the file records none, and
-        checked against the file's when it does.
+        Size of the left camera's frames: used when the file records none, and checked
+        against the file's when it does.
+    image_size_right : (w, h), optional
+        Likewise for the right camera (default: ``image_size``). A file that records one
+        size only is for two cameras of that size.
 
     Returns
     -------
     calib : dict
         ``K1 K2`` (3, 3) float64 px, ``D1 D2`` (k,) float64, ``R`` (3, 3), ``T`` (3,) mm
-        (x_right = R x_left + T), ``image_size`` (w, h), ``rms`` (float or None).
+        (x_right = R x_left + T), ``image_size`` (w, h) of the left camera,
+        ``image_size_right`` (w, h) of the right one, ``rms`` (float or None).
 
     Raises
     ------
@@ -72,6 +79,8 @@ def read_calibration_file(path, image_size=None) -> dict:
         calib = {name: _matrix(fs, path, name) for name in ("K1", "D1", "K2", "D2")}
         calib["R"], calib["T"] = _extrinsics(fs, path)
         calib["image_size"] = _image_size(fs, path, image_size)
+        calib["image_size_right"] = _right_image_size(fs, path, calib["image_size"],
+                                                      image_size_right or image_size)
         rms = _first_node(fs, _RMS_KEYS)
         calib["rms"] = float(rms[1].real()) if rms is not None and rms[1].isReal() else None
     except (cv2.error, SystemError) as e:
@@ -90,7 +99,7 @@ def write_calibration_file(path, calib: dict) -> Path:
     path : str or Path
         Target; the extension picks the format (``.yml``, ``.xml``, ``.json``).
     calib : dict
-        ``K1 D1 K2 D2 R T image_size`` and optionally ``R1 R2 P1 P2 Q rms``; the
+        ``K1 D1 K2 D2 R T image_size`` and optionally ``image_size_right R1 R2 P1 P2 Q rms``; the
         rectification is computed (:func:`slscan.rectify.rectification`) when absent.
 
     Returns
@@ -122,6 +131,9 @@ def write_calibration_file(path, calib: dict) -> Path:
         w, h = (int(v) for v in calib["image_size"])
         fs.write("image_width", w)
         fs.write("image_height", h)
+        if camera_size(calib, "right") != (w, h):
+            fs.write("right_image_width", camera_size(calib, "right")[0])
+            fs.write("right_image_height", camera_size(calib, "right")[1])
         rw, rh = (int(v) for v in rect.get("rect_size") or (w, h))
         if (rw, rh) != (w, h):
             # a vertical rig's rectified grid is turned (slscan.rectify._turn_upright)
@@ -199,18 +211,22 @@ def _extrinsics(fs, path: Path) -> tuple:
     return R.reshape(3, 3), T.ravel()
 
 
-def _image_size(fs, path: Path, given) -> tuple:
-    w, h = fs.getNode("image_width"), fs.getNode("image_height")
-    size = None
+def _recorded_size(fs, path: Path, prefix: str, keys) -> tuple | None:
+    """The (w, h) a file records under ``{prefix}image_width``/``..._height`` or one of ``keys``."""
+    w, h = fs.getNode(f"{prefix}image_width"), fs.getNode(f"{prefix}image_height")
     if not w.empty() and not h.empty():
-        size = (int(w.real()), int(h.real()))
-    else:
-        found = _first_node(fs, _SIZE_KEYS)
-        if found is not None:
-            v = _node_array(found[1])
-            if v is None or v.size != 2:
-                raise SlscanError(f"{path}: {found[0]} must be [width, height]")
-            size = (int(v[0]), int(v[1]))
+        return int(w.real()), int(h.real())
+    found = _first_node(fs, keys)
+    if found is None:
+        return None
+    v = _node_array(found[1])
+    if v is None or v.size != 2:
+        raise SlscanError(f"{path}: {found[0]} must be [width, height]")
+    return int(v[0]), int(v[1])
+
+
+def _image_size(fs, path: Path, given) -> tuple:
+    size = _recorded_size(fs, path, "", _SIZE_KEYS)
     if size is None:
         if given is None:
             raise SlscanError(f"{path}: no image size (image_width/image_height, cam1_size or "
@@ -219,6 +235,20 @@ def _image_size(fs, path: Path, given) -> tuple:
     if given is not None and tuple(int(v) for v in given) != size:
         raise SlscanError(f"{path}: the calibration is for {size[0]} x {size[1]} px images but the "
                           f"frames are {int(given[0])} x {int(given[1])}")
+    return size
+
+
+def _right_image_size(fs, path: Path, left: tuple, given) -> tuple:
+    """The right camera's (w, h): its own entry, else the frames' (``given``), else the left's.
+
+    Most tools record one size, or none; their K2 is for the right camera's frames as they are.
+    """
+    size = _recorded_size(fs, path, "right_", _RIGHT_SIZE_KEYS)
+    if size is None:
+        return left if given is None else tuple(int(v) for v in given)
+    if given is not None and tuple(int(v) for v in given) != size:
+        raise SlscanError(f"{path}: the calibration is for a {size[0]} x {size[1]} px right camera "
+                          f"but its frames are {int(given[0])} x {int(given[1])}")
     return size
 
 
@@ -231,9 +261,10 @@ def _check(calib: dict, path: Path) -> None:
     R = calib["R"]
     if abs(np.linalg.det(R) - 1) > 1e-3 or np.abs(R @ R.T - np.eye(3)).max() > 1e-3:
         raise SlscanError(f"{path}: R is not a rotation matrix (det {np.linalg.det(R):.4f})")
-    w, h = calib["image_size"]
-    if w <= 0 or h <= 0:
-        raise SlscanError(f"{path}: image size {w} x {h} must be positive")
+    for camera in ("left", "right"):
+        w, h = camera_size(calib, camera)
+        if w <= 0 or h <= 0:
+            raise SlscanError(f"{path}: the {camera} camera's image size {w} x {h} must be positive")
     baseline = float(np.linalg.norm(calib["T"]))
     if baseline < 1.0:
         # slscan reads T in mm; a file in metres would shrink every part 1000 times

@@ -403,6 +403,19 @@ def outlier_views(errors: dict) -> dict:
 
 # -- calibration ----------------------------------------------------------------------------
 
+def camera_size(calib: dict, camera: str) -> tuple:
+    """(w, h) px of ``camera``'s raw frames, from a calibration (or the simulator's rig) dict.
+
+    ``image_size`` is the left camera's; ``image_size_right`` the right's, where the two
+    cameras differ (a dict without it is for two cameras of one size).
+    """
+    if camera not in ("left", "right"):
+        raise ValueError(f"camera must be 'left' or 'right', got {camera!r}")
+    size = calib.get("image_size_right") if camera == "right" else None
+    return tuple(int(v) for v in (size if size is not None else calib["image_size"]))
+
+
+
 def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_mm: float,
                      fix_k3: bool = False) -> dict:
     """Calibrate a stereo rig from checkerboard views.
@@ -422,7 +435,8 @@ def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_
     -------
     calib : dict
         ``K1 D1 K2 D2`` (3x3, (5,) float64), ``R`` (3x3), ``T`` (3,) mm (x_right = R x_left + T),
-        ``E F``, ``image_size`` (w, h), ``rms`` (stereo, px), ``rms_left``, ``rms_right``,
+        ``E F``, ``image_size`` (w, h) of the left camera, ``image_size_right`` of the right
+        one, ``rms`` (stereo, px), ``rms_left``, ``rms_right``,
         ``per_view`` (list of {name, camera, rms_px, used, reason}), ``left_out`` (list of
         "camera/name"), ``corners`` ({"left": {name: (cols * rows, 2) float32 px}, "right":
         ...}: the corners found, for :func:`slscan.calib_uncertainty.calibration_uncertainty`).
@@ -430,10 +444,10 @@ def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_
     Raises
     ------
     SlscanError
-        Views of different sizes, no board in any view, or too few usable views.
+        One camera's views of different sizes, no board in any view, or too few usable views.
     """
     board_points(inner_corners, square_mm)          # check the board spec before the slow part
-    image_size = _common_size(left_views, right_views)
+    sizes = _camera_sizes(left_views, right_views)
     records = {}   # (camera, name) -> per-view record
     partial_boards = []
     corners = {"left": {}, "right": {}}
@@ -477,7 +491,7 @@ def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_
                           f"of {n_found} views (e.g. {partial_boards[0]}); give the board's full count of "
                           "INNER corners (cols x rows)")
     out = calibrate_from_corners(corners["left"], corners["right"], inner_corners, square_mm,
-                                 image_size, fix_k3=fix_k3)
+                                 sizes["left"], fix_k3=fix_k3, image_size_right=sizes["right"])
     # merge the detection records with the calibration's
     by_key = {(r["camera"], r["name"]): r for r in out["per_view"]}
     per_view = []
@@ -491,7 +505,8 @@ def calibrate_stereo(left_views: dict, right_views: dict, inner_corners, square_
 
 
 def calibrate_from_corners(left_corners: dict, right_corners: dict, inner_corners,
-                           square_mm: float, image_size, fix_k3: bool = False) -> dict:
+                           square_mm: float, image_size, fix_k3: bool = False,
+                           image_size_right=None) -> dict:
     """Calibrate a stereo rig from detected board corners (the math of :func:`calibrate_stereo`).
 
     Parameters
@@ -500,7 +515,8 @@ def calibrate_from_corners(left_corners: dict, right_corners: dict, inner_corner
         Corners in px per view, in :func:`board_points` order.
     inner_corners, square_mm, fix_k3
         As :func:`calibrate_stereo`.
-    image_size : (w, h)
+    image_size, image_size_right : (w, h)
+        The left and the right camera's image size (the right's default: the left's).
 
     Returns
     -------
@@ -509,6 +525,7 @@ def calibrate_from_corners(left_corners: dict, right_corners: dict, inner_corner
     """
     obj = board_points(inner_corners, square_mm)
     w, h = (int(v) for v in image_size)
+    size = {"left": (w, h), "right": tuple(int(v) for v in (image_size_right or image_size))}
     right_corners = dict(right_corners)     # _orient_pairs may reverse some; keep the caller's
     flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
     per_view = []
@@ -518,7 +535,7 @@ def calibrate_from_corners(left_corners: dict, right_corners: dict, inner_corner
             if np.asarray(pts).shape != (len(obj), 2):
                 raise SlscanError(f"calib/{camera}/{name}: {np.asarray(pts).shape[0]} corners, "
                                   f"the board has {len(obj)}")
-        intr[camera] = _calibrate_camera(camera, views, obj, (w, h), flags)
+        intr[camera] = _calibrate_camera(camera, views, obj, size[camera], flags)
         per_view += intr[camera]["per_view"]
 
     pairs = sorted(set(intr["left"]["used"]) & set(intr["right"]["used"]))
@@ -529,7 +546,9 @@ def calibrate_from_corners(left_corners: dict, right_corners: dict, inner_corner
     K1, D1 = intr["left"]["K"], intr["left"]["D"]
     K2, D2 = intr["right"]["K"], intr["right"]["D"]
 
-    # R, T with the intrinsics of all views fixed; then drop pairs far off and redo
+    # R, T with the intrinsics of all views fixed; then drop pairs far off and redo.
+    # (stereoCalibrate reads its one image size only to initialise intrinsics, which both
+    # calls give it: the left camera's size serves a rig of two sizes too.)
     errs, res = _stereo(obj, left_corners, right_corners, pairs, K1, D1, K2, D2, (w, h),
                         cv2.CALIB_FIX_INTRINSIC | flags)
     bad = outlier_views(dict(zip(pairs, errs)))
@@ -559,7 +578,7 @@ def calibrate_from_corners(left_corners: dict, right_corners: dict, inner_corner
     return {
         "K1": K1, "D1": D1.ravel(), "K2": K2, "D2": D2.ravel(),
         "R": R, "T": T.ravel(), "E": E, "F": F,
-        "image_size": (w, h),
+        "image_size": (w, h), "image_size_right": size["right"],
         "rms": float(rms),
         "rms_left": intr["left"]["rms"], "rms_right": intr["right"]["rms"],
         "field_coverage": {c: intr[c]["coverage"] for c in ("left", "right")},
@@ -675,10 +694,12 @@ def _orient_pairs(left: dict, right: dict, pairs, inner_corners) -> None:
             right[name] = right[name][::-1].copy()
 
 
-def _common_size(left_views: dict, right_views: dict) -> tuple:
-    """The one (w, h) of all board views, or SlscanError naming the view that differs."""
-    first = None
+def _camera_sizes(left_views: dict, right_views: dict) -> dict:
+    """{"left": (w, h), "right": (w, h)}: each camera's one view size, or SlscanError naming the
+    view that differs from the camera's others. A camera without views takes the other's size."""
+    sizes = {}
     for camera, views in (("left", left_views), ("right", right_views)):
+        first = None
         for name, image in views.items():
             shape = np.asarray(image).shape[:2]
             if first is None:
@@ -686,7 +707,9 @@ def _common_size(left_views: dict, right_views: dict) -> tuple:
             elif shape != first[1]:
                 raise SlscanError(f"calib/{camera}/{name} is {shape[1]} x {shape[0]} px but "
                                   f"{first[0]} is {first[1][1]} x {first[1][0]}: all board views "
-                                  "must have one size")
-    if first is None:
+                                  "of one camera must have one size")
+        if first is not None:
+            sizes[camera] = (int(first[1][1]), int(first[1][0]))
+    if not sizes:
         raise SlscanError("no board views given (calib/left and calib/right are empty)")
-    return int(first[1][1]), int(first[1][0])
+    return {c: sizes.get(c) or next(iter(sizes.values())) for c in ("left", "right")}

@@ -1,6 +1,6 @@
 """Rectification: make epipolar lines image rows, and carry decoded maps onto that grid.
 
-The rectified grid ("rect") has the raw grid's size; ``P1``/``P2`` share one focal length and,
+The rectified grid ("rect") has the left camera's raw size; ``P1``/``P2`` share one focal length and,
 for a near-parallel rig, one principal point (``CALIB_ZERO_DISPARITY``), so disparity =
 x_left - x_right and depth Z = -P2[0, 3] / disparity. A converging rig gets principal
 points cx1 != cx2 instead (see :func:`rectification`): then Z = -P2[0, 3] / (disparity -
@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from . import reasons, spans
+from .calibrate import camera_size
 
 _RECT_KEYS = ("R1", "R2", "P1", "P2", "Q")
 
@@ -30,7 +31,8 @@ def rectification(calib: dict, alpha: float = -1.0, zero_disparity: bool | None 
     Parameters
     ----------
     calib : dict
-        ``K1 D1 K2 D2 R T image_size`` (see :mod:`slscan.calibrate`).
+        ``K1 D1 K2 D2 R T image_size`` and, for a right camera of another size,
+        ``image_size_right`` (see :mod:`slscan.calibrate`).
     alpha : float
         OpenCV's free scaling. -1 (default) keeps the cameras' focal length, so a rectified
         pixel is about a raw pixel; 0 zooms until no rectified pixel lies outside either
@@ -51,24 +53,34 @@ def rectification(calib: dict, alpha: float = -1.0, zero_disparity: bool | None 
     rect : dict
         ``R1 R2`` (3, 3) float64, ``P1 P2`` (3, 4) float64 px, ``Q`` (4, 4) float64,
         ``roi1 roi2`` (x, y, w, h) int: the all-valid part of each rectified image,
-        ``rect_size`` (w, h): the rectified grid, the raw size or, for a rig whose cameras
-        stand above each other, the raw size turned (see :func:`_turn_upright`).
+        ``rect_size`` (w, h): the rectified grid, the left camera's raw size or, for a rig
+        whose cameras stand above each other, that size turned (see :func:`_turn_upright`).
     """
     T = np.asarray(calib["T"], np.float64).ravel()
     vertical = abs(T[1]) > abs(T[0])
-    size = tuple(int(v) for v in calib["image_size"])
+    size = camera_size(calib, "left")
     K1, D1, K2, D2 = (_f64(calib[k]) for k in ("K1", "D1", "K2", "D2"))
+    # stereoRectify takes one image size. A right camera of another size is handed over as
+    # the same camera resampled to the left's size (its pixel axes scaled, so its image's
+    # corners stay its corners): that picks the grid's focal length and centres the views as
+    # for two cameras of one size. R2, P2 hold for the real camera too; only K2 differs.
+    right = camera_size(calib, "right")
+    K2_as_left = np.diag([size[0] / right[0], size[1] / right[1], 1.0]) @ K2
 
     def rectify(flags):
-        return cv2.stereoRectify(K1, D1, K2, D2, size, _f64(calib["R"]), T.reshape(3, 1),
+        return cv2.stereoRectify(K1, D1, K2_as_left, D2, size, _f64(calib["R"]), T.reshape(3, 1),
                                  flags=flags, alpha=float(alpha), newImageSize=size)
 
     res = rectify(cv2.CALIB_ZERO_DISPARITY)
     if zero_disparity is None:
-        centre = np.array([[[(size[0] - 1) / 2, (size[1] - 1) / 2]]])
         along = 1 if vertical else 0          # the baseline's image axis
-        xl = cv2.undistortPoints(centre, K1, D1, R=res[0], P=res[2]).ravel()[along]
-        xr = cv2.undistortPoints(centre, K2, D2, R=res[1], P=res[3]).ravel()[along]
+
+        def centre(cam_size, K, D, Rk, Pk):     # a raw image centre's place on the grid
+            w, h = cam_size
+            return cv2.undistortPoints(np.array([[[(w - 1) / 2, (h - 1) / 2]]]), K, D, R=Rk, P=Pk).ravel()
+
+        xl = centre(size, K1, D1, res[0], res[2])[along]
+        xr = centre(right, K2, D2, res[1], res[3])[along]
         zero_disparity = abs(xl - xr) <= 0.05 * size[along]
     if not zero_disparity:
         res = rectify(0)

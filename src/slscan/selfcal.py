@@ -39,6 +39,7 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 
+from .calibrate import camera_size
 from .epipolar import CHECKED_MAPS, code_summary, compare_codes
 from .rectify import rect_lookup, rectification, rectify_maps, remap_decoded
 
@@ -416,7 +417,7 @@ def refine_extrinsics(calib: dict, pts_left, pts_right, intrinsics: str = "keep"
                   rotation_change_deg=_angle_deg(R, np.asarray(calib["R"], np.float64)),
                   t_direction_change_deg=_direction_change_deg(t, T),
                   principal_point_shift_px=shift)
-    width = float(calib["image_size"][0])
+    widths = [float(camera_size(calib, c)[0]) for c in ("left", "right")]
     problems = []
     if report["rotation_change_deg"] > MAX_ROTATION_CHANGE_DEG:
         problems.append(f"R would turn by {report['rotation_change_deg']:.2f} deg "
@@ -424,9 +425,10 @@ def refine_extrinsics(calib: dict, pts_left, pts_right, intrinsics: str = "keep"
     if report["t_direction_change_deg"] > MAX_T_DIRECTION_CHANGE_DEG:
         problems.append(f"T would turn by {report['t_direction_change_deg']:.2f} deg "
                         f"(at most {MAX_T_DIRECTION_CHANGE_DEG})")
-    if max(abs(s) for s in shift) > MAX_PP_SHIFT_FRACTION * width:
-        problems.append(f"a principal point would move by {max(abs(s) for s in shift):.0f} px "
-                        f"(at most {MAX_PP_SHIFT_FRACTION * width:.0f})")
+    for cam, s, width in zip(("left", "right"), shift, widths):
+        if abs(s) > MAX_PP_SHIFT_FRACTION * width:
+            problems.append(f"the {cam} principal point would move by {abs(s):.0f} px "
+                            f"(at most {MAX_PP_SHIFT_FRACTION * width:.0f})")
     if inl.sum() < MIN_POINTS:
         problems.append(f"only {int(inl.sum())} correspondences agree with the fit")
     if not after["rms_px"] < before["rms_px"]:

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from ..calibfile import read_calibration_file, write_calibration_file
+from ..calibrate import camera_size
 from ..decode import decode
 from ..epipolar import CHECKED_MAPS, epipolar_check
 from ..errors import SlscanError
@@ -108,9 +109,20 @@ def choose_pairing(lists: dict, pset, calib: dict) -> tuple:
     rect = {**calib, **rectification(calib)}
     lx, ly, rx, ry = rectify_maps(rect)
     checks = {}
-    for left, right in (("cam1", "cam2"), ("cam2", "cam1")):
+    sizes = {cam: decoded[cam]["reason"].shape[::-1] for cam in decoded}
+    fits = [(left, right) for left, right in (("cam1", "cam2"), ("cam2", "cam1"))
+            if (sizes[left], sizes[right]) == (camera_size(calib, "left"), camera_size(calib, "right"))]
+    for left, right in fits:
         checks[left, right] = epipolar_check(remap_decoded(decoded[left], lx, ly),
                                              remap_decoded(decoded[right], rx, ry), rect)
+    if len(fits) == 1:          # cameras of two sizes: the sizes pair them
+        (left, right), = fits
+        return left, right, checks, (f"only this pairing's image sizes fit the calibration "
+                                     f"({sizes[left][0]} x {sizes[left][1]} px left)")
+    if not fits:
+        said = ", ".join(f"{c} {w} x {h} px" for c, (w, h) in sizes.items())
+        raise SlscanError(f"the image lists' sizes ({said}) do not fit the calibration's (left {camera_size(calib, 'left')}, right "
+                          f"{camera_size(calib, 'right')})")
     a, b = sorted(checks, key=lambda k: (not checks[k]["ok"], _row_score(checks[k])))
     ca, cb = checks[a], checks[b]
 
@@ -173,8 +185,9 @@ def import_opencv(images_yaml, calib_yml, projector: tuple, out) -> dict:
         if len(files) != n:
             raise SlscanError(f"{images_yaml}: {cam} lists {len(files)} images; a {projector[0]} x "
                               f"{projector[1]} projector's GrayCodePattern has {n} (with white and black)")
-    size = read_gray(lists["cam1"][0]).shape[::-1]
-    calib = read_calibration_file(calib_yml, image_size=size)
+    size = {cam: read_gray(files[0]).shape[::-1] for cam, files in lists.items()}
+    # a file without sizes is taken for cam1 as the left camera; the pairing checks both
+    calib = read_calibration_file(calib_yml, image_size=size["cam1"], image_size_right=size["cam2"])
     left, right, checks, why = choose_pairing(lists, pset, calib)
     tmp = out.with_name(out.name + ".tmp-import")
     shutil.rmtree(tmp, ignore_errors=True)

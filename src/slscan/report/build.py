@@ -41,8 +41,12 @@ def _uncertainty_paragraph(u: dict) -> str:
 
 def _calibration_section(cal, rect, out: Path) -> str:
     a = cal.attrs
-    parts = [f"<p>Source: <b>{esc(a.get('source'))}</b>; image {esc(a['image_size'][0])} x "
-             f"{esc(a['image_size'][1])} px; baseline {fmt(a.get('baseline_mm'), 2)} mm; stereo RMS "
+    w, h = a["image_size"]
+    rw, rh = a.get("image_size_right") or (w, h)
+    size = (f"image {esc(w)} x {esc(h)} px" if (rw, rh) == (w, h) else
+            f"images {esc(w)} x {esc(h)} px (left), {esc(rw)} x {esc(rh)} px (right; the rectified "
+            f"grid is the left camera's)")
+    parts = [f"<p>Source: <b>{esc(a.get('source'))}</b>; {size}; baseline {fmt(a.get('baseline_mm'), 2)} mm; stereo RMS "
              f"reprojection error {fmt(a.get('rms'))} px (left {fmt(a.get('rms_left'))}, right "
              f"{fmt(a.get('rms_right'))}).</p>"]
     rect_size = a.get("rect_size")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..calibrate import camera_size
 from ..errors import SlscanError
 from .rig import in_image, left_to_right, pixel_rays, rigid, rotation, transform
 from .sensor import expose
@@ -166,8 +167,7 @@ def board_poses(geom: dict, n: int, inner_corners, square_mm: float, rng: np.ran
     poses : list of (4, 4) float64
         board_to_left transforms.
     """
-    size = geom["image_size"]
-    w, h = size
+    w, h = geom["image_size"]
     to_right = left_to_right(geom)
     outline = board_outline(inner_corners, square_mm)
     cols, rows = inner_corners
@@ -186,11 +186,12 @@ def board_poses(geom: dict, n: int, inner_corners, square_mm: float, rng: np.ran
         M = rigid(tilt, target - tilt @ centre)
         pts = transform(M, outline)
         ok = True
-        for K, D, P in ((geom["K1"], geom["D1"], pts),
-                        (geom["K2"], geom["D2"], transform(to_right, pts))):
-            inside, xy = in_image(K, D, size, P)
+        for K, D, P, (cw, ch) in ((geom["K1"], geom["D1"], pts, camera_size(geom, "left")),
+                                  (geom["K2"], geom["D2"], transform(to_right, pts),
+                                   camera_size(geom, "right"))):
+            inside, xy = in_image(K, D, (cw, ch), P)
             if not inside.all() or (xy.min(axis=0) < margin_px).any() \
-                    or (xy[:, 0] > w - 1 - margin_px).any() or (xy[:, 1] > h - 1 - margin_px).any():
+                    or (xy[:, 0] > cw - 1 - margin_px).any() or (xy[:, 1] > ch - 1 - margin_px).any():
                 ok = False
                 break
         if ok:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
+from ..calibrate import camera_size
 from ..patterns import PatternSet, parse_name
 from .projector import lookup_weights, sample
 from .rig import in_image, pixel_rays, rotate
@@ -125,12 +126,13 @@ def _light(s: dict, geom: dict, origin, scene_spec: dict) -> tuple:
 
 
 def camera_setup(geom: dict, camera: str) -> dict:
-    """K, D, centre and camera->left rotation of ``camera`` ('left' or 'right')."""
+    """K, D, image size (w, h), centre and camera->left rotation of ``camera`` ('left' or 'right')."""
     if camera == "left":
-        return {"K": geom["K1"], "D": geom["D1"], "centre": np.zeros(3), "to_left": np.eye(3)}
+        return {"K": geom["K1"], "D": geom["D1"], "size": camera_size(geom, camera),
+                "centre": np.zeros(3), "to_left": np.eye(3)}
     if camera == "right":
-        return {"K": geom["K2"], "D": geom["D2"], "centre": geom["right_centre"],
-                "to_left": geom["R"].T}
+        return {"K": geom["K2"], "D": geom["D2"], "size": camera_size(geom, camera),
+                "centre": geom["right_centre"], "to_left": geom["R"].T}
     raise ValueError(f"camera must be 'left' or 'right', got {camera!r}")
 
 
@@ -152,7 +154,7 @@ def band_rays(geom: dict, camera: str, supersample: int, y0: int, y1: int) -> di
         (m,) float32 cos^4 lens falloff of those rays.
     """
     cam = camera_setup(geom, camera)
-    w, h = geom["image_size"]
+    w, h = cam["size"]
     ya, yb = max(0, y0 - 1), min(h, y1 + 1)
     yy, xx = np.mgrid[ya:yb, 0:w]
     centres = np.column_stack([xx.ravel(), yy.ravel()]).astype(np.float64)
@@ -189,15 +191,15 @@ def _vignette(rays) -> np.ndarray:
     return 1.0 / (rays[:, 0] ** 2 + rays[:, 1] ** 2 + 1.0) ** 2
 
 
-def ray_bytes(geom: dict, supersample: int) -> int:
-    """Memory (bytes) that caching every :func:`band_rays` of one camera takes."""
-    w, h = geom["image_size"]
+def ray_bytes(geom: dict, supersample: int, camera: str = "left") -> int:
+    """Memory (bytes) that caching every :func:`band_rays` of ``camera`` takes."""
+    w, h = camera_size(geom, camera)
     return w * h * (48 + 16 * supersample ** 2)
 
 
-def band_rows(geom: dict, supersample: int) -> int:
-    """Image rows per band: about SAMPLES_PER_BAND rays each."""
-    return max(1, SAMPLES_PER_BAND // (geom["image_size"][0] * (supersample ** 2 + 1)))
+def band_rows(geom: dict, supersample: int, camera: str = "left") -> int:
+    """Image rows per band of ``camera``: about SAMPLES_PER_BAND rays each."""
+    return max(1, SAMPLES_PER_BAND // (camera_size(geom, camera)[0] * (supersample ** 2 + 1)))
 
 
 def render_camera(scene, geom: dict, pset: PatternSet, profiles: dict, scene_spec: dict,
@@ -233,11 +235,11 @@ def render_camera(scene, geom: dict, pset: PatternSet, profiles: dict, scene_spe
         ``visible``, ``lit``, ``seen_by_other`` bool (visible, unoccluded and inside the
         image of the other camera).
     """
-    w, h = geom["image_size"]
     cam = camera_setup(geom, camera)
+    w, h = cam["size"]
     other = camera_setup(geom, "right" if camera == "left" else "left")
     ss = scene_spec["supersample"]
-    band = band_rows(geom, ss)
+    band = band_rows(geom, ss, camera)
     F = len(pset.sequence)
     dtype = np.uint8 if scene_spec["bit_depth"] == 8 else np.uint16
     frames = np.empty((F, h, w), dtype)
@@ -342,7 +344,7 @@ def _fill_truth(truth, s, rays_cam, geom, scene, cam, other, y0, y1, w) -> None:
     if len(p):
         # In the other camera's frame: x_o = to_left^T (x_left - centre).
         po = rotate(other["to_left"].T, p - other["centre"])
-        inside, _ = in_image(other["K"], other["D"], geom["image_size"], po)
+        inside, _ = in_image(other["K"], other["D"], other["size"], po)
         facing = np.einsum("ij,ij->i", s["n"][hit], other["centre"] - p) > 0
         ok = inside & facing
         if ok.any():

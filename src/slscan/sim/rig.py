@@ -91,7 +91,7 @@ def camera_matrix(width: int, height: int, focal_scale: float = 1.0, aspect: flo
 
 def make_rig_geometry(width: int, height: int, working_distance: float = 500.0,
                       baseline: float = 120.0, projector_size=(854, 480),
-                      projector_field_mm: float = 300.0) -> dict:
+                      projector_field_mm: float = 300.0, right_size=None) -> dict:
     """The virtual rig's ground-truth geometry, expressed in the left camera frame.
 
     Parameters
@@ -106,12 +106,16 @@ def make_rig_geometry(width: int, height: int, working_distance: float = 500.0,
         Projector width, height in pixels.
     projector_field_mm : float
         Width (mm) of the projected image at the working distance.
+    right_size : (int, int), optional
+        The right camera's image size in pixels, where it differs from the left's; its
+        pixel pitch follows, so both cameras keep the paper's field of view.
 
     Returns
     -------
     geom : dict
         ``K1 D1 K2 D2`` (3, 3) / (5,) float64; ``R`` (3, 3), ``T`` (3,) mm with
-        ``x_right = R x_left + T``; ``image_size`` (w, h); ``proj_K`` (3, 3) mapping a point
+        ``x_right = R x_left + T``; ``image_size`` (w, h) of the left camera and
+        ``image_size_right`` of the right one; ``proj_K`` (3, 3) mapping a point
         in the projector frame to the *continuous* projector coordinate (pixel ``i`` covers
         ``[i, i + 1)``, see :mod:`slscan.patterns`); ``proj_size`` (w, h);
         ``left_to_proj`` (4, 4); ``right_centre``, ``proj_centre`` (3,) mm in the left frame;
@@ -142,14 +146,16 @@ def make_rig_geometry(width: int, height: int, working_distance: float = 500.0,
     dist_p = np.linalg.norm(target - c_proj)
     fp = pw * dist_p / projector_field_mm
     proj_K = np.array([[fp, 0.0, pw / 2], [0.0, fp, ph / 2], [0.0, 0.0, 1.0]])
+    rw, rh = (int(v) for v in (right_size or (width, height)))
     return {
         "K1": camera_matrix(width, height, 1.0, 1.0, (0.004, -0.003)),
         "D1": np.array(DIST_LEFT, float),
-        "K2": camera_matrix(width, height, 1.004, 0.9995, (-0.003, 0.002)),
+        "K2": camera_matrix(rw, rh, 1.004, 0.9995, (-0.003, 0.002)),
         "D2": np.array(DIST_RIGHT, float),
         "R": R,
         "T": T,
         "image_size": (int(width), int(height)),
+        "image_size_right": (rw, rh),
         "proj_K": proj_K,
         "proj_size": (int(pw), int(ph)),
         "left_to_proj": left_to_proj,

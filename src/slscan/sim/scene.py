@@ -15,6 +15,8 @@ SCENE_KEYS = {
     "workpiece": ("vessel", f"part to scan: one of {sorted(WORKPIECES)}"),
     "width": (640, "camera image width, px (the paper's camera: 3856)"),
     "height": (480, "camera image height, px (the paper's camera: 2764)"),
+    "right_scale": (1.0, "the right camera's pixels per left-camera pixel along each axis, for the "
+                         "same field of view (0.5: a right camera of a quarter the pixels)"),
     "poses": (4, "number of turntable poses"),
     "step_deg": (45.0, "turntable step between poses, degrees"),
     "start_deg": (0.0, "turntable angle of the first pose, degrees"),
@@ -40,20 +42,27 @@ SCENE_KEYS = {
 }
 
 _RANGES = {
-    "width": (16, 20000), "height": (16, 20000), "poses": (1, 360), "board_views": (0, 200),
+    "width": (16, 20000), "height": (16, 20000), "right_scale": (0.25, 4.0), "poses": (1, 360),
+    "board_views": (0, 200),
     "working_distance": (200.0, 2000.0), "baseline": (10.0, 1000.0), "noise": (0.0, 100.0),
     "ambient": (0.0, 1.0), "albedo": (0.0, 1.0), "specular": (0.0, 10.0), "interreflection": (0.0, 4.0),
     "shininess": (1.0, 10000.0), "projector_blur_px": (0.0, 20.0),
     "projector_black": (0.0, 0.5), "supersample": (1, 8), "seed": (0, 2 ** 63 - 1),
 }
 _INTS = {"width", "height", "poses", "board_views", "supersample", "bit_depth", "seed"}
-_FLOATS = {"step_deg", "start_deg", "working_distance", "baseline", "noise", "ambient", "albedo",
-           "specular", "interreflection", "shininess", "projector_blur_px", "projector_black"}
+_FLOATS = {"right_scale", "step_deg", "start_deg", "working_distance", "baseline", "noise", "ambient",
+           "albedo", "specular", "interreflection", "shininess", "projector_blur_px", "projector_black"}
 
 
 def default_scene() -> dict:
     """A scene spec holding every key at its default."""
     return {k: copy.deepcopy(v[0]) for k, v in SCENE_KEYS.items()}
+
+
+def right_size(scene: dict) -> tuple:
+    """(w, h) px of the right camera of a checked scene (``width`` x ``height`` times ``right_scale``)."""
+    s = scene["right_scale"]
+    return max(16, round(scene["width"] * s)), max(16, round(scene["height"] * s))
 
 
 def check_scene(spec: dict, where: str = "scene") -> dict:

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from ..calibrate import camera_size
 from ..patterns import make_pattern_set
 from ..rig import dump_rig, make_rig
 from ..store import output_store
@@ -25,7 +26,7 @@ from .board import board_poses, pixel_centres, render_board_view
 from .projector import pattern_profiles
 from .render import raycaster, ray_bytes, render_camera
 from .rig import left_to_right, make_rig_geometry, pixel_rays, turntable_pose
-from .scene import check_scene
+from .scene import check_scene, right_size
 from .workpieces import make_workpiece
 
 # Run-length strategy: as small as zlib's default on these images, and several times faster.
@@ -79,7 +80,8 @@ def simulate(out_dir, spec: dict | None = None) -> Path:
 
 def _write(archive: Path, truth_dir: Path, scene: dict) -> None:
     w, h = scene["width"], scene["height"]
-    geom = make_rig_geometry(w, h, scene["working_distance"], scene["baseline"])
+    geom = make_rig_geometry(w, h, scene["working_distance"], scene["baseline"],
+                             right_size=right_size(scene))
     bits_x, bits_y = scene["bits"]
     pset = make_pattern_set(*geom["proj_size"], bits_x=bits_x, bits_y=bits_y,
                             inverses=scene["inverses"])
@@ -99,12 +101,13 @@ def _write(archive: Path, truth_dir: Path, scene: dict) -> None:
 
     attrs = _truth_attrs(geom, pset, scene, pose_ids, angles, part_to_left, views)
     # Rays are the same for every pose: keep them when there are several poses and they fit.
-    cache_rays = len(pose_ids) > 1 and 2 * ray_bytes(geom, scene["supersample"]) <= RAY_CACHE_BYTES
+    cache_rays = len(pose_ids) > 1 and sum(ray_bytes(geom, scene["supersample"], c)
+                                           for c in ("left", "right")) <= RAY_CACHE_BYTES
     caches = {"left": {} if cache_rays else None, "right": {} if cache_rays else None}
     # PNG encoding releases the GIL: one writer thread overlaps it with the next rendering.
     with output_store(truth_dir / "truth.zarr", "simulate", params=scene, attrs=attrs) as st, \
             ThreadPoolExecutor(max_workers=1) as pool:
-        arrays = _create_truth_arrays(st, len(pose_ids), h, w)
+        arrays = _create_truth_arrays(st, len(pose_ids), geom)
         pending = []
         for k, (pid, M) in enumerate(zip(pose_ids, part_to_left)):
             mesh = copy.deepcopy(part).transform(M)
@@ -131,15 +134,14 @@ def _write_board_views(archive: Path, geom: dict, scene: dict) -> dict:
         return {}
     corners, square = scene["board"]["inner_corners"], scene["board"]["square_mm"]
     poses = board_poses(geom, n, corners, square, np.random.default_rng((scene["seed"], 2)))
-    size = geom["image_size"]
     to_right = left_to_right(geom)
     views = {}
     cams = (("left", geom["K1"], geom["D1"], np.eye(4)), ("right", geom["K2"], geom["D2"], to_right))
-    centres = pixel_centres(*size)
     for ci, (camera, K, D, to_cam) in enumerate(cams):
         folder = archive / "calib" / camera
         folder.mkdir(parents=True)
-        rays = pixel_rays(K, D, centres)   # the same for every view of this camera
+        size = camera_size(geom, camera)
+        rays = pixel_rays(K, D, pixel_centres(*size))   # the same for every view of this camera
         for i, M in enumerate(poses):
             img = render_board_view(K, D, size, to_cam @ M, corners, square,
                                     np.random.default_rng((scene["seed"], 3, i, ci)),
@@ -161,6 +163,7 @@ def _truth_attrs(geom, pset, scene, pose_ids, angles, part_to_left, views) -> di
     return {
         "K1": geom["K1"], "D1": geom["D1"], "K2": geom["K2"], "D2": geom["D2"],
         "R": geom["R"], "T": geom["T"], "image_size": [w, h],
+        "image_size_right": list(camera_size(geom, "right")),
         "right_centre": geom["right_centre"],
         "projector": {"width": pset.width, "height": pset.height, "K": geom["proj_K"],
                       "left_to_projector": geom["left_to_proj"], "centre": geom["proj_centre"],
@@ -200,10 +203,11 @@ def _truth_name(camera: str, key: str) -> str:
     return f"{camera}/{key if key != 'seen_by_other' else f'seen_by_{other}'}"
 
 
-def _create_truth_arrays(st, n_poses: int, h: int, w: int) -> dict:
+def _create_truth_arrays(st, n_poses: int, geom: dict) -> dict:
     arrays = {}
-    chunks = (1, h, w) if h * w <= (1 << 22) else None   # else the store's row bands
     for camera, other in (("left", "right"), ("right", "left")):
+        w, h = camera_size(geom, camera)
+        chunks = (1, h, w) if h * w <= (1 << 22) else None   # else the store's row bands
         for key, (dtype, units, desc) in _TRUTH.items():
             desc = desc.replace("C camera", f"{camera} camera").replace("O camera", f"{other} camera")
             path = _truth_name(camera, key)

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..calib_uncertainty import MAX_SHAPE_UNCERTAINTY_MM, calibration_uncertainty
 from ..calibfile import read_calibration_file, write_calibration_file
-from ..calibrate import calibrate_stereo
+from ..calibrate import calibrate_stereo, camera_size
 from ..decode import TURNED_NOTE, decodes_row_code
 from ..errors import SlscanError
 from ..parallel import threads_per_task, working_poses
@@ -35,14 +35,14 @@ def _views(ing, camera: str) -> dict:
     return {n: ing[f"calib/{camera}/{n}"][...] for n in names}
 
 
-def _frame_size(ing) -> tuple:
-    h, w = ing["left/frames"].shape[2:]
+def _frame_size(ing, camera: str) -> tuple:
+    h, w = ing[f"{camera}/frames"].shape[2:]
     return int(w), int(h)
 
 
 def calibration_of(ing) -> dict:
     """The stereo calibration of an ingested archive: from its file, else from its board views."""
-    size = _frame_size(ing)
+    size = {cam: _frame_size(ing, cam) for cam in ("left", "right")}
     text = ing.attrs.get("calibration_file")
     archive = ing.attrs["archive"]
     if text:
@@ -50,7 +50,7 @@ def calibration_of(ing) -> dict:
             p = Path(td) / "calibration.yml"
             p.write_text(text)
             try:
-                calib = read_calibration_file(p, image_size=size)
+                calib = read_calibration_file(p, image_size=size["left"], image_size_right=size["right"])
             except SlscanError as e:
                 raise SlscanError(str(e).replace(str(p), f"{archive}/calib/calibration.yml")) from None
         calib.update(source="calibration file", rms=calib.get("rms"), per_view=[], left_out=[],
@@ -63,15 +63,18 @@ def calibration_of(ing) -> dict:
                           "cannot calibrate")
     calib = calibrate_stereo(_views(ing, "left"), _views(ing, "right"), board["inner_corners"],
                              board["square_mm"])
-    if tuple(calib["image_size"]) != size:
-        raise SlscanError(f"{archive}: board views are {calib['image_size']} (w x h) but the pose "
-                          f"frames are {size}: calibrate with views of the scanning size")
+    for cam in ("left", "right"):
+        if camera_size(calib, cam) != size[cam]:
+            raise SlscanError(f"{archive}: the {cam} camera's board views are {camera_size(calib, cam)} "
+                              f"(w x h) but its pose frames are {size[cam]}: calibrate with views of "
+                              "the scanning size")
     calib["source"] = "board views"
     corners = calib.pop("corners")
     try:
         calib["uncertainty"] = calibration_uncertainty(
             corners["left"], corners["right"], board["inner_corners"], board["square_mm"],
-            calib["image_size"], calib, threads=threads_per_task(1))
+            calib["image_size"], calib, threads=threads_per_task(1),
+            image_size_right=calib["image_size_right"])
     except (SlscanError, cv2.error, np.linalg.LinAlgError, ValueError) as e:
         # a diagnostic of the calibration, not the calibration: the scan goes on without it
         calib["uncertainty"] = {"status": "not estimated", "why": f"the jackknife failed: {e}"}
@@ -150,7 +153,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                     selfcal.get("reason"))
         rect = rectification(calib, alpha=alpha)
     calib.update(rect)
-    attrs = {k: calib.get(k) for k in ("image_size", "rms", "rms_left", "rms_right", "per_view",
+    attrs = {k: calib.get(k) for k in ("image_size", "image_size_right", "rms", "rms_left", "rms_right", "per_view",
                                        "left_out", "roi1", "roi2", "rect_size", "source", "field_coverage",
                                        "intrinsics_std_px")}
     if selfcal.get("status") == "refined" and uncertainty.get("status") == "estimated":

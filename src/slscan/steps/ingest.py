@@ -51,10 +51,8 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     if problems:
         raise SlscanError(f"archive {arch.name}: {len(problems)} problem(s): " + " | ".join(problems))
     paths = [{cam: arch.frame_paths(pose, cam) for cam in CAMERAS} for pose in arch.poses]
+    # each camera's first frame sets its size: the two cameras may differ
     first = {cam: read_gray(paths[0][cam][0]) for cam in CAMERAS}
-    if first["left"].shape != first["right"].shape:
-        raise SlscanError(f"archive {arch.name}: left frames are {first['left'].shape[::-1]} and right "
-                          f"{first['right'].shape[::-1]} (w x h); both cameras must have one size")
     n_frames = len(arch.pset.sequence)
     calib_text = arch.calibration_file.read_text() if arch.calibration_file else None
     attrs = {"archive": arch.name, "rig": arch.rig, "sequence": list(arch.pset.sequence),
