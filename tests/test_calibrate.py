@@ -50,10 +50,13 @@ def _board_poses(n, rng, rig, right_size=SIZE):
     return poses
 
 
-def _corners(n, noise_px=0.05, seed=0, right_scale=1.0):
-    """A rig (its right camera's pixel grid scaled by ``right_scale``) and its board corners."""
+def _corners(n, noise_px=0.05, seed=0, right_scale=1.0, k3=0.0):
+    """A rig (its right camera's pixel grid scaled by ``right_scale``, both lenses' k3 set to
+    ``k3``) and its board corners."""
     rng = np.random.default_rng(seed)
     K1, D1, K2, D2, R, T = _rig()
+    D1, D2 = D1.copy(), D2.copy()
+    D1[4] = D2[4] = k3
     K2 = np.diag([right_scale, right_scale, 1.0]) @ K2
     rig = K1, D1, K2, D2, R, T
     right_size = tuple(round(v * right_scale) for v in SIZE)
@@ -116,6 +119,29 @@ def test_recovers_a_rig_of_two_image_sizes_from_projected_corners():
     assert out["image_size"] == SIZE and out["image_size_right"] == (960, 720)
     assert 0.04 < out["rms"] < 0.1
     assert out["field_coverage"]["right"] > 0.3
+
+
+def test_k3_is_freed_only_where_the_views_call_for_it():
+    """A lens with k3 = 2 (1.5 px at the farthest corner the boards reach, 290 px from the
+    centre; F = 25 and 49) keeps a free k3, found to 0.3. The same rig's lens without it gets
+    k3 held at 0, where a free one only fits the corners' noise. (With k3 = 0.5, 0.4 px there,
+    k2 takes it over the boards' reach: F = 1.8 and 4.7, held.)"""
+    rig, left, right = _corners(12, k3=2.0)
+    out = calibrate_from_corners(left, right, INNER, SQUARE, SIZE)
+    assert out["k3_fixed"] == {"left": False, "right": False}
+    assert min(out["k3_f"].values()) > calibrate_module.K3_F_CRITICAL
+    assert abs(out["D1"][4] - 2.0) < 0.3 and abs(out["D2"][4] - 2.0) < 0.3
+    _check_rig(out, rig)
+    rig, left, right = _corners(12)
+    out = calibrate_from_corners(left, right, INNER, SQUARE, SIZE)
+    assert out["k3_fixed"] == {"left": True, "right": True}
+    assert max(out["k3_f"].values()) < calibrate_module.K3_F_CRITICAL
+    assert out["D1"][4] == 0.0 and out["D2"][4] == 0.0
+    _check_rig(out, rig)
+    # asked for, a free k3 stays free; its decision is not made
+    free = calibrate_from_corners(left, right, INNER, SQUARE, SIZE, fix_k3=False)
+    assert free["k3_fixed"] == {"left": False, "right": False} and free["k3_f"] == {"left": None, "right": None}
+    assert free["D1"][4] != 0.0
 
 
 def test_field_coverage_counts_the_cells_corners_reach():

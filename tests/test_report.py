@@ -1,5 +1,7 @@
 """The report, as a person sees it: every section there, every image loads, no console errors."""
 
+import zarr
+
 from slscan.report.browser import check_page
 
 
@@ -19,6 +21,10 @@ def test_report_shows_counts_and_accuracy(tiny_results):
     for text in ("reprojection error", "Epipolar check", "measured", "filled", "rejected: shadow",
                  "Local plane noise", "registered", "measured RMS (mm)", "wall time (s)", "mm</"):
         assert text in html, text
+    # the tiny scene's 8 board views do not call for k3 (its lenses have -0.05 and 0.02)
+    cal = zarr.open_group(str(tiny_results / "work" / "calibrate.zarr"), mode="r").attrs
+    assert cal["k3_fixed"] == {"left": True, "right": True}
+    assert "k3 held at 0 (left: F = " in html
 
 
 def test_a_damaged_ground_truth_costs_the_accuracy_sections_not_the_report(

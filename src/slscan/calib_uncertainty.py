@@ -43,7 +43,7 @@ MAX_SHAPE_UNCERTAINTY_MM = 0.05
 
 
 def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corners,
-                            square_mm: float, image_size, calib: dict, fix_k3: bool = False,
+                            square_mm: float, image_size, calib: dict, fix_k3=None,
                             threads: int = 1, image_size_right=None) -> dict:
     """Leave-one-view-out jackknife of the 3D points a board calibration gives.
 
@@ -52,8 +52,11 @@ def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corne
     left_corners, right_corners : dict of name -> (cols * rows, 2) float32
         Detected corners per view (px), as :func:`slscan.calibrate.calibrate_from_corners`
         takes them.
-    inner_corners, square_mm, fix_k3
+    inner_corners, square_mm
         As :func:`slscan.calibrate.calibrate_stereo`.
+    fix_k3 : bool, dict or None
+        As :func:`slscan.calibrate.calibrate_stereo`; None (default): as ``calib`` decided
+        (its ``k3_fixed``), so that every calibration without a view has the full one's model.
     image_size, image_size_right : (w, h)
         The left and the right camera's image size (the right's default: the left's).
     calib : dict
@@ -75,6 +78,8 @@ def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corne
         of the squares). "not estimated" where the calibration fails without some view.
     """
     left, right = used_views(left_corners, calib, "left"), used_views(right_corners, calib, "right")
+    if fix_k3 is None:
+        fix_k3 = calib.get("k3_fixed")
     names = sorted(set(left) | set(right), key=str)
     if len(names) < MIN_JACKKNIFE_VIEWS:
         return {"status": "not estimated",

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__, reasons
-from ..calibrate import MIN_FIELD_COVERAGE
+from ..calibrate import K3_F_CRITICAL, MIN_FIELD_COVERAGE
 from ..calib_uncertainty import MAX_SHAPE_UNCERTAINTY_MM
 from ..evaluate_real import plane_noise
 from ..evaluate import distances_to_mesh, open_truth, pose_accuracy, read_mesh
@@ -60,6 +60,12 @@ def _calibration_section(cal, rect, out: Path) -> str:
         k, d = cal[K][...], cal[D][...]
         rows.append([cam, k[0, 0], k[1, 1], k[0, 2], k[1, 2], ", ".join(f"{v:.4g}" for v in d)])
     parts.append(table(["camera", "fx (px)", "fy (px)", "cx (px)", "cy (px)", "distortion (k1 k2 p1 p2 k3 ...)"], rows))
+    k3_f = a.get("k3_f") or {}
+    held = [c for c in ("left", "right") if (a.get("k3_fixed") or {}).get(c) and k3_f.get(c) is not None]
+    if held:
+        parts.append(f"<p class=note>k3 held at 0 ({', '.join(f'{c}: F = {fmt(k3_f[c], 2)}' for c in held)}, "
+                     f"below {fmt(K3_F_CRITICAL, 2)}): over the radius the boards reach, freeing it would "
+                     "only fit the corners' noise.</p>")
     cover, std = a.get("field_coverage"), a.get("intrinsics_std_px")
     if cover and std:
         low = min(cover.values()) < MIN_FIELD_COVERAGE

@@ -153,7 +153,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                     selfcal.get("reason"))
         rect = rectification(calib, alpha=alpha)
     calib.update(rect)
-    attrs = {k: calib.get(k) for k in ("image_size", "image_size_right", "rms", "rms_left", "rms_right", "per_view",
+    attrs = {k: calib.get(k) for k in ("image_size", "image_size_right", "k3_fixed", "k3_f", "rms", "rms_left", "rms_right", "per_view",
                                        "left_out", "roi1", "roi2", "rect_size", "source", "field_coverage",
                                        "intrinsics_std_px")}
     if selfcal.get("status") == "refined" and uncertainty.get("status") == "estimated":
