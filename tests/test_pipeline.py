@@ -369,3 +369,42 @@ def test_cameras_of_two_sizes_measure_the_part(tiny_results, tiny_archive, tmp_p
             _, same_n = _cloud_rms(tiny_results, tiny_archive, pose)
             assert rms < limit, (archive.name, pose, rms)
             assert n > 0.9 * same_n, (archive.name, pose, n, same_n)
+
+
+def test_a_left_camera_that_stands_on_the_right_measures_the_part(tiny_archive, tmp_path):
+    """The tiny archive with its cameras' names swapped, so that the "left" camera (whose frame
+    the clouds are in) stands on the right of the other: the baseline points the other way
+    (T x > 0) and disparities are negative. With each rig's true calibration, the clouds,
+    taken into the original left frame, lie on the true surface as the unswapped ones do
+    (0.054 / 0.043 mm RMS both)."""
+    import shutil
+
+    from slscan.calibfile import write_calibration_file
+
+    t = zarr.open_group(str(tiny_archive) + ".truth/truth.zarr", mode="r").attrs
+    R, T = np.asarray(t["R"], float), np.asarray(t["T"], float)
+    true = {"K1": t["K1"], "D1": t["D1"], "K2": t["K2"], "D2": t["D2"], "R": R, "T": T}
+    swapped = {"K1": t["K2"], "D1": t["D2"], "K2": t["K1"], "D2": t["D1"], "R": R.T, "T": -R.T @ T}
+    rms = {}
+    for name, calib, names in (("given", true, ("left", "right")), ("swapped", swapped, ("right", "left"))):
+        archive = tmp_path / name
+        (archive / "calib").mkdir(parents=True)
+        shutil.copy(tiny_archive / "rig.yaml", archive / "rig.yaml")
+        write_calibration_file(archive / "calib" / "calibration.yml",
+                               {k: np.asarray(v, float) for k, v in calib.items()} | {"image_size": t["image_size"]})
+        for pose in ("pose00", "pose01"):
+            for cam, source in zip(("left", "right"), names):
+                shutil.copytree(tiny_archive / "poses" / pose / source, archive / "poses" / pose / cam)
+        slscan("run", archive, "--results", tmp_path / "results", "--cores", "2")
+        for pose in ("pose00", "pose01"):
+            c = read_ply(tmp_path / "results" / name / "clouds" / f"{pose}.ply")
+            pts = np.column_stack([c["x"], c["y"], c["z"]])[c["filled"] == 0]
+            if name == "swapped":
+                pts = (pts - T) @ R              # the other camera's frame into the original left's
+            d = distances_to_mesh(pts, *read_mesh(Path(str(tiny_archive) + ".truth") / "meshes" / f"{pose}.ply"))
+            rms[name, pose] = (float(np.sqrt(np.mean(d ** 2))), len(pts))
+    cal = zarr.open_group(str(tmp_path / "results" / "swapped" / "work" / "calibrate.zarr"), mode="r")
+    assert cal["P2"][0, 3] > 0                  # the second camera on the left of the grid
+    for pose in ("pose00", "pose01"):
+        assert rms["swapped", pose][0] < max(0.1, 1.3 * rms["given", pose][0]), rms
+        assert rms["swapped", pose][1] > 0.85 * rms["given", pose][1], rms
