@@ -484,6 +484,10 @@ def test_the_matchers_follow_the_code_that_runs_along_the_baseline():
     for calib, notes, code in ((side, [], "column"), (above, [TURNED_NOTE], "column"),
                                (above, [], "row"), (side, [TURNED_NOTE], "row")):
         assert matching_code("scan", calib, rectification(calib), notes, True) == code
+        # square images: the turned grid has the raw grid's size, and the turn still counts
+        square = {**calib, "image_size": (240, 240)}
+        assert rectification(square)["turned"] == (calib is above)
+        assert matching_code("scan", square, rectification(square), notes, True) == code
     for calib, notes, baseline, code in ((above, [], "down", "across"),
                                          (side, [TURNED_NOTE], "across", "down")):
         with pytest.raises(SlscanError, match=f"archive scan: the baseline runs {baseline} the images "

@@ -54,7 +54,8 @@ def rectification(calib: dict, alpha: float = -1.0, zero_disparity: bool | None 
         ``R1 R2`` (3, 3) float64, ``P1 P2`` (3, 4) float64 px, ``Q`` (4, 4) float64,
         ``roi1 roi2`` (x, y, w, h) int: the all-valid part of each rectified image,
         ``rect_size`` (w, h): the rectified grid, the left camera's raw size or, for a rig
-        whose cameras stand above each other, that size turned (see :func:`_turn_upright`).
+        whose cameras stand above each other, that size turned (see :func:`_turn_upright`);
+        ``turned`` (bool): whether it was turned (a square grid's size does not tell).
     """
     T = np.asarray(calib["T"], np.float64).ravel()
     vertical = abs(T[1]) > abs(T[0])
@@ -87,7 +88,7 @@ def rectification(calib: dict, alpha: float = -1.0, zero_disparity: bool | None 
     R1, R2, P1, P2, Q, roi1, roi2 = res
     rect = {"R1": R1, "R2": R2, "P1": P1, "P2": P2, "Q": Q,
             "roi1": tuple(int(v) for v in roi1), "roi2": tuple(int(v) for v in roi2),
-            "rect_size": size}
+            "rect_size": size, "turned": False}
     return _turn_upright(rect) if vertical else rect
 
 
@@ -114,7 +115,7 @@ def _turn_upright(rect: dict) -> dict:
         return (y, w - (x + rw), rh, rw) if s > 0 else (h - (y + rh), x, rh, rw)
 
     f = float(rect["P1"][0, 0])
-    out = {"R1": turn @ rect["R1"], "R2": turn @ rect["R2"], "rect_size": (h, w),
+    out = {"R1": turn @ rect["R1"], "R2": turn @ rect["R2"], "rect_size": (h, w), "turned": True,
            "roi1": tuple(int(v) for v in roi(rect["roi1"])),
            "roi2": tuple(int(v) for v in roi(rect["roi2"]))}
     for k in ("P1", "P2"):

@@ -72,7 +72,7 @@ E_OVER_F_PX = 0.02
 #: weak prior on principal-point shifts: a shift of this many px costs as much as one px
 #: of RMS residual over all pairs (it only picks a point on the flat direction)
 PP_PRIOR_PX = 2000.0
-_RECT_KEYS = ("R1", "R2", "P1", "P2", "Q", "roi1", "roi2", "rect_size")
+_RECT_KEYS = ("R1", "R2", "P1", "P2", "Q", "roi1", "roi2", "rect_size", "turned")
 
 
 # -- correspondences -------------------------------------------------------------------------

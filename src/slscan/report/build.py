@@ -50,7 +50,7 @@ def _calibration_section(cal, rect, out: Path) -> str:
              f"reprojection error {fmt(a.get('rms'))} px (left {fmt(a.get('rms_left'))}, right "
              f"{fmt(a.get('rms_right'))}).</p>"]
     rect_size = a.get("rect_size")
-    if rect_size and list(rect_size) != list(a["image_size"]):
+    if rect_size and a.get("grid_turned", list(rect_size) != list(a["image_size"])):
         code = a.get("matching_code", "column")
         parts.append(f"<p>The baseline runs down the images: the rectified grid is turned by 90° "
                      f"({esc(rect_size[0])} x {esc(rect_size[1])} px) and matching follows the "

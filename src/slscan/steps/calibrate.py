@@ -153,9 +153,10 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                     selfcal.get("reason"))
         rect = rectification(calib, alpha=alpha)
     calib.update(rect)
-    attrs = {k: calib.get(k) for k in ("image_size", "image_size_right", "k3_fixed", "k3_f", "rms", "rms_left", "rms_right", "per_view",
-                                       "left_out", "roi1", "roi2", "rect_size", "source", "field_coverage",
-                                       "intrinsics_std_px")}
+    attrs = {k: calib.get(k) for k in ("image_size", "image_size_right", "k3_fixed", "k3_f", "rms",
+                                       "rms_left", "rms_right", "per_view", "left_out", "roi1", "roi2",
+                                       "rect_size", "source", "field_coverage", "intrinsics_std_px")}
+    attrs["grid_turned"] = bool(rect["turned"])
     if selfcal.get("status") == "refined" and uncertainty.get("status") == "estimated":
         uncertainty = {**uncertainty, "of": "the board calibration, before self-calibration refined it"}
     attrs["uncertainty"] = uncertainty
@@ -201,7 +202,7 @@ def matching_code(archive, calib, rect, notes, has_row_code: bool) -> str:
     SlscanError
         The row code is needed and the patterns have none.
     """
-    baseline_down = tuple(rect["rect_size"]) != tuple(calib["image_size"])
+    baseline_down = bool(rect["turned"])
     code_down = TURNED_NOTE in notes
     if baseline_down == code_down:
         return "column"
