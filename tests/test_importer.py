@@ -66,28 +66,66 @@ def test_plane_noise_of_a_noisy_plane():
     assert res["median_mm"] == pytest.approx(0.1 * np.sqrt(78 / 81), rel=0.1)
 
 
-def test_image_lists_of_two_sizes_are_paired_by_their_sizes(tmp_path):
-    """Cameras of two sizes: only one pairing fits the calibration's sizes, whichever list
-    comes first; lists that fit neither are refused, naming the sizes."""
+@pytest.fixture(scope="module")
+def two_sizes(tmp_path_factory):
+    """A simulated rig of two sizes (320 x 240 left, 240 x 180 right) projecting OpenCV's
+    GrayCodePattern order for an 854 x 480 projector (10 + 9 bits): its frames as OpenCV image
+    lists, in either order, and its true calibration as a file recording both sizes."""
+    import cv2
     import zarr
 
-    from slscan.errors import SlscanError
-    from slscan.importers.opencv import choose_pairing
-    from slscan.rig import load_rig, pattern_set
+    from slscan.calibfile import write_calibration_file
+    from slscan.rig import load_rig
     from slscan.sim import simulate
 
-    sim = simulate(tmp_path / "sim", {"width": 320, "height": 240, "right_scale": 0.75, "poses": 1,
-                                      "board_views": 0})
+    root = tmp_path_factory.mktemp("two_sizes")
+    sim = simulate(root / "sim", {"width": 320, "height": 240, "right_scale": 0.75, "poses": 1,
+                                  "board_views": 0, "bits": [10, 9]})
+    sequence = load_rig(sim / "rig.yaml")["patterns"]["sequence"]
+    order = [sequence.index(name) for name in opencv_pattern_set(854, 480).sequence]
+    files = {cam: [sim / "poses" / "pose00" / cam / f"{i:03d}.png" for i in order] for cam in ("left", "right")}
+    lists = {}
+    for name, (cam1, cam2) in (("in_order", ("left", "right")), ("swapped", ("right", "left"))):
+        fs = cv2.FileStorage(str(root / f"{name}.yaml"), cv2.FILE_STORAGE_WRITE)
+        for key, cam in (("cam1", cam1), ("cam2", cam2)):
+            fs.startWriteStruct(key, cv2.FileNode_SEQ)
+            for f in files[cam]:
+                fs.write("", str(f))
+            fs.endWriteStruct()
+        fs.release()
+        lists[name] = root / f"{name}.yaml"
     t = zarr.open_group(str(sim) + ".truth/truth.zarr", mode="r").attrs
     calib = {k: np.asarray(t[k], float) for k in ("K1", "D1", "K2", "D2", "R", "T")}
     calib.update(image_size=tuple(t["image_size"]), image_size_right=tuple(t["image_size_right"]))
-    pset = pattern_set(load_rig(sim / "rig.yaml"))
-    files = {cam: sorted((sim / "poses" / "pose00" / cam).glob("*.png")) for cam in ("left", "right")}
-    for lists, left in (({"cam1": files["left"], "cam2": files["right"]}, "cam1"),
-                        ({"cam1": files["right"], "cam2": files["left"]}, "cam2")):
-        got_left, got_right, checks, why = choose_pairing(lists, pset, calib)
-        assert (got_left, got_right) == (left, "cam2" if left == "cam1" else "cam1")
-        assert "image sizes fit the calibration" in why
-        assert checks[got_left, got_right]["ok"], checks
-    with pytest.raises(SlscanError, match=r"cam1 240 x 180 px, cam2 240 x 180 px\) do not fit"):
-        choose_pairing({"cam1": files["right"], "cam2": files["right"]}, pset, calib)
+    write_calibration_file(root / "calibration.yml", calib)
+    return root, lists, calib
+
+
+def test_image_lists_of_two_sizes_are_paired_by_their_sizes(two_sizes):
+    """Whichever list comes first, the sizes pair them and the epipolar check agrees; the
+    archive's left camera is the calibration's."""
+    root, lists, _ = two_sizes
+    for name, left in (("in_order", "cam1"), ("swapped", "cam2")):
+        res = import_opencv(lists[name], root / "calibration.yml", (854, 480), root / f"archive_{name}")
+        assert (res["left"], res["right"]) == (left, "cam2" if left == "cam1" else "cam1")
+        assert "the only pairing whose image sizes fit" in res["why"] and res["calibration_fits"], res["why"]
+        assert archive_problems(root / f"archive_{name}") == []
+        assert read_gray(root / f"archive_{name}/poses/pose00/left/000.png").shape == (240, 320)
+        assert read_gray(root / f"archive_{name}/poses/pose00/right/000.png").shape == (180, 240)
+
+
+def test_a_pairing_the_sizes_force_must_still_fit_the_calibration(two_sizes, tmp_path):
+    """The calibration's right camera said to stand on its left (T turned round): the one
+    pairing the sizes allow shows negative disparities, and the import refuses, naming it.
+    A file whose right camera fits neither list is refused, naming the sizes."""
+    from slscan.calibfile import write_calibration_file
+    from slscan.errors import SlscanError
+
+    root, lists, calib = two_sizes
+    write_calibration_file(tmp_path / "turned.yml", {**calib, "T": -calib["T"]})
+    with pytest.raises(SlscanError, match=r"cam1 as left, the only pairing whose image sizes fit .*"
+                                          r"disparity negative: the cameras' images do not fit"):
+        import_opencv(lists["in_order"], tmp_path / "turned.yml", (854, 480), tmp_path / "a")
+    write_calibration_file(tmp_path / "small.yml", {**calib, "image_size_right": (200, 150)})
+    with pytest.raises(SlscanError, match=r"right camera but its frames are 240 x 180"):
+        import_opencv(lists["in_order"], tmp_path / "small.yml", (854, 480), tmp_path / "b")

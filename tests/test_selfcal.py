@@ -138,3 +138,25 @@ def test_correspondences_locate_projector_points():
     # the same projector point: right x = left x - shift(y), same row
     np.testing.assert_allclose(pr[:, 0], pl[:, 0] - (12.5 + 0.01 * pl[:, 1]), atol=0.02)
     np.testing.assert_allclose(pr[:, 1], pl[:, 1], atol=0.02)
+
+
+@pytest.mark.parametrize("scale", [0.5, 2.0])
+def test_correspondences_of_cameras_of_two_sizes(scale):
+    """A right camera of ``scale`` times the left's pixels along each axis, seeing the same
+    projector field: the cells are sized for the coarser camera, so both cameras fill them,
+    and the pairs follow the mapping (right = scale * left) to sub-pixel. (Sized for both
+    cameras' pixels together, the cells came out too small for the coarser camera: 0 pairs.)"""
+    pset = make_pattern_set(400, 300, 9, 9, 1, 1)
+
+    def maps(w, h, s):
+        y, x = np.mgrid[0:h, 0:w].astype(np.float64) / s
+        u, v = 0.6 * x + 0.05 * y + 7.3, 0.55 * y + 3.1
+        inside = (u >= 0) & (u < 400) & (v >= 0) & (v < 300)
+        return {"col_coord": np.where(inside, u, np.nan).astype(np.float32),
+                "row_coord": np.where(inside, v, np.nan).astype(np.float32),
+                "reason": np.where(inside, 0, 1).astype(np.uint8)}
+
+    left, right = maps(W, H, 1.0), maps(round(W * scale), round(H * scale), scale)
+    pl, pr = selfcal.stereo_correspondences(left, right, pset)
+    assert len(pl) > 500
+    np.testing.assert_allclose(pr, scale * pl, atol=0.02 * max(1.0, scale))

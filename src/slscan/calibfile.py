@@ -91,6 +91,21 @@ def read_calibration_file(path, image_size=None, image_size_right=None) -> dict:
     return calib
 
 
+def recorded_image_size(path) -> tuple | None:
+    """The left camera's (w, h) that the calibration file ``path`` records, or None (also
+    where the file cannot be read: :func:`read_calibration_file` says why)."""
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        if not fs.isOpened():
+            return None
+        try:
+            return _recorded_size(fs, Path(path), "", _SIZE_KEYS)
+        finally:
+            fs.release()
+    except (cv2.error, SystemError, SlscanError):
+        return None
+
+
 def write_calibration_file(path, calib: dict) -> Path:
     """Write a calibration as OpenCV FileStorage, atomically (temp file, then rename).
 

@@ -94,7 +94,7 @@ def stereo_correspondences(left: dict, right: dict, pset, cell_px=None) -> tuple
         The projected patterns (its projector size bounds the cells).
     cell_px : (float, float), optional
         Cell size (u, v) in projector px. Default: :data:`CELL_CAMERA_PX` camera px
-        converted with the median projector px per camera px of both cameras.
+        converted with the median projector px per camera px of the coarser camera.
 
     Returns
     -------
@@ -110,8 +110,9 @@ def stereo_correspondences(left: dict, right: dict, pset, cell_px=None) -> tuple
     if not all(np.isfinite(d["row_coord"]).any() for d in maps):   # no row code: no pairs
         return np.empty((0, 2)), np.empty((0, 2))
     if cell_px is None:
-        du = np.nanmedian(np.concatenate([np.abs(np.diff(d["col_coord"], axis=1)).ravel() for d in maps]))
-        dv = np.nanmedian(np.concatenate([np.abs(np.diff(d["row_coord"], axis=0)).ravel() for d in maps]))
+        # the coarser camera's (cameras may differ in size): a cell must hold pixels in both
+        du = max(np.nanmedian(np.abs(np.diff(d["col_coord"], axis=1))) for d in maps)
+        dv = max(np.nanmedian(np.abs(np.diff(d["row_coord"], axis=0))) for d in maps)
         if not (np.isfinite(du) and np.isfinite(dv)):
             return np.empty((0, 2)), np.empty((0, 2))
         cell_px = (CELL_CAMERA_PX * du, CELL_CAMERA_PX * dv)
@@ -378,7 +379,7 @@ def refine_extrinsics(calib: dict, pts_left, pts_right, intrinsics: str = "keep"
 
     K1, K2 = np.asarray(calib["K1"], np.float64), np.asarray(calib["K2"], np.float64)
     D1, D2 = np.asarray(calib["D1"], np.float64), np.asarray(calib["D2"], np.float64)
-    f_px = float(np.mean([K1[0, 0], K1[1, 1], K2[0, 0], K2[1, 1]]))
+    f_px = float(np.mean([K1[0, 0], K1[1, 1]]))     # residuals in the left camera's (the grid's) px
 
     def pixels(K, D, p):
         return cv2.undistortPoints(p.reshape(-1, 1, 2), K, D, P=K).reshape(-1, 2)

@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..calibfile import read_calibration_file, write_calibration_file
+from ..calibfile import read_calibration_file, recorded_image_size, write_calibration_file
 from ..calibrate import camera_size
 from ..decode import decode
 from ..epipolar import CHECKED_MAPS, epipolar_check
@@ -115,14 +115,22 @@ def choose_pairing(lists: dict, pset, calib: dict) -> tuple:
     for left, right in fits:
         checks[left, right] = epipolar_check(remap_decoded(decoded[left], lx, ly),
                                              remap_decoded(decoded[right], rx, ry), rect)
-    if len(fits) == 1:          # cameras of two sizes: the sizes pair them
-        (left, right), = fits
-        return left, right, checks, (f"only this pairing's image sizes fit the calibration "
-                                     f"({sizes[left][0]} x {sizes[left][1]} px left)")
     if not fits:
         said = ", ".join(f"{c} {w} x {h} px" for c, (w, h) in sizes.items())
-        raise SlscanError(f"the image lists' sizes ({said}) do not fit the calibration's (left {camera_size(calib, 'left')}, right "
-                          f"{camera_size(calib, 'right')})")
+        raise SlscanError(f"the image lists' sizes ({said}) do not fit the calibration's (left "
+                          f"{camera_size(calib, 'left')}, right {camera_size(calib, 'right')})")
+    if len(fits) == 1:          # cameras of two sizes: the sizes pair them; the check must agree
+        (left, right), = fits
+        c = checks[left, right]
+        said = (f"{left} as left, the only pairing whose image sizes fit the calibration: rows "
+                f"{c['rms_row_px']:.2f} px RMS, disparity {'positive' if c['disparity_sign'] > 0 else 'negative'}")
+        if c["ok"]:
+            return left, right, checks, f"{said}; it passes the epipolar check"
+        if c["disparity_sign"] > 0:
+            return left, right, checks, (f"{said}; it fails the epipolar check: the calibration does not "
+                                         "fit these images well and needs refining (calibrate.refine_extrinsics)")
+        raise SlscanError(f"{said}: the cameras' images do not fit the calibration (its right camera "
+                          "would stand on the left)")
     a, b = sorted(checks, key=lambda k: (not checks[k]["ok"], _row_score(checks[k])))
     ca, cb = checks[a], checks[b]
 
@@ -186,8 +194,12 @@ def import_opencv(images_yaml, calib_yml, projector: tuple, out) -> dict:
             raise SlscanError(f"{images_yaml}: {cam} lists {len(files)} images; a {projector[0]} x "
                               f"{projector[1]} projector's GrayCodePattern has {n} (with white and black)")
     size = {cam: read_gray(files[0]).shape[::-1] for cam, files in lists.items()}
-    # a file without sizes is taken for cam1 as the left camera; the pairing checks both
-    calib = read_calibration_file(calib_yml, image_size=size["cam1"], image_size_right=size["cam2"])
+    left_size = recorded_image_size(calib_yml)
+    if left_size is None:       # none recorded: cam1 is the calibration's first camera
+        calib = read_calibration_file(calib_yml, image_size=size["cam1"], image_size_right=size["cam2"])
+    else:                       # the pairing may swap the lists; the other list is the right camera
+        other = size["cam2"] if tuple(size["cam1"]) == left_size else size["cam1"]
+        calib = read_calibration_file(calib_yml, image_size=left_size, image_size_right=other)
     left, right, checks, why = choose_pairing(lists, pset, calib)
     tmp = out.with_name(out.name + ".tmp-import")
     shutil.rmtree(tmp, ignore_errors=True)
