@@ -112,6 +112,15 @@ def test_both_key_styles(tmp_path):
         np.testing.assert_allclose(a[key], c[key], err_msg=key)
         np.testing.assert_allclose(b[key], c[key], err_msg=key)
     assert b["image_size"] == (320, 240)
+    # R as a rotation vector, as some tools write it
+    rodrigues = read_calibration_file(_write(tmp_path / "rvec.yml", {
+        "M1": c["K1"], "D1": c["D1"], "M2": c["K2"], "D2": c["D2"], "R": cv2.Rodrigues(c["R"])[0],
+        "T": c["T"], "image_width": 320, "image_height": 240}))
+    np.testing.assert_allclose(rodrigues["R"], c["R"], atol=1e-12)
+    with pytest.raises(SlscanError, match=r"R has shape \(4,\), expected 3 x 3 \(or a rotation vector of 3\)"):
+        read_calibration_file(_write(tmp_path / "r4.yml", {
+            "M1": c["K1"], "D1": c["D1"], "M2": c["K2"], "D2": c["D2"], "R": np.ones(4), "T": c["T"],
+            "image_width": 320, "image_height": 240}))
 
 
 def test_a_right_camera_of_another_size_is_written_read_and_checked(tmp_path):

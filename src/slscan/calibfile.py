@@ -2,9 +2,9 @@
 
 Reading accepts the key names the common tools write (OpenCV's stereo sample: ``M1 D1 M2 D2
 R T``; the structured-light samples: ``cam1_intrinsics cam1_distorsion cam2_intrinsics
-cam2_distorsion R T``; slscan itself: ``K1 D1 K2 D2 R T``). Only the cameras and R, T are
-read: slscan recomputes the rectification (:mod:`slscan.rectify`) so that it always follows
-one convention, whatever tool wrote the file.
+cam2_distorsion R T``; slscan itself: ``K1 D1 K2 D2 R T``; R as a 3 x 3 matrix or a rotation
+vector). Only the cameras and R, T are read: slscan recomputes the rectification
+(:mod:`slscan.rectify`) so that it always follows one convention, whatever tool wrote the file.
 """
 
 from __future__ import annotations
@@ -219,8 +219,11 @@ def _extrinsics(fs, path: Path) -> tuple:
         m = m.reshape(4, 4)
         return m[:3, :3].copy(), m[:3, 3].copy()
     R, T = _node_array(r[1]), _node_array(t[1])
+    if R is not None and R.size == 3:       # a rotation vector (OpenCV's Rodrigues form)
+        R = cv2.Rodrigues(R.reshape(3, 1))[0]
     if R is None or R.size != 9:
-        raise SlscanError(f"{path}: R has shape {None if R is None else R.shape}, expected 3 x 3")
+        raise SlscanError(f"{path}: R has shape {None if R is None else R.shape}, expected 3 x 3 "
+                          "(or a rotation vector of 3)")
     if T is None or T.size != 3:
         raise SlscanError(f"{path}: T has shape {None if T is None else T.shape}, expected 3 values")
     return R.reshape(3, 3), T.ravel()
