@@ -157,6 +157,11 @@ def test_bad_files_name_the_key(tmp_path):
     bad_r = _write(tmp_path / "bad_r.yml", {**good, "R": 2 * np.eye(3)})
     with pytest.raises(SlscanError, match="R is not a rotation"):
         read_calibration_file(bad_r)
+    # a matrix for twice the frames' size (calibrated before binning): its centre lies outside them
+    binned = _write(tmp_path / "binned.yml", {**good, "K1": np.diag([2.0, 2.0, 1.0]) @ c["K1"]})
+    with pytest.raises(SlscanError, match=r"binned.yml: K1's principal point \(322.0, 236.0\) px lies outside "
+                                          r"the left camera's 320 x 240 px frames"):
+        read_calibration_file(binned)
     garbage = tmp_path / "garbage.yml"
     garbage.write_text("%YAML:1.0\nK1: [1, 2\n  :: nonsense {{\n")
     with pytest.raises(SlscanError, match="garbage.yml"):

@@ -279,10 +279,16 @@ def _check(calib: dict, path: Path) -> None:
     R = calib["R"]
     if abs(np.linalg.det(R) - 1) > 1e-3 or np.abs(R @ R.T - np.eye(3)).max() > 1e-3:
         raise SlscanError(f"{path}: R is not a rotation matrix (det {np.linalg.det(R):.4f})")
-    for camera in ("left", "right"):
+    for camera, name in (("left", "K1"), ("right", "K2")):
         w, h = camera_size(calib, camera)
         if w <= 0 or h <= 0:
             raise SlscanError(f"{path}: the {camera} camera's image size {w} x {h} must be positive")
+        cx, cy = calib[name][0, 2], calib[name][1, 2]
+        if not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
+            # a lens centre beyond the image: the matrix is for frames of another size
+            raise SlscanError(f"{path}: {name}'s principal point ({cx:.1f}, {cy:.1f}) px lies outside the "
+                              f"{camera} camera's {w} x {h} px frames: the calibration is for another image "
+                              "size (binned, cropped or resized frames?)")
     baseline = float(np.linalg.norm(calib["T"]))
     if baseline < 1.0:
         # slscan reads T in mm; a file in metres would shrink every part 1000 times
