@@ -98,20 +98,30 @@ def two_sizes(tmp_path_factory):
     calib = {k: np.asarray(t[k], float) for k in ("K1", "D1", "K2", "D2", "R", "T")}
     calib.update(image_size=tuple(t["image_size"]), image_size_right=tuple(t["image_size_right"]))
     write_calibration_file(root / "calibration.yml", calib)
+    fs = cv2.FileStorage(str(root / "unsized.yml"), cv2.FILE_STORAGE_WRITE)   # OpenCV's sample keys
+    for key, name in (("M1", "K1"), ("D1", "D1"), ("M2", "K2"), ("D2", "D2"), ("R", "R"), ("T", "T")):
+        fs.write(key, calib[name])
+    fs.release()
     return root, lists, calib
 
 
 def test_image_lists_of_two_sizes_are_paired_by_their_sizes(two_sizes):
     """Whichever list comes first, the sizes pair them and the epipolar check agrees; the
-    archive's left camera is the calibration's."""
+    archive's left camera is the calibration's. A file that records no sizes is tried both
+    ways round, and the epipolar check picks the pairing."""
     root, lists, _ = two_sizes
-    for name, left in (("in_order", "cam1"), ("swapped", "cam2")):
-        res = import_opencv(lists[name], root / "calibration.yml", (854, 480), root / f"archive_{name}")
-        assert (res["left"], res["right"]) == (left, "cam2" if left == "cam1" else "cam1")
-        assert "the only pairing whose image sizes fit" in res["why"] and res["calibration_fits"], res["why"]
-        assert archive_problems(root / f"archive_{name}") == []
-        assert read_gray(root / f"archive_{name}/poses/pose00/left/000.png").shape == (240, 320)
-        assert read_gray(root / f"archive_{name}/poses/pose00/right/000.png").shape == (180, 240)
+    for file, why in (("calibration.yml", "the only pairing whose image sizes fit"),
+                      ("unsized.yml", "only this pairing passes the epipolar check")):
+        for name, left in (("in_order", "cam1"), ("swapped", "cam2")):
+            out = root / f"archive_{name}_{file[:-4]}"
+            res = import_opencv(lists[name], root / file, (854, 480), out)
+            assert (res["left"], res["right"]) == (left, "cam2" if left == "cam1" else "cam1")
+            assert why in res["why"] and res["calibration_fits"], res["why"]
+            assert archive_problems(out) == []
+            assert read_gray(out / "poses/pose00/left/000.png").shape == (240, 320)
+            assert read_gray(out / "poses/pose00/right/000.png").shape == (180, 240)
+            written = read_calibration_file(out / "calib/calibration.yml")
+            assert (written["image_size"], written["image_size_right"]) == ((320, 240), (240, 180))
 
 
 def test_a_pairing_the_sizes_force_must_still_fit_the_calibration(two_sizes, tmp_path):

@@ -82,8 +82,12 @@ def read_image_list(path) -> dict:
 PAIRING_MARGIN = 2.0
 
 
-def choose_pairing(lists: dict, pset, calib: dict) -> tuple:
+def choose_pairing(lists: dict, pset, calib: dict, calib_swapped: dict | None = None) -> tuple:
     """Which list is the calibration's first (left) camera: ('cam1', 'cam2') or swapped.
+
+    ``calib_swapped``, where given, judges the swapped pairing instead of ``calib``: the same
+    calibration with the image sizes taken the other way round, for a file that records no
+    sizes and lists of two sizes.
 
     Each list is decoded once; both pairings are rectified with the calibration and judged
     by the epipolar check (rows of the same projector code must agree, disparities must be
@@ -106,13 +110,17 @@ def choose_pairing(lists: dict, pset, calib: dict) -> tuple:
     for cam, files in lists.items():
         d = decode(np.stack([read_gray(p) for p in files]), pset)
         decoded[cam] = {k: d[k] for k in CHECKED_MAPS}
-    rect = {**calib, **rectification(calib)}
-    lx, ly, rx, ry = rectify_maps(rect)
-    checks = {}
     sizes = {cam: decoded[cam]["reason"].shape[::-1] for cam in decoded}
-    fits = [(left, right) for left, right in (("cam1", "cam2"), ("cam2", "cam1"))
-            if (sizes[left], sizes[right]) == (camera_size(calib, "left"), camera_size(calib, "right"))]
+    by_pairing = {("cam1", "cam2"): calib, ("cam2", "cam1"): calib_swapped or calib}
+    fits = [(left, right) for (left, right), c in by_pairing.items()
+            if (sizes[left], sizes[right]) == (camera_size(c, "left"), camera_size(c, "right"))]
+    checks, rects = {}, {}
     for left, right in fits:
+        c = by_pairing[left, right]
+        if id(c) not in rects:
+            rect = {**c, **rectification(c)}
+            rects[id(c)] = (rect, rectify_maps(rect))
+        rect, (lx, ly, rx, ry) = rects[id(c)]
         checks[left, right] = epipolar_check(remap_decoded(decoded[left], lx, ly),
                                              remap_decoded(decoded[right], rx, ry), rect)
     if not fits:
@@ -195,12 +203,17 @@ def import_opencv(images_yaml, calib_yml, projector: tuple, out) -> dict:
                               f"{projector[1]} projector's GrayCodePattern has {n} (with white and black)")
     size = {cam: read_gray(files[0]).shape[::-1] for cam, files in lists.items()}
     left_size = recorded_image_size(calib_yml)
-    if left_size is None:       # none recorded: cam1 is the calibration's first camera
+    swapped = None
+    if left_size is None:       # none recorded: the first camera's size is whichever list it is
         calib = read_calibration_file(calib_yml, image_size=size["cam1"], image_size_right=size["cam2"])
+        if size["cam1"] != size["cam2"]:
+            swapped = read_calibration_file(calib_yml, image_size=size["cam2"], image_size_right=size["cam1"])
     else:                       # the pairing may swap the lists; the other list is the right camera
         other = size["cam2"] if tuple(size["cam1"]) == left_size else size["cam1"]
         calib = read_calibration_file(calib_yml, image_size=left_size, image_size_right=other)
-    left, right, checks, why = choose_pairing(lists, pset, calib)
+    left, right, checks, why = choose_pairing(lists, pset, calib, swapped)
+    if swapped is not None and left == "cam2":
+        calib = swapped
     tmp = out.with_name(out.name + ".tmp-import")
     shutil.rmtree(tmp, ignore_errors=True)
     try:
