@@ -30,7 +30,7 @@ from contextlib import contextmanager
 import cv2
 import numpy as np
 
-from .calibrate import MIN_VIEWS, board_points, calibrate_from_corners
+from .calibrate import MIN_VIEWS, board_points, calibrate_from_corners, camera_size
 from .errors import SlscanError
 from .rigid import kabsch, transform_points
 
@@ -44,7 +44,7 @@ MAX_SHAPE_UNCERTAINTY_MM = 0.05
 
 def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corners,
                             square_mm: float, image_size, calib: dict, fix_k3=None,
-                            threads: int = 1, image_size_right=None) -> dict:
+                            threads: int = 1) -> dict:
     """Leave-one-view-out jackknife of the 3D points a board calibration gives.
 
     Parameters
@@ -57,8 +57,9 @@ def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corne
     fix_k3 : bool, dict or None
         As :func:`slscan.calibrate.calibrate_stereo`; None (default): as ``calib`` decided
         (its ``k3_fixed``), so that every calibration without a view has the full one's model.
-    image_size, image_size_right : (w, h)
-        The left and the right camera's image size (the right's default: the left's).
+    image_size : (w, h)
+        The left camera's image size (the right camera's is the calibration's,
+        :func:`slscan.calibrate.camera_size`).
     calib : dict
         The full calibration of these corners (``K1 D1 K2 D2 R T``, ``per_view``): the views
         it left out stay out.
@@ -84,8 +85,7 @@ def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corne
     if len(names) < MIN_JACKKNIFE_VIEWS:
         return {"status": "not estimated",
                 "why": f"{len(names)} board views used; the jackknife needs {MIN_JACKKNIFE_VIEWS}"}
-    pl, pr, depth = board_pixel_pairs(left, calib, inner_corners, square_mm, image_size,
-                                      image_size_right)
+    pl, pr, depth = board_pixel_pairs(left, calib, inner_corners, square_mm, image_size)
     if len(depth) < 3:
         return {"status": "not estimated", "why": "no board corner lies in both images"}
     ref = triangulate(calib, pl, pr)
@@ -95,7 +95,7 @@ def calibration_uncertainty(left_corners: dict, right_corners: dict, inner_corne
             cal = calibrate_from_corners({n: c for n, c in left.items() if n != name},
                                          {n: c for n, c in right.items() if n != name},
                                          inner_corners, square_mm, image_size, fix_k3=fix_k3,
-                                         image_size_right=image_size_right)
+                                         image_size_right=camera_size(calib, "right"))
             pts = triangulate(cal, pl, pr)
         except (SlscanError, cv2.error):    # e.g. the view was a camera's last but MIN_VIEWS
             return None
@@ -139,10 +139,10 @@ def used_views(corners: dict, calib: dict, camera: str) -> dict:
 
 
 def board_pixel_pairs(left_corners: dict, calib: dict, inner_corners, square_mm: float,
-                      image_size, image_size_right=None) -> tuple:
+                      image_size) -> tuple:
     """The jackknife's test points: the board corners of the left views ``calib`` used, placed
-    in the left frame with it and projected into both cameras, those inside both images
-    (``image_size``, ``image_size_right`` (w, h); the right's default: the left's).
+    in the left frame with it and projected into both cameras, those inside both images (the
+    left's ``image_size`` (w, h), the right's :func:`slscan.calibrate.camera_size` of ``calib``).
 
     Returns
     -------
@@ -166,7 +166,7 @@ def board_pixel_pairs(left_corners: dict, calib: dict, inner_corners, square_mm:
     pl = cv2.projectPoints(X, np.zeros(3), np.zeros(3), K1, D1)[0].reshape(-1, 2)
     pr = cv2.projectPoints(X, cv2.Rodrigues(R)[0], T, K2, D2)[0].reshape(-1, 2)
     w, h = (float(v) for v in image_size)
-    wr, hr = (float(v) for v in (image_size_right or image_size))
+    wr, hr = (float(v) for v in camera_size(calib, "right"))
     inside = ((X[:, 2] > 0) & ((X @ R.T + T)[:, 2] > 0)
               & (pl[:, 0] >= 0) & (pl[:, 0] <= w - 1) & (pl[:, 1] >= 0) & (pl[:, 1] <= h - 1)
               & (pr[:, 0] >= 0) & (pr[:, 0] <= wr - 1) & (pr[:, 1] >= 0) & (pr[:, 1] <= hr - 1))

@@ -146,9 +146,10 @@ def write_calibration_file(path, calib: dict) -> Path:
         w, h = (int(v) for v in calib["image_size"])
         fs.write("image_width", w)
         fs.write("image_height", h)
-        if camera_size(calib, "right") != (w, h):
-            fs.write("right_image_width", camera_size(calib, "right")[0])
-            fs.write("right_image_height", camera_size(calib, "right")[1])
+        right = camera_size(calib, "right")
+        if right != (w, h):
+            fs.write("right_image_width", right[0])
+            fs.write("right_image_height", right[1])
         rw, rh = (int(v) for v in rect.get("rect_size") or (w, h))
         if (rw, rh) != (w, h):
             # a vertical rig's rectified grid is turned (slscan.rectify._turn_upright)

@@ -73,8 +73,7 @@ def calibration_of(ing) -> dict:
     try:
         calib["uncertainty"] = calibration_uncertainty(
             corners["left"], corners["right"], board["inner_corners"], board["square_mm"],
-            calib["image_size"], calib, threads=threads_per_task(1),
-            image_size_right=calib["image_size_right"])
+            calib["image_size"], calib, threads=threads_per_task(1))
     except (SlscanError, cv2.error, np.linalg.LinAlgError, ValueError) as e:
         # a diagnostic of the calibration, not the calibration: the scan goes on without it
         calib["uncertainty"] = {"status": "not estimated", "why": f"the jackknife failed: {e}"}
