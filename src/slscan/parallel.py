@@ -52,11 +52,29 @@ def reuse_freed_memory() -> None:
 def stage_process_settings() -> None:
     """What a stage's own process sets before it runs (``steps.runner.stage_main``, and the
     pipeline bench's worker, which calls the stage functions as stage processes run them):
-    :func:`reuse_freed_memory`, :func:`one_opencv_thread` and :func:`one_blas_thread`.
-    Process-wide."""
+    :func:`reuse_freed_memory`, :func:`one_opencv_thread`, :func:`one_blas_thread` and
+    :func:`zarr_codec_threads`. Process-wide."""
     reuse_freed_memory()
     one_opencv_thread()
     one_blas_thread()
+    zarr_codec_threads()
+
+
+def zarr_codec_threads() -> None:
+    """As many threads in zarr's own pool, which compresses and decompresses the chunks, as
+    the threaded scheduler has workers.
+
+    zarr runs every chunk's codec through its event loop on a pool of its own, by default
+    the cores plus four threads, beside the stage's tasks that already fill the cores. With
+    one thread per core the stages of one paper-size pose (decode to triangulate) took
+    4.03-4.35 s against 4.36-4.42 s with the default pool (4 interleaved runs each); with 8
+    poses the difference was within the machine's noise. One thread
+    in all serialises the codecs of the tasks side by side (two cameras' frames read at
+    once: 0.33 s against 0.21 s). The bytes do not change. Process-wide, and set before
+    zarr makes its pool, so only a stage's own process calls it.
+    """
+    import zarr
+    zarr.config.set({"threading.max_workers": int(CPU_COUNT)})
 
 
 def one_opencv_thread() -> None:

@@ -74,6 +74,7 @@ def stage_main(name: str, run, inputs, outputs, smk=None, doc: str = "", argv=No
     smk : object, optional
         The ``snakemake`` object when run by snakemake's ``script:`` directive.
     """
+    stage_process_settings()        # first: zarr makes its codec pool on first use
     if smk is not None:
         ins, outs, params, logfile = _from_snakemake(smk, inputs, outputs)
     else:
@@ -84,7 +85,6 @@ def stage_main(name: str, run, inputs, outputs, smk=None, doc: str = "", argv=No
         handlers.append(logging.FileHandler(logfile, mode="w"))
     logging.basicConfig(level=logging.INFO, format=f"%(levelname)s {name}: %(message)s",
                         handlers=handlers, force=True)
-    stage_process_settings()
     try:
         run(ins, outs, params)
     except SlscanError as e:
