@@ -937,3 +937,57 @@ def test_light_bounced_off_the_part_is_told_from_the_patterns(tmp_path):
     assert decoded[2.0]["quality"]["x"]["reason_counts"][reasons.NAMES[reasons.INDIRECT]] == told.sum()
     off = decode(frames[2.0], pset, min_coarse_modulation=None)
     assert not (off["reason"] == reasons.INDIRECT).any()
+
+
+def _srgb_encoded(frames, top):
+    """The frames as a camera or renderer that writes sRGB-encoded levels gives them."""
+    lin = np.arange(top + 1) / top
+    enc = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
+    return np.rint(top * enc).astype(frames.dtype)[frames]
+
+
+@pytest.mark.parametrize("dtype, top", [(np.uint8, 255), (np.uint16, 4095)])
+def test_gamma_encoded_frames_are_linearised_from_pattern_plus_inverse(dtype, top, monkeypatch):
+    """sRGB-encoded frames: the response exponent comes from the data (~2.2), the frames are
+    decoded in linear levels, and the coordinates are as good as a linear camera's; decoded
+    as they are, the mid-grey edge pixels bias them. What is stored stays in the frames' own
+    levels. A linear camera's exponent is 1 and nothing changes. Sharp stripes (no blur):
+    their edges are placed from the mixed pixel's share of the light, which the encoding
+    bends most."""
+    import slscan.decode as dec_mod
+    view = _view(PAPER, dtype=dtype, blur_px=0.0, seed=2)
+    linear = decode(view["frames"], PAPER)
+    resp = linear["quality"]["response"]
+    assert abs(resp["gamma"] - 1.0) < 0.02 and not resp["linearised"]
+    assert dec_mod.NONLINEAR_NOTE not in linear["quality"]["notes"]
+    frames = _srgb_encoded(view["frames"], top)
+    d = decode(frames, PAPER)
+    resp = d["quality"]["response"]
+    assert resp["linearised"] and 2.0 < resp["gamma"] < 2.4 and resp["linear_residual"] > 0.1
+    assert dec_mod.NONLINEAR_NOTE in d["quality"]["notes"]
+    assert dec_mod.NOT_POWER_LAW_NOTE not in d["quality"]["notes"]
+    assert np.ptp(resp["residual_by_level"]) < 0.01
+    assert d["white"].dtype == dtype and np.array_equal(d["white"], frames[PAPER.index("white")])
+    assert d["quality"]["saturation_dn"] == 65535          # the linear levels' scale
+    monkeypatch.setattr(dec_mod, "RESPONSE_TOLERANCE", 10.0)   # decoded as they are
+    raw = decode(frames, PAPER)
+    assert not raw["quality"]["response"]["linearised"]
+    sc_lin, sc, sc_raw = (_scores(view, x, PAPER) for x in (linear, d, raw))
+    for ax in "xy":
+        assert sc[ax]["index"] >= 0.995, sc
+        assert sc[ax]["rms"] <= 1.15 * sc_lin[ax]["rms"] + 0.005, (sc, sc_lin)
+        assert sc[ax]["coord_fraction"] >= sc_lin[ax]["coord_fraction"] - 0.01, (sc, sc_lin)
+    assert max(sc_raw[ax]["rms"] for ax in "xy") > 1.3 * max(sc[ax]["rms"] for ax in "xy"), (sc_raw, sc)
+
+
+def test_a_tone_curve_that_is_no_power_law_is_said():
+    """An S-shaped tone curve (a film-like view, smoothstep over gamma 2.2): the power law
+    linearises it only roughly, and decode says so."""
+    import slscan.decode as dec_mod
+    view = _view(PAPER, blur_px=0.0, seed=2)
+    x = np.arange(256) / 255
+    curve = (lambda v: v * v * (3 - 2 * v))(x ** (1 / 2.2))
+    d = decode(np.rint(255 * curve).astype(np.uint8)[view["frames"]], PAPER)
+    resp = d["quality"]["response"]
+    assert resp["linearised"] and np.ptp(resp["residual_by_level"]) > 0.05, resp
+    assert dec_mod.NOT_POWER_LAW_NOTE in d["quality"]["notes"]

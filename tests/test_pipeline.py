@@ -408,3 +408,44 @@ def test_a_left_camera_that_stands_on_the_right_measures_the_part(tiny_archive, 
     for pose in ("pose00", "pose01"):
         assert rms["swapped", pose][0] < max(0.1, 1.3 * rms["given", pose][0]), rms
         assert rms["swapped", pose][1] > 0.85 * rms["given", pose][1], rms
+
+
+def test_frames_of_an_srgb_camera_measure_the_part(tiny_archive, tmp_path):
+    """The tiny archive's frames as a camera with gamma on (or a renderer) writes them, through
+    the sRGB curve, with its true calibration: decode finds the response from the frames
+    (pattern + inverse = white + black holds in light, not in encoded levels), says so, and
+    the clouds lie on the true surface as a linear camera's do (0.054 / 0.043 mm RMS)."""
+    import shutil
+
+    import cv2
+
+    from slscan.calibfile import write_calibration_file
+    from slscan.decode import NONLINEAR_NOTE
+
+    t = zarr.open_group(str(tiny_archive) + ".truth/truth.zarr", mode="r").attrs
+    archive = tmp_path / "srgb"
+    (archive / "calib").mkdir(parents=True)
+    shutil.copy(tiny_archive / "rig.yaml", archive / "rig.yaml")
+    write_calibration_file(archive / "calib" / "calibration.yml",
+                           {k: np.asarray(t[k], float) for k in ("K1", "D1", "K2", "D2", "R", "T")}
+                           | {"image_size": t["image_size"]})
+    x = np.arange(256) / 255
+    lut = np.rint(255 * np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)).astype(np.uint8)
+    for src in sorted((tiny_archive / "poses").rglob("*.png")):
+        dst = archive / src.relative_to(tiny_archive)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(dst), cv2.LUT(cv2.imread(str(src), cv2.IMREAD_UNCHANGED), lut))
+    slscan("run", archive, "--results", tmp_path / "results", "--cores", "2")
+    dec = zarr.open_group(str(tmp_path / "results" / "srgb" / "work" / "decode.zarr"), mode="r").attrs
+    assert NONLINEAR_NOTE in dec["decode_notes"]
+    for s in dec["pose_summary"]:
+        for cam in ("left", "right"):
+            resp = s[cam]["quality"]["response"]
+            assert resp["linearised"] and 2.0 < resp["gamma"] < 2.4, resp
+    report = (tmp_path / "results" / "srgb" / "report" / "index.html").read_text()
+    assert "not linear in light" in report
+    for pose in ("pose00", "pose01"):
+        c = read_ply(tmp_path / "results" / "srgb" / "clouds" / f"{pose}.ply")
+        pts = np.column_stack([c["x"], c["y"], c["z"]])[c["filled"] == 0]
+        d = distances_to_mesh(pts, *read_mesh(Path(str(tiny_archive) + ".truth") / "meshes" / f"{pose}.ply"))
+        assert float(np.sqrt(np.mean(d ** 2))) < 0.08 and len(pts) > 10000, (pose, len(pts))

@@ -269,6 +269,24 @@ def test_sixteen_bit_and_fewer_bits(tmp_path):
     assert img.dtype == np.uint16 and img.max() > 255
 
 
+def test_an_srgb_camera_writes_the_encoded_levels(tmp_path):
+    """encoding: srgb writes the sensor's levels through the sRGB curve (frames and board
+    views); without noise, each is the linear camera's level encoded, to the rounding."""
+    spec = {"width": 160, "height": 120, "poses": 1, "board_views": 1, "noise": 0.0}
+    lin, enc = (simulate(tmp_path / e, dict(spec, encoding=e)) for e in ("linear", "srgb"))
+    x = np.arange(256) / 255
+    curve = np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055) * 255
+    for f in ("poses/pose00/left/002.png", "poses/pose00/right/017.png", "calib/left/view00.png"):
+        a, b = (cv2.imread(str(d / f), cv2.IMREAD_UNCHANGED).astype(float) for d in (lin, enc))
+        # a linear level rounded moves the encoded one by up to half a step of the curve
+        slack = 0.5 * np.gradient(curve)[a.astype(int)] + 0.51
+        assert np.all(np.abs(b - curve[a.astype(int)]) <= slack), f
+        mid = (a > 10) & (a < 245)
+        assert mid.any() and (b[mid] > a[mid]).all()    # mid levels are lifted
+    with pytest.raises(SlscanError, match="encoding must be one of linear, srgb"):
+        check_scene({"encoding": "gamma"})
+
+
 def test_failed_simulation_leaves_nothing(tmp_path):
     # the scene's board does not fit the field: the user's to change, so a SlscanError (one
     # line from the command, no traceback)

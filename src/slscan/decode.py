@@ -212,6 +212,13 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
         return _decode_turned(frames, pset, params)
     h, w = frames.shape[1:]
     sat = _saturation_level(frames, p["saturation"])
+    encoded = frames
+    response = _response(frames, plan, sat, p)
+    if response["linearised"]:
+        frames, sat = _linearise(frames, response["gamma"], sat)
+        plan.notes.append(NONLINEAR_NOTE)
+        if np.ptp(response["residual_by_level"]) > POWER_LAW_SPREAD:
+            plan.notes.append(NOT_POWER_LAW_NOTE)
     if p["noise"] is not None:
         model = NoiseModel(float(p["noise"]) ** 2, 0.0, 0.0)
     else:
@@ -250,6 +257,10 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
         total = {k: sum(c[k] for c in counts[ax]) for k in counts[ax][0]}
         quality[ax] = _axis_quality(plan, ax, out["r" + ax], total, ctx.tol[ax])
     quality["overexposed_fraction_of_lit"] = _overexposed_share(out, sat, quality["x"])
+    quality["response"] = response
+    if response["linearised"]:
+        # what is stored is in the frames' own levels (the points' gray, the archive's DN)
+        result["white"], result["contrast"] = _encoded_white_contrast(encoded, plan)
     result["quality"] = quality
     return result
 
@@ -440,6 +451,122 @@ class _Plan:
         if self.i_black is None:
             self.notes.append("no black frame: black is the per-pixel min of the pattern frames")
         self.code_frames = [i for ax in self.axes for i in (*self.pos[ax], *self.inv[ax]) if i >= 0]
+
+
+NONLINEAR_NOTE = ("the frames are not linear in light (pattern + inverse differs from white + "
+                  "black at the stripe edges: a gamma-encoded camera or renderer?): decoded "
+                  "after linearising them to 16-bit levels with the response exponent "
+                  "estimated from the data (quality: response; its noise and thresholds are "
+                  "in those levels)")
+#: the frames are linearised where the exponent that makes pattern + inverse = white + black
+#: differs from 1 by more than this: a linear sensor's comes out within ~0.01 of 1 on the
+#: simulator's and within 0.03 on the real statue's JPEGs, sRGB and gamma-2.2 encodings at
+#: ~2.2: far from either, the decision does not flip from pose to pose
+RESPONSE_TOLERANCE = 0.3
+#: a power law fits the response where pattern + inverse - white - black, linearised, stays
+#: within this (of W - B) from the darkest to the brightest quarter of the white levels:
+#: sRGB and power laws leave ~0.002, an S-shaped tone curve ~0.1, a log curve ~0.04
+POWER_LAW_SPREAD = 0.02
+NOT_POWER_LAW_NOTE = ("the frames' response is not a power law (after linearising, pattern + "
+                      "inverse still differs from white + black by level: an S-shaped or "
+                      "film-like tone curve?): the linearisation is approximate and the "
+                      "stripe edges may be biased; write linear or sRGB frames")
+
+
+def _response(frames: np.ndarray, plan: "_Plan", sat: float, p: dict) -> dict:
+    """The frames' response exponent, from pattern + inverse = white + black.
+
+    Light adds: a pattern and its inverse light a pixel with the white's light between them
+    (and the black's leak twice), whatever the blur, the albedo or the bounce, so in a
+    linear sensor's levels ``P + I = W + B`` at every pixel. In levels encoded as
+    ``v = L ** (1 / gamma)`` (an sRGB camera or renderer: gamma ~2.2) the mid-grey pixels at
+    the stripe edges break it (lit half by pattern and half by inverse:
+    ``2 (L / 2) ** (1 / gamma) > L ** (1 / gamma)``). The exponent is the one
+    whose linearisation ``L = (v / sat) ** gamma`` makes the sums agree on those pixels
+    (where both P and I lie within the middle 60 % between B and W, on a subsample of rows,
+    ~1000 pixels from each of six bits). A linear response measures within ~0.01 of 1 (the
+    simulator's, with noise and blur), the real statue's 0.97 and 1.02; the frames are
+    linearised where it differs by more than :data:`RESPONSE_TOLERANCE`. Checked only where
+    some bit has its inverse and there are white and black frames, and not where the noise
+    is given (it would be in the frames' levels).
+
+    Returns
+    -------
+    dict : ``gamma`` (None where it cannot be checked), ``linear_residual`` (mean
+    ``(P + I - W - B) / (W - B)`` of those pixels in the frames' own levels), ``pixels``
+    (how many), ``residual_by_level`` (the same after linearising, in each quarter of the
+    white levels: how well a power law fits, :data:`POWER_LAW_SPREAD`) and ``linearised``
+    (bool).
+    """
+    none = {"gamma": None, "linear_residual": None, "pixels": 0, "linearised": False}
+    pairs = [(plan.pos[ax][k], plan.inv[ax][k])
+             for ax in plan.axes for k in range(len(plan.pos[ax])) if plan.inv[ax][k] >= 0]
+    if not pairs or plan.i_white is None or plan.i_black is None or p["noise"] is not None:
+        return none
+    # six bits from the finest to the coarsest, each with the same say: the finest have the
+    # most edge pixels, but the sums of 1-px stripes also carry what is not the camera's
+    # response (a JPEG's ringing, the projector's pixel crosstalk: on the real statue the
+    # finest bits' sums are 4-7 % above white + black, the coarsest' within 0.5 %)
+    pairs = [pairs[k] for k in sorted(set(np.linspace(0, len(pairs) - 1, 6).round().astype(int)))]
+    rows = _sample_rows(frames.shape[1])
+
+    def raw(i):
+        return frames[i][rows]
+    white, black = (raw(i).astype(np.int32) for i in (plan.i_white, plan.i_black))
+    amp = white - black
+    lit = (white < sat) & (amp > 0.1 * sat)
+    lo_edge, hi_edge = black + 0.2 * amp, white - 0.2 * amp
+    picked = []
+    for i, j in pairs:
+        a, b = raw(i), raw(j)
+        mid = lit & (np.minimum(a, b) > lo_edge) & (np.maximum(a, b) < hi_edge)
+        got = np.stack([a[mid], b[mid], white[mid], black[mid]])
+        picked.append(got[:, :: max(1, got.shape[1] // 1000)])    # ~1000 a bit fix it well
+    vals = np.concatenate(picked, axis=1)
+    if vals.shape[1] < 1000:
+        return {**none, "pixels": int(vals.shape[1])}
+    vp, vi, vw, vb = vals.astype(np.float64) / sat
+
+    def residual(g):
+        return float(np.sum(vp ** g + vi ** g - vw ** g - vb ** g) / np.sum(vw ** g - vb ** g))
+
+    lo, hi = 0.25, 4.0
+    if residual(lo) * residual(hi) > 0:          # no exponent fits: not a power law
+        return {**none, "linear_residual": residual(1.0), "pixels": int(vals.shape[1])}
+    for _ in range(20):                          # the residual falls as gamma grows
+        g = 0.5 * (lo + hi)
+        lo, hi = (g, hi) if residual(g) > 0 else (lo, g)
+    gamma = 0.5 * (lo + hi)
+    # how well a power law fits: the residual left in each quarter of the white levels
+    # (a power law leaves ~0.002; an S-shaped tone curve, as some renderers' film-like views
+    # write, +-0.05)
+    r = (vp ** gamma + vi ** gamma - vw ** gamma - vb ** gamma) / np.maximum(vw ** gamma - vb ** gamma, 1e-9)
+    quarter = np.minimum((np.argsort(np.argsort(vw)) * 4) // vw.size, 3)
+    by_level = [float(r[quarter == q].mean()) for q in range(4)]
+    return {"gamma": gamma, "linear_residual": residual(1.0), "pixels": int(vals.shape[1]),
+            "residual_by_level": by_level,
+            "linearised": abs(gamma - 1.0) > RESPONSE_TOLERANCE}
+
+
+def _linearise(frames: np.ndarray, gamma: float, sat: float) -> tuple:
+    """(frames, saturation) in linear levels: ``65535 (v / sat) ** gamma`` as uint16, by table."""
+    top = 255 if frames.dtype == np.uint8 else 65535
+    v = np.arange(top + 1, dtype=np.float64)
+    lut = np.rint(65535.0 * np.minimum(v / sat, 1.0) ** gamma).astype(np.uint16)
+    if frames.dtype == np.uint8:
+        out = np.empty(frames.shape, np.uint16)
+        for k in range(frames.shape[0]):
+            cv2.LUT(frames[k], lut, dst=out[k])
+    else:
+        out = np.take(lut, frames)
+    return out, 65535.0
+
+
+def _encoded_white_contrast(frames: np.ndarray, plan: "_Plan") -> tuple:
+    """White and white - black in the frames' own levels (of frames that were linearised,
+    which have both: see :func:`_response`)."""
+    white = np.ascontiguousarray(frames[plan.i_white])
+    return white, cv2.subtract(white, frames[plan.i_black])
 
 
 def _saturation_level(frames: np.ndarray, given) -> float:

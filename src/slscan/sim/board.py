@@ -80,7 +80,8 @@ def _radiance(xn, yn, board_to_cam, inner_corners, square_mm, ambient) -> tuple:
 
 def render_board_view(K, D, size, board_to_cam, inner_corners, square_mm: float,
                       rng: np.random.Generator, noise: float = 1.0, ambient: float = 0.15,
-                      supersample: int = 4, bit_depth: int = 8, centre_rays=None) -> np.ndarray:
+                      supersample: int = 4, bit_depth: int = 8, centre_rays=None,
+                      encoding: str = "linear") -> np.ndarray:
     """Render one camera's view of the checkerboard.
 
     Parameters
@@ -109,6 +110,8 @@ def render_board_view(K, D, size, board_to_cam, inner_corners, square_mm: float,
         8 (uint8 image) or 16 (uint16).
     centre_rays : (height * width, 3) float64, optional
         ``pixel_rays(K, D, pixel centres)`` in row-major order, to reuse over many views.
+    encoding : str
+        ``"linear"`` or ``"srgb"`` (see :func:`slscan.sim.sensor.expose`).
 
     Returns
     -------
@@ -135,7 +138,7 @@ def render_board_view(K, D, size, board_to_cam, inner_corners, square_mm: float,
         sub_rays = pixel_rays(K, D, sub)
         srad, _ = _radiance(sub_rays[:, 0], sub_rays[:, 1], M, inner_corners, square_mm, ambient)
         rad[ey, ex] = srad.reshape(len(ey), -1).mean(axis=1)
-    return expose(rad, rng, noise, bit_depth)
+    return expose(rad, rng, noise, bit_depth, encoding)
 
 
 def pixel_centres(width: int, height: int) -> np.ndarray:

@@ -8,6 +8,7 @@ from pathlib import Path
 import yaml
 
 from ..errors import SlscanError
+from .sensor import ENCODINGS
 from .workpieces import WORKPIECES
 
 # name: (default, description). Every key a scene may set; anything else is rejected.
@@ -38,6 +39,8 @@ SCENE_KEYS = {
     "projector_black": (0.01, "light a projector leaks in its black pixels, fraction of white"),
     "supersample": (2, "rays per pixel along x and y (anti-aliasing); 1 = pixel centre only"),
     "bit_depth": (8, "bits per PNG sample: 8 or 16"),
+    "encoding": ("linear", "what the cameras write: linear (the sensor's levels) or srgb (through the "
+                           "sRGB curve, as cameras with gamma on and many renderers write them)"),
     "seed": (0, "random seed (noise, board poses): same seed, same bytes"),
 }
 
@@ -107,6 +110,9 @@ def check_scene(spec: dict, where: str = "scene") -> dict:
                           f"choose one of {sorted(WORKPIECES)}")
     if scene["bit_depth"] not in (8, 16):
         raise SlscanError(f"{where}: bit_depth must be 8 or 16, got {scene['bit_depth']!r}")
+    if scene["encoding"] not in ENCODINGS:
+        raise SlscanError(f"{where}: encoding must be one of {', '.join(ENCODINGS)}, "
+                          f"got {scene['encoding']!r}")
     if not isinstance(scene["inverses"], bool):
         raise SlscanError(f"{where}: inverses must be true or false, got {scene['inverses']!r}")
     bits = scene["bits"]

@@ -8,7 +8,22 @@ FULL_WELL_E = 10000.0   # electrons at full scale: shot noise sigma = sqrt(signa
 READ_NOISE_DN8 = 0.5    # read noise, DN at 8 bits (scaled with the bit depth)
 
 
-def expose(radiance, rng: np.random.Generator, noise: float = 1.0, bit_depth: int = 8) -> np.ndarray:
+ENCODINGS = ("linear", "srgb")
+
+
+def srgb_encode(linear: np.ndarray) -> np.ndarray:
+    """The sRGB transfer curve (IEC 61966-2-1) of levels in [0, 1], in place (float32)."""
+    toe = linear <= 0.0031308
+    lin_part = linear[toe] * np.float32(12.92)
+    np.power(linear, np.float32(1 / 2.4), out=linear)
+    linear *= np.float32(1.055)
+    linear -= np.float32(0.055)
+    linear[toe] = lin_part
+    return linear
+
+
+def expose(radiance, rng: np.random.Generator, noise: float = 1.0, bit_depth: int = 8,
+           encoding: str = "linear") -> np.ndarray:
     """Digitise the light that reaches the pixels.
 
     Parameters
@@ -21,6 +36,9 @@ def expose(radiance, rng: np.random.Generator, noise: float = 1.0, bit_depth: in
         Noise scale: 0 none; 1 the shot noise of a 10 000 e- full well plus 0.5 DN read noise.
     bit_depth : int
         8 or 16.
+    encoding : str
+        What the camera writes: ``"linear"``, the sensor's levels, or ``"srgb"``, those levels
+        through the sRGB curve (as cameras with gamma on and many renderers write them).
 
     Returns
     -------
@@ -40,5 +58,11 @@ def expose(radiance, rng: np.random.Generator, noise: float = 1.0, bit_depth: in
         sigma *= rng.standard_normal(dn.shape, dtype=np.float32)
         dn += sigma
     np.clip(dn, 0.0, full, out=dn)
+    if encoding == "srgb":
+        dn /= np.float32(full)
+        srgb_encode(dn)
+        dn *= np.float32(full)
+    elif encoding != "linear":
+        raise ValueError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
     np.rint(dn, out=dn)
     return dn.astype(np.uint8 if bit_depth == 8 else np.uint16)

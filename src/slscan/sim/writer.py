@@ -146,7 +146,7 @@ def _write_board_views(archive: Path, geom: dict, scene: dict) -> dict:
             img = render_board_view(K, D, size, to_cam @ M, corners, square,
                                     np.random.default_rng((scene["seed"], 3, i, ci)),
                                     noise=scene["noise"], bit_depth=scene["bit_depth"],
-                                    centre_rays=rays)
+                                    centre_rays=rays, encoding=scene["encoding"])
             _imwrite(folder / f"view{i:02d}.png", img)
     for i, M in enumerate(poses):
         views[f"view{i:02d}"] = M
