@@ -958,8 +958,9 @@ def test_gamma_encoded_frames_are_linearised_from_pattern_plus_inverse(dtype, to
     view = _view(PAPER, dtype=dtype, blur_px=0.0, seed=2)
     linear = decode(view["frames"], PAPER)
     resp = linear["quality"]["response"]
-    assert abs(resp["gamma"] - 1.0) < 0.02 and not resp["linearised"]
+    assert abs(resp["gamma"] - 1.0) < 0.02 and not resp["linearised"] and abs(resp["plateau_residual"]) < 0.01
     assert dec_mod.NONLINEAR_NOTE not in linear["quality"]["notes"]
+    assert dec_mod.UNSTEADY_NOTE not in linear["quality"]["notes"]
     frames = _srgb_encoded(view["frames"], top)
     d = decode(frames, PAPER)
     resp = d["quality"]["response"]
@@ -991,3 +992,20 @@ def test_a_tone_curve_that_is_no_power_law_is_said():
     resp = d["quality"]["response"]
     assert resp["linearised"] and np.ptp(resp["residual_by_level"]) > 0.05, resp
     assert dec_mod.NOT_POWER_LAW_NOTE in d["quality"]["notes"]
+
+
+@pytest.mark.parametrize("gain", [0.85, 1.15])
+def test_light_that_changes_between_frames_is_not_taken_for_a_curve(gain):
+    """The pattern frames 15 % darker (or brighter) than white and black, as an exposure that
+    follows the scene or a projector warming up gives them: pattern + inverse misses white +
+    black on the plateaus too, which no curve of the levels does, so nothing is linearised
+    and decode says the light was not steady."""
+    import slscan.decode as dec_mod
+    view = _view(PAPER, blur_px=0.0, seed=2)
+    frames = view["frames"].astype(np.float64)
+    frames[2:] *= gain                              # every frame but white and black
+    d = decode(np.clip(np.rint(frames), 0, 255).astype(np.uint8), PAPER)
+    resp = d["quality"]["response"]
+    assert not resp["linearised"] and abs(resp["plateau_residual"] - (gain - 1) * 1.2) < 0.06, resp
+    assert dec_mod.UNSTEADY_NOTE in d["quality"]["notes"]
+    assert dec_mod.NONLINEAR_NOTE not in d["quality"]["notes"]

@@ -414,7 +414,8 @@ def test_frames_of_an_srgb_camera_measure_the_part(tiny_archive, tmp_path):
     """The tiny archive's frames as a camera with gamma on (or a renderer) writes them, through
     the sRGB curve, with its true calibration: decode finds the response from the frames
     (pattern + inverse = white + black holds in light, not in encoded levels), says so, and
-    the clouds lie on the true surface as a linear camera's do (0.054 / 0.043 mm RMS)."""
+    the clouds lie on the true surface as a linear camera's do (0.053 / 0.043 mm RMS; the
+    linear camera 0.054 / 0.043; decoded as written, before, 0.098 / 0.081)."""
     import shutil
 
     import cv2
@@ -448,4 +449,5 @@ def test_frames_of_an_srgb_camera_measure_the_part(tiny_archive, tmp_path):
         c = read_ply(tmp_path / "results" / "srgb" / "clouds" / f"{pose}.ply")
         pts = np.column_stack([c["x"], c["y"], c["z"]])[c["filled"] == 0]
         d = distances_to_mesh(pts, *read_mesh(Path(str(tiny_archive) + ".truth") / "meshes" / f"{pose}.ply"))
-        assert float(np.sqrt(np.mean(d ** 2))) < 0.08 and len(pts) > 10000, (pose, len(pts))
+        rms = float(np.sqrt(np.mean(d ** 2)))
+        assert rms < 0.065 and len(pts) > 19000, (pose, rms, len(pts))

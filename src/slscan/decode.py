@@ -196,8 +196,11 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
     statistics), ``noise_dn`` and ``shadow_threshold_dn`` (one frame's noise and the shadow
     threshold at ``noise_level_dn``, the median (W + B) / 2 of the pixels not in shadow, so
     that they compare between pattern sets), ``saturation_dn``, ``white``,
-    ``black`` (where they came from), ``notes`` (what was missing and what was done) and
-    ``overexposed_fraction_of_lit`` (:func:`_overexposed_share`).
+    ``black`` (where they came from), ``notes`` (what was missing and what was done),
+    ``overexposed_fraction_of_lit`` (:func:`_overexposed_share`) and ``response`` (the
+    frames' response exponent, :func:`_response`). Where the frames were linearised, the
+    noise, thresholds and saturation level in ``quality`` are in the 16-bit linear levels
+    decode worked in; ``white`` and ``contrast`` stay in the frames' own.
 
     Raises
     ------
@@ -219,6 +222,8 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
         plan.notes.append(NONLINEAR_NOTE)
         if np.ptp(response["residual_by_level"]) > POWER_LAW_SPREAD:
             plan.notes.append(NOT_POWER_LAW_NOTE)
+    elif response["plateau_residual"] is not None and abs(response["plateau_residual"]) > PLATEAU_TOLERANCE:
+        plan.notes.append(UNSTEADY_NOTE)
     if p["noise"] is not None:
         model = NoiseModel(float(p["noise"]) ** 2, 0.0, 0.0)
     else:
@@ -460,13 +465,21 @@ NONLINEAR_NOTE = ("the frames are not linear in light (pattern + inverse differs
                   "in those levels)")
 #: the frames are linearised where the exponent that makes pattern + inverse = white + black
 #: differs from 1 by more than this: a linear sensor's comes out within ~0.01 of 1 on the
-#: simulator's and within 0.03 on the real statue's JPEGs, sRGB and gamma-2.2 encodings at
+#: simulator's and within 0.05 on the real statue's JPEGs, sRGB and gamma-2.2 encodings at
 #: ~2.2: far from either, the decision does not flip from pose to pose
 RESPONSE_TOLERANCE = 0.3
 #: a power law fits the response where pattern + inverse - white - black, linearised, stays
 #: within this (of W - B) from the darkest to the brightest quarter of the white levels:
 #: sRGB and power laws leave ~0.002, an S-shaped tone curve ~0.1, a log curve ~0.04
 POWER_LAW_SPREAD = 0.02
+#: ... and where the plateaus' pattern + inverse agrees with white + black to this share of
+#: W - B (any curve of the levels keeps them; a change of the light between frames does
+#: not: the simulator's and the statue's are within 0.01)
+PLATEAU_TOLERANCE = 0.03
+UNSTEADY_NOTE = ("the light changed between the frames (pattern + inverse differs from white + "
+                 "black even on the stripes' plateaus: an exposure that follows the scene, a "
+                 "projector warming up, room light?): thresholds and stripe edges may be off; "
+                 "fix the exposure and let the projector warm up")
 NOT_POWER_LAW_NOTE = ("the frames' response is not a power law (after linearising, pattern + "
                       "inverse still differs from white + black by level: an S-shaped or "
                       "film-like tone curve?): the linearisation is approximate and the "
@@ -481,24 +494,30 @@ def _response(frames: np.ndarray, plan: "_Plan", sat: float, p: dict) -> dict:
     linear sensor's levels ``P + I = W + B`` at every pixel. In levels encoded as
     ``v = L ** (1 / gamma)`` (an sRGB camera or renderer: gamma ~2.2) the mid-grey pixels at
     the stripe edges break it (lit half by pattern and half by inverse:
-    ``2 (L / 2) ** (1 / gamma) > L ** (1 / gamma)``). The exponent is the one
-    whose linearisation ``L = (v / sat) ** gamma`` makes the sums agree on those pixels
-    (where both P and I lie within the middle 60 % between B and W, on a subsample of rows,
-    ~1000 pixels from each of six bits). A linear response measures within ~0.01 of 1 (the
-    simulator's, with noise and blur), the real statue's 0.97 and 1.02; the frames are
-    linearised where it differs by more than :data:`RESPONSE_TOLERANCE`. Checked only where
-    some bit has its inverse and there are white and black frames, and not where the noise
-    is given (it would be in the frames' levels).
+    ``2 (L / 2) ** (1 / gamma) > L ** (1 / gamma)``), while on the stripes' plateaus
+    (``P = W``, ``I = B``) any encoding keeps it. The exponent is the one whose
+    linearisation ``L = (v / sat) ** gamma`` makes the sums agree at the edges (pixels where
+    both P and I lie within the middle 60 % between B and W, on a subsample of rows, 1000 to
+    2000 from each of six bits). A linear response measures within ~0.01 of 1 (the
+    simulator's, with noise and blur), the real statue's 0.95 and 0.98; the frames are
+    linearised where it differs by more than :data:`RESPONSE_TOLERANCE` and the plateaus'
+    sums agree to :data:`PLATEAU_TOLERANCE`. Where they do not, the light changed between
+    the frames (an exposure that follows the scene, a projector warming up, room light): no
+    curve of the levels explains that, and nothing is linearised. Checked only where some
+    bit has its inverse and there are white and black frames, and not where the noise is
+    given (it would be in the frames' levels).
 
     Returns
     -------
     dict : ``gamma`` (None where it cannot be checked), ``linear_residual`` (mean
-    ``(P + I - W - B) / (W - B)`` of those pixels in the frames' own levels), ``pixels``
-    (how many), ``residual_by_level`` (the same after linearising, in each quarter of the
+    ``(P + I - W - B) / (W - B)`` of the edge pixels in the frames' own levels),
+    ``plateau_residual`` (the same on the plateaus), ``pixels`` (edge pixels used),
+    ``residual_by_level`` (the edges' residual after linearising, in each quarter of the
     white levels: how well a power law fits, :data:`POWER_LAW_SPREAD`) and ``linearised``
-    (bool).
+    (bool). All plain Python numbers (they go into the stores' attributes).
     """
-    none = {"gamma": None, "linear_residual": None, "pixels": 0, "linearised": False}
+    none = {"gamma": None, "linear_residual": None, "plateau_residual": None, "pixels": 0,
+            "residual_by_level": None, "linearised": False}
     pairs = [(plan.pos[ax][k], plan.inv[ax][k])
              for ax in plan.axes for k in range(len(plan.pos[ax])) if plan.inv[ax][k] >= 0]
     if not pairs or plan.i_white is None or plan.i_black is None or p["noise"] is not None:
@@ -514,25 +533,34 @@ def _response(frames: np.ndarray, plan: "_Plan", sat: float, p: dict) -> dict:
         return frames[i][rows]
     white, black = (raw(i).astype(np.int32) for i in (plan.i_white, plan.i_black))
     amp = white - black
-    lit = (white < sat) & (amp > 0.1 * sat)
+    # lit: a tenth of the scene's own brightest W - B (not of the sensor's range: a dim
+    # scene, or a saturation level above the data's, is still checked)
+    lit = (white < sat) & (amp > max(0.1 * float(np.percentile(amp[:, ::4], 99)), 2.0))
     lo_edge, hi_edge = black + 0.2 * amp, white - 0.2 * amp
-    picked = []
+    split = 0.7 * amp     # plateaus: pattern and inverse this far apart (any exposure drift)
+    edges, flats = [], []
     for i, j in pairs:
         a, b = raw(i), raw(j)
-        mid = lit & (np.minimum(a, b) > lo_edge) & (np.maximum(a, b) < hi_edge)
-        got = np.stack([a[mid], b[mid], white[mid], black[mid]])
-        picked.append(got[:, :: max(1, got.shape[1] // 1000)])    # ~1000 a bit fix it well
-    vals = np.concatenate(picked, axis=1)
-    if vals.shape[1] < 1000:
+        lo_ab, hi_ab = np.minimum(a, b), np.maximum(a, b)
+        for out, sel in ((edges, lit & (lo_ab > lo_edge) & (hi_ab < hi_edge)),
+                         (flats, lit & (hi_ab.astype(np.int32) - lo_ab > split))):
+            got = np.stack([a[sel], b[sel], white[sel], black[sel]])
+            out.append(got[:, :: max(1, got.shape[1] // 1000)])     # ~1000 a bit fix it well
+    vals, flat = (np.concatenate(v, axis=1) for v in (edges, flats))
+    if vals.shape[1] < 1000 or flat.shape[1] < 1000:
         return {**none, "pixels": int(vals.shape[1])}
     vp, vi, vw, vb = vals.astype(np.float64) / sat
+    fp, fi, fw, fb = flat.astype(np.float64)
+    plateau = float(np.sum(fp + fi - fw - fb) / np.sum(fw - fb))
 
     def residual(g):
         return float(np.sum(vp ** g + vi ** g - vw ** g - vb ** g) / np.sum(vw ** g - vb ** g))
 
+    found = {**none, "linear_residual": residual(1.0), "plateau_residual": plateau,
+             "pixels": int(vals.shape[1])}
     lo, hi = 0.25, 4.0
     if residual(lo) * residual(hi) > 0:          # no exponent fits: not a power law
-        return {**none, "linear_residual": residual(1.0), "pixels": int(vals.shape[1])}
+        return found
     for _ in range(20):                          # the residual falls as gamma grows
         g = 0.5 * (lo + hi)
         lo, hi = (g, hi) if residual(g) > 0 else (lo, g)
@@ -540,12 +568,12 @@ def _response(frames: np.ndarray, plan: "_Plan", sat: float, p: dict) -> dict:
     # how well a power law fits: the residual left in each quarter of the white levels
     # (a power law leaves ~0.002; an S-shaped tone curve, as some renderers' film-like views
     # write, +-0.05)
-    r = (vp ** gamma + vi ** gamma - vw ** gamma - vb ** gamma) / np.maximum(vw ** gamma - vb ** gamma, 1e-9)
+    lin = [v ** gamma for v in (vp, vi, vw, vb)]
+    r = (lin[0] + lin[1] - lin[2] - lin[3]) / np.maximum(lin[2] - lin[3], 1e-9)
     quarter = np.minimum((np.argsort(np.argsort(vw)) * 4) // vw.size, 3)
     by_level = [float(r[quarter == q].mean()) for q in range(4)]
-    return {"gamma": gamma, "linear_residual": residual(1.0), "pixels": int(vals.shape[1]),
-            "residual_by_level": by_level,
-            "linearised": abs(gamma - 1.0) > RESPONSE_TOLERANCE}
+    return {**found, "gamma": gamma, "residual_by_level": by_level,
+            "linearised": abs(gamma - 1.0) > RESPONSE_TOLERANCE and abs(plateau) <= PLATEAU_TOLERANCE}
 
 
 def _linearise(frames: np.ndarray, gamma: float, sat: float) -> tuple:
@@ -557,8 +585,10 @@ def _linearise(frames: np.ndarray, gamma: float, sat: float) -> tuple:
         out = np.empty(frames.shape, np.uint16)
         for k in range(frames.shape[0]):
             cv2.LUT(frames[k], lut, dst=out[k])
-    else:
-        out = np.take(lut, frames)
+    else:                                        # per frame: np.take copies its indices
+        out = np.empty(frames.shape, np.uint16)
+        for k in range(frames.shape[0]):
+            np.take(lut, frames[k], out=out[k])
     return out, 65535.0
 
 

@@ -74,7 +74,7 @@ def stage_main(name: str, run, inputs, outputs, smk=None, doc: str = "", argv=No
     smk : object, optional
         The ``snakemake`` object when run by snakemake's ``script:`` directive.
     """
-    stage_process_settings()        # first: zarr makes its codec pool on first use
+    stage_process_settings()        # first, before any store is opened (zarr sizes its codec pool)
     if smk is not None:
         ins, outs, params, logfile = _from_snakemake(smk, inputs, outputs)
     else:
