@@ -1009,3 +1009,24 @@ def test_light_that_changes_between_frames_is_not_taken_for_a_curve(gain):
     assert not resp["linearised"] and abs(resp["plateau_residual"] - (gain - 1) * 1.2) < 0.06, resp
     assert dec_mod.UNSTEADY_NOTE in d["quality"]["notes"]
     assert dec_mod.NONLINEAR_NOTE not in d["quality"]["notes"]
+
+
+def test_gamma_encoded_frames_of_a_turned_camera_or_without_inverses():
+    """sRGB frames of a camera turned by 90 degrees decode as the upright ones do, transposed
+    (the response is found on the transposed frames); without inverses there is no pattern +
+    inverse to check the response by: nothing is linearised and ``gamma`` is None."""
+    import slscan.decode as dec_mod
+    from slscan.decode import TURNED_NOTE
+    view = _view(PAPER, blur_px=0.0, seed=2)
+    frames = _srgb_encoded(view["frames"], 255)
+    upright = decode(frames, PAPER)
+    turned = decode(np.ascontiguousarray(frames.transpose(0, 2, 1)), PAPER)
+    assert turned["quality"]["response"]["linearised"]
+    assert {TURNED_NOTE, dec_mod.NONLINEAR_NOTE} <= set(turned["quality"]["notes"])
+    for k in ("col_index", "white", "contrast", "col_coord"):
+        np.testing.assert_array_equal(turned[k], upright[k].T, err_msg=k)
+    pset = make_pattern_set(inverses=False)
+    plain = render_views(pset, H, W, noise_dn=1.5, blur_px=0.0, seed=2)
+    d = decode(_srgb_encoded(plain["frames"], 255), pset)
+    assert d["quality"]["response"]["gamma"] is None and not d["quality"]["response"]["linearised"]
+    assert dec_mod.NONLINEAR_NOTE not in d["quality"]["notes"]
