@@ -941,9 +941,9 @@ def test_light_bounced_off_the_part_is_told_from_the_patterns(tmp_path):
 
 def _srgb_encoded(frames, top):
     """The frames as a camera or renderer that writes sRGB-encoded levels gives them."""
-    lin = np.arange(top + 1) / top
-    enc = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
-    return np.rint(top * enc).astype(frames.dtype)[frames]
+    from slscan.sim.sensor import srgb_encode
+    lin = np.arange(top + 1, dtype=np.float32) / top
+    return np.rint(top * srgb_encode(lin)).astype(frames.dtype)[frames]
 
 
 @pytest.mark.parametrize("dtype, top", [(np.uint8, 255), (np.uint16, 4095)])

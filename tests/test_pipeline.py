@@ -422,6 +422,7 @@ def test_frames_of_an_srgb_camera_measure_the_part(tiny_archive, tmp_path):
 
     from slscan.calibfile import write_calibration_file
     from slscan.decode import NONLINEAR_NOTE
+    from slscan.sim.sensor import srgb_encode
 
     t = zarr.open_group(str(tiny_archive) + ".truth/truth.zarr", mode="r").attrs
     archive = tmp_path / "srgb"
@@ -430,8 +431,7 @@ def test_frames_of_an_srgb_camera_measure_the_part(tiny_archive, tmp_path):
     write_calibration_file(archive / "calib" / "calibration.yml",
                            {k: np.asarray(t[k], float) for k in ("K1", "D1", "K2", "D2", "R", "T")}
                            | {"image_size": t["image_size"]})
-    x = np.arange(256) / 255
-    lut = np.rint(255 * np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)).astype(np.uint8)
+    lut = np.rint(255 * srgb_encode(np.arange(256, dtype=np.float32) / 255)).astype(np.uint8)
     for src in sorted((tiny_archive / "poses").rglob("*.png")):
         dst = archive / src.relative_to(tiny_archive)
         dst.parent.mkdir(parents=True, exist_ok=True)

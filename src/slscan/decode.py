@@ -553,8 +553,14 @@ def _response(frames: np.ndarray, plan: "_Plan", sat: float, p: dict) -> dict:
     fp, fi, fw, fb = flat.astype(np.float64)
     plateau = float(np.sum(fp + fi - fw - fb) / np.sum(fw - fb))
 
+    def sums(g):
+        """Per pixel: P + I - W - B and W - B, linearised with exponent ``g``."""
+        lp, li, lw, lb = (v ** g for v in (vp, vi, vw, vb))
+        return lp + li - lw - lb, lw - lb
+
     def residual(g):
-        return float(np.sum(vp ** g + vi ** g - vw ** g - vb ** g) / np.sum(vw ** g - vb ** g))
+        num, den = sums(g)
+        return float(np.sum(num) / np.sum(den))
 
     found = {**none, "linear_residual": residual(1.0), "plateau_residual": plateau,
              "pixels": int(vals.shape[1])}
@@ -568,8 +574,8 @@ def _response(frames: np.ndarray, plan: "_Plan", sat: float, p: dict) -> dict:
     # how well a power law fits: the residual left in each quarter of the white levels
     # (a power law leaves ~0.002; an S-shaped tone curve, as some renderers' film-like views
     # write, +-0.05)
-    lin = [v ** gamma for v in (vp, vi, vw, vb)]
-    r = (lin[0] + lin[1] - lin[2] - lin[3]) / np.maximum(lin[2] - lin[3], 1e-9)
+    num, den = sums(gamma)
+    r = num / np.maximum(den, 1e-9)
     quarter = np.minimum((np.argsort(np.argsort(vw)) * 4) // vw.size, 3)
     by_level = [float(r[quarter == q].mean()) for q in range(4)]
     return {**found, "gamma": gamma, "residual_by_level": by_level,
@@ -581,13 +587,11 @@ def _linearise(frames: np.ndarray, gamma: float, sat: float) -> tuple:
     top = 255 if frames.dtype == np.uint8 else 65535
     v = np.arange(top + 1, dtype=np.float64)
     lut = np.rint(65535.0 * np.minimum(v / sat, 1.0) ** gamma).astype(np.uint16)
-    if frames.dtype == np.uint8:
-        out = np.empty(frames.shape, np.uint16)
-        for k in range(frames.shape[0]):
+    out = np.empty(frames.shape, np.uint16)
+    for k in range(frames.shape[0]):     # per frame: np.take copies its indices as intp
+        if frames.dtype == np.uint8:
             cv2.LUT(frames[k], lut, dst=out[k])
-    else:                                        # per frame: np.take copies its indices
-        out = np.empty(frames.shape, np.uint16)
-        for k in range(frames.shape[0]):
+        else:
             np.take(lut, frames[k], out=out[k])
     return out, 65535.0
 

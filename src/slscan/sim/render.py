@@ -268,7 +268,7 @@ def render_camera(scene, geom: dict, pset: PatternSet, profiles: dict, scene_spe
                                     scene_spec).reshape(rad.shape)
         rng = np.random.default_rng(tuple(rng_key) + (bi,))
         frames[:, y0:y1] = expose(rad, rng, scene_spec["noise"], scene_spec["bit_depth"],
-                                  scene_spec.get("encoding", "linear"))
+                                  scene_spec["encoding"])
     return frames, truth
 
 
