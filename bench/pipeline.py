@@ -64,7 +64,7 @@ numpy asks for transparent huge pages for large arrays, and on the bench's virtu
 those come from the free 2 MB blocks the host has taken back (now not asked for; the decode
 stage of one pose, run alone: system CPU ~1.2 -> ~0.65 s, wall ~2.1 -> ~1.6 s). Then:
 calibrate wrote the rect -> raw lookup maps (170 MB raw, once per archive, most of a lone
-pose's calibrate stage after its check; now rectify rebuilds them from the matrices, ~20 ms
+pose's calibrate stage after its check; now rectify rebuilds them from the matrices, ~45-90 ms
 a camera, the same bytes); every array's attributes were a second write of its zarr.json
 (~5 ms an array, in each stage's serial start; now set at creation); a lone pose's decode
 ran its two cameras side by side, each first touching its own ~0.5 GB (now one after the
@@ -92,7 +92,9 @@ leaves ~60 % of a 256-row band dark (now over the columns from a band's first to
 pixel with data, slscan.spans, the same bytes: one paper-size camera's decode ~1.15-1.44 ->
 ~1.0 CPU s). Then: a lone pose decoded its cameras one after the other, so each camera's frame
 read and map write left a core idle (now side by side, a task each: the decode stage of one
-pose 2.75 -> 2.45 s, 8 paired runs; peak ~0.86 -> ~1.1 GB).
+pose 2.75 -> 2.45 s, 8 paired runs; peak ~0.86 -> ~1.1 GB). Then: the calibrate stage built its
+two cameras' rect -> raw maps one after the other, on the one OpenCV thread of a stage's
+process, in its serial start (now side by side: ~0.08 -> ~0.045 s, the same bytes).
 
 Usage: python bench/pipeline.py [--poses 1 2 4 8] [--width 3856 --height 2764] [--repeat 3]
 Writes bench/out/pipeline.json.

@@ -16,6 +16,8 @@ positions, which is exact and multithreaded).
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import cv2
 import numpy as np
 
@@ -147,7 +149,11 @@ def rectify_maps(calib: dict) -> tuple:
         For rectified pixel (y, x), the raw pixel to read (pixel centres at integers).
     """
     rect = calib if all(k in calib for k in _RECT_KEYS) else {**calib, **rectification(calib)}
-    return camera_maps(rect, "left") + camera_maps(rect, "right")
+    # side by side: a stage's process gives OpenCV one thread (slscan.parallel), and a
+    # paper-size camera's maps take ~90 ms on it, in the calibrate stage's serial start
+    with ThreadPoolExecutor(2) as pool:
+        left, right = pool.map(camera_maps, (rect, rect), ("left", "right"))
+    return left + right
 
 
 def camera_maps(calib: dict, camera: str) -> tuple:
@@ -165,7 +171,8 @@ def camera_maps(calib: dict, camera: str) -> tuple:
     map_x, map_y : (H, W) float32, raw px
         For rectified pixel (y, x), the raw pixel to read (pixel centres at integers).
         ``cv2.initUndistortRectifyMap`` of the same matrices gives the same bytes, so a
-        stage rebuilds them (~20 ms a paper-size camera) rather than storing 85 MB.
+        stage rebuilds them (~90 ms a paper-size camera on one thread) rather than storing
+        85 MB.
     """
     if camera not in ("left", "right"):
         raise ValueError(f"camera must be 'left' or 'right', got {camera!r}")
