@@ -824,6 +824,32 @@ def test_both_boundary_bits_may_be_unsure_on_narrow_blurred_stripes():
                           decode(wide["frames"], PAPER, both_edges_unsure=False)["reason"])
 
 
+def test_wide_steps_are_fitted_to_the_pixels_beside_the_pair(monkeypatch):
+    """Stripes of ~11 camera px blurred by 2.5 px (a defocused projector, or a camera that
+    resolves a projector pixel into several): each boundary's ramp reaches the pixels
+    beside the two it falls between, and fitting all four places it ~20 % better than two
+    (measured: x 0.0265 -> 0.0207, y 0.0297 -> 0.0250 projector px RMS), unbiased. Sharp
+    steps keep their two-pixel (or area-coverage) position: the unblurred view decodes to
+    the same bytes either way."""
+    import slscan._decode_edges as edges_mod
+    view = _view(PAPER, u_range=(100, 300), v_range=(100, 250), blur_px=2.5, seed=2)
+    four = decode(view["frames"], PAPER)
+    sharp = _view(PAPER, u_range=(100, 300), v_range=(100, 250), blur_px=0.0, seed=2)
+    sharp_four = decode(sharp["frames"], PAPER)
+    monkeypatch.setattr(edges_mod, "WIDE_STEP_SLOPE", 0.0)        # two pixels only
+    two = decode(view["frames"], PAPER)
+    sc4, sc2 = _scores(view, four, PAPER), _scores(view, two, PAPER)
+    for ax, key in (("x", "col_coord"), ("y", "row_coord")):
+        assert sc4[ax]["rms"] <= 0.9 * sc2[ax]["rms"], (sc4, sc2)
+        assert sc4[ax]["coord_fraction"] >= sc2[ax]["coord_fraction"] - 0.001
+        seen = view["lit"] & ~view["saturated"] & np.isfinite(four[key])
+        assert abs(np.mean((four[key] - view["u" if ax == "x" else "v"])[seen])) < 0.003
+    assert sc4["x"]["rms"] < 0.024 and sc4["y"]["rms"] < 0.0275, sc4
+    sharp_two = decode(sharp["frames"], PAPER)
+    for key in ("col_coord", "row_coord"):
+        assert np.array_equal(sharp_four[key], sharp_two[key], equal_nan=True)
+
+
 def test_noise_model_follows_the_level():
     """sigma**2 = a + b * level is recovered from residuals of that noise."""
     from slscan.decode import _fit_noise

@@ -75,7 +75,8 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
         close to an erf (~ tanh), and atanh makes it nearly straight between the two pixels.
         With ``signal_noise``, a step sharper than a pixel (one of the two pixels already
         on its plateau) is instead placed from the other pixel's area coverage
-        (:func:`_sharp_steps`).
+        (:func:`_sharp_steps`), and a wide one is fitted to the pixels beside the two as
+        well (:func:`_wide_steps`).
     signal_noise : callable ``(line, pos) -> float32``, optional
         Noise sigma of ``signal`` at the pixels: tells a plateau from a slope, and a
         stripe's bend from what the crossings' noise alone would make (``max_bend``).
@@ -202,11 +203,14 @@ def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linea
                                          signal, pair_noise, plateau_sigmas)
         # A blurred step is close to an erf (~ tanh); atanh makes it close to a straight
         # line, so that the linear interpolation's bias towards the midpoint of the two
-        # pixels drops (by ~3.5x for blur sigma 0.5-3 px).
+        # pixels drops (by ~3.5x for blur sigma 0.5-3 px). A step wide enough to reach the
+        # pixels beside the pair is fitted to them too.
+        frac_wide = _wide_steps(s, li, pi, bit, f0, f1, single, sl, sr, signal)
         f0 = np.arctanh(np.clip(f0, -0.999, 0.999))
         f1 = np.arctanh(np.clip(f1, -0.999, 0.999))
     frac = np.clip(f0 / np.where(f0 == f1, -1.0, f0 - f1), 0.0, 1.0)
     if sharp is not None:
+        frac = np.where(np.isnan(frac_wide), frac, frac_wide)
         frac[sharp] = frac_sharp[sharp]
     if k_count and not first.all():
         # the boundaries between one pair of pixels lie in the order of the stripes: noise may
@@ -278,6 +282,67 @@ def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linea
                                               max_extrapolation_reach,
                                               min_extrapolation_stripe_px, x_noise, offset)
     return coord, counts
+
+
+# A step whose atanh slope between its two pixels is below this (per px) spans more than
+# ~3.7 px from 10 to 90 % (tanh: 2 atanh(0.8) / slope): the pixels beyond the pair lie on
+# its slope too, and the crossing is fitted to four (see :func:`_wide_steps`). Steeper,
+# they lie on the plateaus, where atanh carries no position and only noise.
+WIDE_STEP_SLOPE = 0.6
+
+
+def _wide_steps(s, li, pi, bit, f0, f1, single, sl, sr, signal) -> np.ndarray:
+    """Position (0..1 from pixel ``pi``) of the crossings of wide steps, from four pixels.
+
+    Two pixels fix a straight line on atanh of the signal exactly, and pass all their noise
+    on; on a step wider than :data:`WIDE_STEP_SLOPE` implies (a defocused projector, a
+    camera that resolves projector pixels into several of its own), the pixels ``pi - 1``
+    and ``pi + 2`` beside the pair lie on the same slope and add to it. They are used where
+    they carry the pair's stripes (``sl``, ``sr``; ``single``: the pair's only boundary).
+    Weighted least squares on atanh, each pixel weighed by ``(1 - t**2)**2`` for ``t`` the
+    two-pixel step's value there (atanh stretches a pixel's noise by ``1 / (1 - t**2)``):
+    the weights come from the fitted step, not from the noisy samples, so that a noisy
+    plateau pixel is not taken for a slope. Four pixels, not more: farther out, the finest
+    bits' signal turns towards the next boundary (measured on a blurred simulated view: the
+    row code's crossings moved by 0.01 px with six).
+
+    Returns
+    -------
+    frac : (k,) float64
+        NaN where the step is not wide or has no pixel beside the pair (the caller keeps
+        its two-pixel position).
+    """
+    frac = np.full(li.size, np.nan)
+    g0 = np.arctanh(np.clip(f0, -0.999, 0.999))
+    g1 = np.arctanh(np.clip(f1, -0.999, 0.999))
+    slope = g1 - g0
+    k = np.flatnonzero(single & (np.abs(slope) < WIDE_STEP_SLOPE))
+    if k.size == 0:
+        return frac
+    n = s.shape[1]
+    li, pi, bit, slope = li[k], pi[k], bit[k], slope[k]
+    x_pair = np.clip(-g0[k] / np.where(slope == 0, 1.0, slope), 0.0, 1.0)
+    samples = [(0.0, g0[k], True), (1.0, g1[k], True)]
+    beside = np.zeros(k.size, bool)
+    for x, q, stripe in ((-1.0, pi - 1, sl[k]), (2.0, pi + 2, sr[k])):
+        inside = (q >= 0) & (q <= n - 1)
+        q = np.clip(q, 0, n - 1)
+        f = signal(li, q, bit).astype(np.float64)
+        use = inside & (_gather(s, li, q) == stripe) & np.isfinite(f)
+        beside |= use
+        samples.append((x, np.arctanh(np.clip(np.where(use, f, 0.0), -0.999, 0.999)), use))
+    sw = swx = swg = swxx = swxg = 0.0
+    for x, g, use in samples:
+        t = np.tanh(slope * (x - x_pair))
+        w = np.where(use, (1.0 - t * t) ** 2, 0.0)
+        sw, swx, swg = sw + w, swx + w * x, swg + w * g
+        swxx, swxg = swxx + w * x * x, swxg + w * x * g
+    with np.errstate(divide="ignore", invalid="ignore"):
+        b = (sw * swxg - swx * swg) / (sw * swxx - swx * swx)
+        x_fit = (b * swx - swg) / (b * sw)                 # the zero of g = a + b x
+    ok = beside & np.isfinite(x_fit) & (np.sign(b) == np.sign(slope))
+    frac[k[ok]] = np.clip(x_fit[ok], 0.0, 1.0)
+    return frac
 
 
 def _broken_runs(s, li, pi, seg_ok, nxt) -> np.ndarray:

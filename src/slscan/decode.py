@@ -11,7 +11,9 @@ stripes differ by one, the Gray bit that changes there is the lowest set bit of 
 stripe index; its signal ``(P - I) / (W - B)`` (albedo and ambient free) crosses zero at the
 boundary, located by linear interpolation of ``atanh`` of the signal between the two pixels
 (a blurred step is close to an erf ~ tanh, so this removes most of the interpolation bias;
-``linearize_edges=False`` gives the plain linear crossing). A step sharper than a pixel (a
+``linearize_edges=False`` gives the plain linear crossing); a step wide enough to reach the
+pixels beside the pair is fitted to those two as well (weighted least squares on atanh,
+:func:`slscan._decode_edges._wide_steps`). A step sharper than a pixel (a
 focused projector: the pixel beyond one of the two already reads as much, within
 ``n_sigma`` of the noise) leaves only the other pixel mixed, and is placed from that pixel's
 area coverage instead (on synthetic views without blur 0.11 -> 0.026 projector px RMS;
