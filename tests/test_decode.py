@@ -824,6 +824,30 @@ def test_both_boundary_bits_may_be_unsure_on_narrow_blurred_stripes():
                           decode(wide["frames"], PAPER, both_edges_unsure=False)["reason"])
 
 
+def test_a_wide_step_fit_gives_back_an_exact_step_and_falls_back_without_neighbours():
+    """On an exact tanh step the four-pixel fit returns its zero; without a usable pixel
+    beside the pair (NaN, another stripe), or on a steep step, it leaves the crossing to
+    the two-pixel rule (NaN)."""
+    from slscan._decode_edges import _wide_steps
+    pos = np.arange(8.0)
+
+    def crossing(slope, s_row, nan_beside=False):
+        def signal(li, q, bit):
+            f = np.tanh(slope * (q - 3.3))
+            return np.where((q == 3) | (q == 4) | (not nan_beside), f, np.nan)
+        s = np.array([s_row], np.int16)
+        f0, f1 = np.tanh(slope * (pos[[3, 4]] - 3.3))
+        one = np.zeros(1, np.intp)
+        return _wide_steps(s, one, one + 3, one, np.array([f0]), np.array([f1]), np.ones(1, bool),
+                           np.array([3]), np.array([4]), signal)[0]
+    stripes = [3, 3, 3, 3, 4, 4, 4, 4]
+    assert crossing(0.3, stripes) == pytest.approx(0.3, abs=1e-9)
+    assert crossing(-0.3, stripes) == pytest.approx(0.3, abs=1e-9)      # a falling step
+    assert np.isnan(crossing(0.3, stripes, nan_beside=True))
+    assert np.isnan(crossing(0.3, [3, 3, 2, 3, 4, 5, 4, 4]))          # neighbours of other stripes
+    assert np.isnan(crossing(0.8, stripes))                             # steep: two pixels
+
+
 def test_wide_steps_are_fitted_to_the_pixels_beside_the_pair(monkeypatch):
     """Stripes of ~11 camera px blurred by 2.5 px (a defocused projector, or a camera that
     resolves a projector pixel into several): each boundary's ramp reaches the pixels

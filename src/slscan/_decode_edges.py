@@ -191,7 +191,7 @@ def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linea
     # f0 and f1 have opposite signs by construction (bit ``bit`` is the only one that differs
     # between stripes lo and lo + 1, and it keeps its value over the stripes beyond): the zero
     # crossing of the linear interpolant.
-    sharp = x_noise = pair_noise = None
+    sharp = frac_wide = x_noise = pair_noise = None
     if signal_noise is not None and (linearize or max_bend > 0 or extrapolate):
         pair_noise = signal_noise(li, pi).astype(np.float64)
     if pair_noise is not None and (max_bend > 0 or extrapolate):
@@ -209,8 +209,11 @@ def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linea
         f0 = np.arctanh(np.clip(f0, -0.999, 0.999))
         f1 = np.arctanh(np.clip(f1, -0.999, 0.999))
     frac = np.clip(f0 / np.where(f0 == f1, -1.0, f0 - f1), 0.0, 1.0)
-    if sharp is not None:
+    if frac_wide is not None:
+        # x_noise stays the pair's: a wide step's fitted crossing is less noisy, so the
+        # bend, depth-edge and extrapolation tests that read it err on the cautious side
         frac = np.where(np.isnan(frac_wide), frac, frac_wide)
+    if sharp is not None:
         frac[sharp] = frac_sharp[sharp]
     if k_count and not first.all():
         # the boundaries between one pair of pixels lie in the order of the stripes: noise may
@@ -301,16 +304,18 @@ def _wide_steps(s, li, pi, bit, f0, f1, single, sl, sr, signal) -> np.ndarray:
     they carry the pair's stripes (``sl``, ``sr``; ``single``: the pair's only boundary).
     Weighted least squares on atanh, each pixel weighed by ``(1 - t**2)**2`` for ``t`` the
     two-pixel step's value there (atanh stretches a pixel's noise by ``1 / (1 - t**2)``):
-    the weights come from the fitted step, not from the noisy samples, so that a noisy
-    plateau pixel is not taken for a slope. Four pixels, not more: farther out, the finest
-    bits' signal turns towards the next boundary (measured on a blurred simulated view: the
-    row code's crossings moved by 0.01 px with six).
+    the outer pixels' weights come from the two-pixel step, not from their own noisy
+    samples, so that a noisy plateau pixel is not taken for a slope. Up to four pixels (three
+    at a line's end or where a neighbour carries another stripe), not more: farther out, the
+    finest bits' signal turns towards the next boundary (on a blurred simulated view, six
+    moved the row code's mean error from +0.003 to +0.012 projector px).
 
     Returns
     -------
     frac : (k,) float64
-        NaN where the step is not wide or has no pixel beside the pair (the caller keeps
-        its two-pixel position).
+        NaN where the step is not wide, the pair holds more than this boundary, no pixel
+        beside the pair qualifies, or the fit is not finite or turns the slope's sign (the
+        caller keeps its two-pixel position).
     """
     frac = np.full(li.size, np.nan)
     g0 = np.arctanh(np.clip(f0, -0.999, 0.999))
@@ -327,8 +332,10 @@ def _wide_steps(s, li, pi, bit, f0, f1, single, sl, sr, signal) -> np.ndarray:
     for x, q, stripe in ((-1.0, pi - 1, sl[k]), (2.0, pi + 2, sr[k])):
         inside = (q >= 0) & (q <= n - 1)
         q = np.clip(q, 0, n - 1)
-        f = signal(li, q, bit).astype(np.float64)
-        use = inside & (_gather(s, li, q) == stripe) & np.isfinite(f)
+        on = np.flatnonzero(inside & (_gather(s, li, q) == stripe))
+        f = np.full(k.size, np.nan)
+        f[on] = signal(li[on], q[on], bit[on])
+        use = np.isfinite(f)
         beside |= use
         samples.append((x, np.arctanh(np.clip(np.where(use, f, 0.0), -0.999, 0.999)), use))
     sw = swx = swg = swxx = swxg = 0.0

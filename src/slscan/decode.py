@@ -10,10 +10,10 @@ Beyond the paper, the continuous projector coordinate (``col_coord`` u, ``row_co
 stripes differ by one, the Gray bit that changes there is the lowest set bit of the upper
 stripe index; its signal ``(P - I) / (W - B)`` (albedo and ambient free) crosses zero at the
 boundary, located by linear interpolation of ``atanh`` of the signal between the two pixels
-(a blurred step is close to an erf ~ tanh, so this removes most of the interpolation bias;
-``linearize_edges=False`` gives the plain linear crossing); a step wide enough to reach the
-pixels beside the pair is fitted to those two as well (weighted least squares on atanh,
-:func:`slscan._decode_edges._wide_steps`). A step sharper than a pixel (a
+(a blurred step is close to an erf ~ tanh, so this removes most of the interpolation bias,
+and a step wide enough to reach the pixels beside the pair is fitted to those as well:
+weighted least squares on atanh, :func:`slscan._decode_edges._wide_steps`;
+``linearize_edges=False`` gives the plain linear crossing of the two). A step sharper than a pixel (a
 focused projector: the pixel beyond one of the two already reads as much, within
 ``n_sigma`` of the noise) leaves only the other pixel mixed, and is placed from that pixel's
 area coverage instead (on synthetic views without blur 0.11 -> 0.026 projector px RMS;
