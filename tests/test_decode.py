@@ -836,10 +836,11 @@ def test_a_wide_step_fit_gives_back_an_exact_step_and_falls_back_without_neighbo
             f = np.tanh(slope * (q - 3.3))
             return np.where((q == 3) | (q == 4) | (not nan_beside), f, np.nan)
         s = np.array([s_row], np.int16)
-        f0, f1 = np.tanh(slope * (pos[[3, 4]] - 3.3))
+        g0, g1 = np.arctanh(np.tanh(slope * (pos[[3, 4]] - 3.3)))
         one = np.zeros(1, np.intp)
-        return _wide_steps(s, one, one + 3, one, np.array([f0]), np.array([f1]), np.ones(1, bool),
-                           np.array([3]), np.array([4]), signal)[0]
+        x_pair = np.array([g0 / (g0 - g1)])              # the two-pixel zero
+        return _wide_steps(s, one, one + 3, one, np.array([g0]), np.array([g1]), x_pair,
+                           np.ones(1, bool), np.array([3]), np.array([4]), signal)[0]
     stripes = [3, 3, 3, 3, 4, 4, 4, 4]
     assert crossing(0.3, stripes) == pytest.approx(0.3, abs=1e-9)
     assert crossing(-0.3, stripes) == pytest.approx(0.3, abs=1e-9)      # a falling step

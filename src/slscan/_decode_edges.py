@@ -191,7 +191,7 @@ def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linea
     # f0 and f1 have opposite signs by construction (bit ``bit`` is the only one that differs
     # between stripes lo and lo + 1, and it keeps its value over the stripes beyond): the zero
     # crossing of the linear interpolant.
-    sharp = frac_wide = x_noise = pair_noise = None
+    sharp = x_noise = pair_noise = None
     if signal_noise is not None and (linearize or max_bend > 0 or extrapolate):
         pair_noise = signal_noise(li, pi).astype(np.float64)
     if pair_noise is not None and (max_bend > 0 or extrapolate):
@@ -204,16 +204,15 @@ def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linea
         # A blurred step is close to an erf (~ tanh); atanh makes it close to a straight
         # line, so that the linear interpolation's bias towards the midpoint of the two
         # pixels drops (by ~3.5x for blur sigma 0.5-3 px). A step wide enough to reach the
-        # pixels beside the pair is fitted to them too.
-        frac_wide = _wide_steps(s, li, pi, bit, f0, f1, single, sl, sr, signal)
+        # pixels beside the pair is fitted to them too (below).
         f0 = np.arctanh(np.clip(f0, -0.999, 0.999))
         f1 = np.arctanh(np.clip(f1, -0.999, 0.999))
     frac = np.clip(f0 / np.where(f0 == f1, -1.0, f0 - f1), 0.0, 1.0)
-    if frac_wide is not None:
+    if sharp is not None:
         # x_noise stays the pair's: a wide step's fitted crossing is less noisy, so the
         # bend, depth-edge and extrapolation tests that read it err on the cautious side
-        frac = np.where(np.isnan(frac_wide), frac, frac_wide)
-    if sharp is not None:
+        wide = _wide_steps(s, li, pi, bit, f0, f1, frac, single, sl, sr, signal)
+        frac = np.where(np.isnan(wide), frac, wide)
         frac[sharp] = frac_sharp[sharp]
     if k_count and not first.all():
         # the boundaries between one pair of pixels lie in the order of the stripes: noise may
@@ -294,8 +293,11 @@ def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linea
 WIDE_STEP_SLOPE = 0.6
 
 
-def _wide_steps(s, li, pi, bit, f0, f1, single, sl, sr, signal) -> np.ndarray:
+def _wide_steps(s, li, pi, bit, g0, g1, x_pair, single, sl, sr, signal) -> np.ndarray:
     """Position (0..1 from pixel ``pi``) of the crossings of wide steps, from four pixels.
+
+    ``g0``, ``g1`` are atanh of the pair's signals, ``x_pair`` the zeros of the lines
+    through them (the two-pixel positions).
 
     Two pixels fix a straight line on atanh of the signal exactly, and pass all their noise
     on; on a step wider than :data:`WIDE_STEP_SLOPE` implies (a defocused projector, a
@@ -318,15 +320,12 @@ def _wide_steps(s, li, pi, bit, f0, f1, single, sl, sr, signal) -> np.ndarray:
         caller keeps its two-pixel position).
     """
     frac = np.full(li.size, np.nan)
-    g0 = np.arctanh(np.clip(f0, -0.999, 0.999))
-    g1 = np.arctanh(np.clip(f1, -0.999, 0.999))
     slope = g1 - g0
     k = np.flatnonzero(single & (np.abs(slope) < WIDE_STEP_SLOPE))
     if k.size == 0:
         return frac
     n = s.shape[1]
-    li, pi, bit, slope = li[k], pi[k], bit[k], slope[k]
-    x_pair = np.clip(-g0[k] / np.where(slope == 0, 1.0, slope), 0.0, 1.0)
+    li, pi, bit, slope, x_pair = li[k], pi[k], bit[k], slope[k], x_pair[k]
     samples = [(0.0, g0[k], True), (1.0, g1[k], True)]
     beside = np.zeros(k.size, bool)
     for x, q, stripe in ((-1.0, pi - 1, sl[k]), (2.0, pi + 2, sr[k])):
