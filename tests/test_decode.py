@@ -296,6 +296,26 @@ def test_the_stage_says_each_decoding_note_once():
     assert decode_notes(summaries) == ["no row code: ...", "no white frame: ...", "x: ..."]
 
 
+def test_the_stage_says_the_worst_locking_of_the_archive_once():
+    """The pose, camera and code whose boundaries lock the most, over LOCKED_PX; None (no
+    line) where all are below, where a camera failed or too few boundaries gave no figure."""
+    from slscan.steps.decode import LOCKED_PX, UNMIXED_SHARE, locking_note, worst_locking
+
+    def cam(x, y, unmixed=1.0):
+        return {"quality": {ax: {"boundary_locking_px": q, "unmixed_boundary_share": unmixed}
+                            for ax, q in (("x", x), ("y", y))}}
+    # locked by the geometry (a few phases), not the pixels: every boundary has a mixed pixel
+    calm = [{"pose": "p0", "left": cam(0.01, None), "right": {"failed": True, "quality": None}},
+            {"pose": "p3", "left": cam(0.3, 0.3, UNMIXED_SHARE), "right": cam(0.3, 0.3, 0.0)}]
+    assert worst_locking(calm) is None and locking_note(calm) is None
+    summaries = calm + [{"pose": "p1", "left": cam(0.02, 0.27), "right": cam(0.12, 0.05)},
+                        {"pose": "p2", "left": cam(LOCKED_PX, 0.01), "right": cam(0.2, 0.0)}]
+    assert worst_locking(summaries) == {"px": 0.27, "pose": "p1", "camera": "left", "code": "row",
+                                        "n_poses": 2}
+    assert "pose p1, left camera, row code: 0.27 px" in locking_note(summaries)
+    assert "2 of 4 poses" in locking_note(summaries)
+
+
 def test_uint16_frames_match_uint8():
     view = _view(PAPER, dtype=np.uint16)
     d = decode(view["frames"], PAPER)
@@ -958,6 +978,7 @@ def test_the_span_worked_on_keeps_what_a_crossing_reads_beside_it():
           "max_extrapolation_reach": None, "min_extrapolation_stripe_px": 0.0, "max_bend": 0.0}
     got, counts = line_coords(s, edges, trans, mirrored, **kw)
     whole, whole_counts = _span_coords(s, 0, edges, trans, mirrored, **kw)
+    assert np.array_equal(counts.pop("phase_hist"), whole_counts.pop("phase_hist"))
     assert counts == whole_counts and counts["crossings_rejected"] == 2
     assert got.tobytes() == whole.tobytes()
 
@@ -1081,3 +1102,40 @@ def test_gamma_encoded_frames_of_a_turned_camera_or_without_inverses():
     d = decode(_srgb_encoded(plain["frames"], 255), pset)
     assert d["quality"]["response"]["gamma"] is None and not d["quality"]["response"]["linearised"]
     assert dec_mod.NONLINEAR_NOTE not in d["quality"]["notes"]
+
+
+def test_boundary_locking_reads_even_positions_as_none_and_one_position_as_a_pixel():
+    """Evenly spread sub-pixel positions lock by the bins' width only; all at the midpoint
+    (no mixed pixel anywhere) by a pixel's uniform spread, 1 / sqrt(12); three levels by
+    less; crossings not located (NaN) count nowhere."""
+    from slscan._decode_edges import PHASE_BINS, boundary_locking, phase_histogram
+    even = np.random.default_rng(0).uniform(0, 1, 200_000)
+    assert boundary_locking(phase_histogram(even)) < 0.008
+    mid = phase_histogram(np.full(5000, 0.5))
+    assert boundary_locking(mid) == pytest.approx(1 / np.sqrt(12), abs=0.001)   # bin centre 0.51
+    three = phase_histogram(np.repeat([0.0, 0.5, 1.0], [1000, 2000, 1000]))
+    assert 0.1 < boundary_locking(three) < 0.2
+    h = phase_histogram(np.array([0.0, 1.0, np.nan, 0.5]))
+    assert h.sum() == 3 and h[0] == 1 and h[PHASE_BINS - 1] == 1
+    assert np.isnan(boundary_locking(np.zeros(PHASE_BINS)))
+
+
+def test_frames_without_mixed_pixels_say_how_far_their_boundaries_lock():
+    """One ray a pixel and a sharp projector (an aliased rendering): every boundary falls
+    midway between two pixels that read dark and lit, and the coordinates are off by about
+    the locking (0.26 camera px) times the projector px a camera px spans, ~15x the error
+    of an area-sampled view, whose boundaries spread evenly (measured: locking x 0.273,
+    y 0.267 px, every boundary unmixed; coordinate RMS x 0.61, y 0.38 projector px, against
+    locking 0.014 / 0.016, no boundary unmixed, and RMS 0.043 / 0.031)."""
+    sharp = _view(PAPER, supersample=1, blur_px=0.0)
+    d = decode(sharp["frames"], PAPER)
+    sc = _scores(sharp, d, PAPER)
+    good = decode(_view(PAPER)["frames"], PAPER)["quality"]
+    per_px = {"x": (800.0 - 40.0) / W, "y": (450.0 - 30.0) / H}   # projector px a camera px
+    for ax in "xy":
+        lock = d["quality"][ax]["boundary_locking_px"]
+        assert lock > 0.2, d["quality"][ax]
+        assert 0.6 < sc[ax]["rms"] / (lock * per_px[ax]) < 1.4, (sc, lock)
+        assert good[ax]["boundary_locking_px"] < 0.03, good[ax]
+        assert d["quality"][ax]["unmixed_boundary_share"] > 0.95
+        assert good[ax]["unmixed_boundary_share"] < 0.05

@@ -122,7 +122,8 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
         located.
     counts : dict
         ``crossings`` located, ``crossings_rejected`` (amplitude test), ``interpolated`` and
-        ``extrapolated`` pixel counts.
+        ``extrapolated`` pixel counts, ``unmixed`` crossings (both pixels' signals at least
+        :data:`UNMIXED_LEVEL`) and ``phase_hist``, the crossings' :func:`phase_histogram`.
     """
     coord = np.full_like(s, np.nan, dtype=np.float32)   # full_like: keeps a transposed layout
     if int(max_jump) < 1:
@@ -132,8 +133,7 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
     # crossing's pair, so a margin of invalid pixels gives the same result as the whole lines.
     span = spans.column_span((s >= 0).any(axis=0), _SPAN_MARGIN)
     if span is None:
-        return coord, {"crossings": 0, "crossings_rejected": 0, "interpolated": 0,
-                       "extrapolated": 0}
+        return coord, _no_counts()
     c0, c1 = span
     at = (lambda f: None if f is None else (lambda li, pi, *a: f(li, pi + c0, *a)))
     part, counts = _span_coords(
@@ -151,6 +151,64 @@ def line_coords(s: np.ndarray, edges: np.ndarray, trans_bit: np.ndarray, signal,
 
 _SPAN_MARGIN = 3   # pixels: a crossing's tests read pi - 1 .. pi + 2
 
+PHASE_BINS = 50    # bins of a crossing's position between its two pixels (0.02 px each)
+
+
+# A boundary between two pixels whose signals (1 on a plateau) both read at least this has
+# no mixed pixel: neither is graded by where the boundary cuts it. Where a camera integrates
+# over its pixels, one of the two is mixed, reading 2 d for a boundary d px from its centre:
+# so ~20 % of boundaries pass at the sharpest, fewer where the edge is blurred (both pixels
+# on its slope); an image rendered with one ray a pixel passes all.
+UNMIXED_LEVEL = 0.8
+
+
+def _no_counts() -> dict:
+    return {"crossings": 0, "crossings_rejected": 0, "interpolated": 0, "extrapolated": 0,
+            "unmixed": 0, "phase_hist": np.zeros(PHASE_BINS, np.int64)}
+
+
+def phase_histogram(frac: np.ndarray) -> np.ndarray:
+    """Counts of the crossings' positions between their two pixels, 0..1 in
+    :data:`PHASE_BINS` bins (1 in the last; NaN, a crossing not located, in none), for
+    :func:`boundary_locking`.
+
+    Returns
+    -------
+    hist : (PHASE_BINS,) int64
+    """
+    frac = np.asarray(frac, np.float64)
+    b = np.clip(frac[np.isfinite(frac)] * PHASE_BINS, 0, PHASE_BINS - 1).astype(np.intp)
+    return np.bincount(b, minlength=PHASE_BINS).astype(np.int64)
+
+
+def boundary_locking(hist: np.ndarray) -> float:
+    """RMS (camera px) by which located boundaries lock to the pixel grid, from their
+    :func:`phase_histogram`.
+
+    Over many boundaries of a real scene, where a boundary falls between two pixels is
+    evenly spread (its sub-pixel phase has nothing to do with the pixel grid), so the
+    located positions should be too. Where they bunch (peak locking, as particle image
+    velocimetry calls it), each is off by about the difference between its position and
+    where the evenly spread ones of its rank lie (the histogram's cumulative share), and a
+    bunch of share ``m`` at one position holds boundaries spread over ``m`` px: ``m /
+    sqrt(12)`` px RMS about it. An image with no mixed pixel at a boundary (rendered with
+    one ray a pixel, or a projector far sharper than the camera resolves) puts every
+    boundary midway between its pixels: 1 / sqrt(12) = 0.29 px. Evenly spread positions
+    give ~0.006 px (the bins' own width, and 1 / sqrt(6 n) for n boundaries).
+
+    Returns
+    -------
+    rms : float
+        Camera px; NaN without crossings.
+    """
+    h = np.asarray(hist, np.float64)
+    if h.sum() <= 0:
+        return float("nan")
+    m = h / h.sum()
+    even = (np.arange(m.size) + 0.5) / m.size     # where evenly spread positions lie
+    rank = np.cumsum(m) - 0.5 * m                 # the bin's cumulative share at its middle
+    return float(np.sqrt(np.sum(m * (m ** 2 / 12.0 + (rank - even) ** 2))))
+
 
 def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linearize,
                  amplitude, signal_noise, plateau_sigmas, max_amplitude_change, max_jump,
@@ -163,8 +221,7 @@ def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linea
     coord = np.full(s.shape, np.nan, np.float32)
     li, pi = _steps(s, max_jump)                     # sorted by line, then position
     k_count = li.size
-    counts = {"crossings": int(k_count), "crossings_rejected": 0, "interpolated": 0,
-              "extrapolated": 0}
+    counts = {**_no_counts(), "crossings": int(k_count)}
     if k_count == 0:
         return coord, counts
     if amplitude is not None and max_amplitude_change is not None:
@@ -188,6 +245,8 @@ def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linea
     bit = trans_bit[lo]
     f0 = signal(li, pi, bit).astype(np.float64)
     f1 = signal(li, pi + 1, bit).astype(np.float64)
+    a0, a1 = np.abs(f0), np.abs(f1)
+    counts["unmixed"] = int(np.count_nonzero(np.minimum(a0, a1) >= UNMIXED_LEVEL))
     # f0 and f1 have opposite signs by construction (bit ``bit`` is the only one that differs
     # between stripes lo and lo + 1, and it keeps its value over the stripes beyond): the zero
     # crossing of the linear interpolant.
@@ -222,6 +281,7 @@ def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linea
         frac = frac[order]
         if x_noise is not None:
             x_noise = x_noise[order]
+    counts["phase_hist"] = phase_histogram(frac)
     xc = (pi + offset) + frac
     ec = lo + 1                                      # edge index: boundary of stripes lo, lo+1
     uc = edges[ec]

@@ -127,7 +127,7 @@ import cv2
 import numpy as np
 
 from . import reasons, spans
-from ._decode_edges import flat_index, line_coords, take_at, transition_bits
+from ._decode_edges import boundary_locking, flat_index, line_coords, take_at, transition_bits
 from .patterns import PatternSet, gray_decode, stripe_edges
 
 DEFAULTS = {
@@ -195,7 +195,11 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
 
     and ``quality``: dict with ``x`` and ``y`` (each: ``mode`` -- "inverse",
     "threshold (no inverses: lower quality)", "mixed (...)" or "none (no row code)" -- and
-    statistics), ``noise_dn`` and ``shadow_threshold_dn`` (one frame's noise and the shadow
+    statistics, among them ``boundary_locking_px``: how far the located stripe boundaries
+    lock to the pixel grid, :func:`slscan._decode_edges.boundary_locking`, None below
+    :data:`LOCKING_MIN_BOUNDARIES` boundaries, and ``unmixed_boundary_share``: the share of
+    boundaries neither of whose pixels is graded by it, both reading at least
+    :data:`slscan._decode_edges.UNMIXED_LEVEL`), ``noise_dn`` and ``shadow_threshold_dn`` (one frame's noise and the shadow
     threshold at ``noise_level_dn``, the median (W + B) / 2 of the pixels not in shadow, so
     that they compare between pattern sets), ``saturation_dn``, ``white``,
     ``black`` (where they came from), ``notes`` (what was missing and what was done),
@@ -1163,6 +1167,11 @@ def _coords_y(ctx: _Context, out):
     return coord, _run(one, chunks, ctx.p["threads"])
 
 
+# fewer located boundaries than this tell locking from chance too poorly (evenly spread
+# positions read ~0.01 px at 2000, from the histogram's own noise: 1 / sqrt(6 n))
+LOCKING_MIN_BOUNDARIES = 2000
+
+
 def _axis_quality(plan: _Plan, ax, r, counts, tol) -> dict:
     hist = cv2.calcHist([r], [0], None, [256], [0, 256]).ravel().astype(np.int64)
     lit = r.size - hist[reasons.SHADOW] - hist[reasons.SATURATED]
@@ -1175,6 +1184,9 @@ def _axis_quality(plan: _Plan, ax, r, counts, tol) -> dict:
         "extrapolated_fraction_of_valid": counts["extrapolated"] / max(n_valid, 1),
         "boundaries_located": counts["crossings"],
         "boundaries_rejected": counts["crossings_rejected"],
+        "boundary_locking_px": (boundary_locking(counts["phase_hist"])
+                                if counts["crossings"] >= LOCKING_MIN_BOUNDARIES else None),
+        "unmixed_boundary_share": counts["unmixed"] / max(counts["crossings"], 1),
         "neighbour_tol": int(tol),
         "reason_counts": {reasons.NAMES[int(c)]: int(hist[c]) for c in np.flatnonzero(hist)},
     }

@@ -39,6 +39,23 @@ def _uncertainty_paragraph(u: dict) -> str:
             f'{" (of " + esc(u["of"]) + ")" if u.get("of") else ""}.</p>')
 
 
+def _locking_depth(st, poses, worst) -> str:
+    """What the boundaries' locking (decode's ``locking`` attribute) makes in depth, at the
+    median depth of its pose: one px of disparity is ``Z**2 / (f b)`` mm there."""
+    if not worst or worst.get("pose") not in poses:
+        return ""
+    depth = st["triangulate"]["depth"][poses.index(worst["pose"])]
+    z = depth[np.isfinite(depth)]
+    baseline = st["calibrate"].attrs.get("baseline_mm")
+    if z.size == 0 or not baseline:
+        return ""
+    z_med = float(np.median(z))
+    f = float(st["calibrate"]["P1"][...][0, 0])
+    mm = worst["px"] * z_med ** 2 / (f * float(baseline))
+    return (f"; at pose {esc(worst['pose'])}'s median depth of {z_med:.0f} mm, "
+            f"{worst['px']:.2f} px of disparity is about <b>{mm:.2f} mm</b> of depth")
+
+
 def _calibration_section(cal, rect, out: Path) -> str:
     a = cal.attrs
     w, h = a["image_size"]
@@ -262,6 +279,10 @@ def build_report(stores: dict, archive, out_dir: Path, results_dir: Path) -> Pat
     exposure = st["decode"].attrs.get("exposure_note")
     if exposure:
         summary += f"<p class=bad>{esc(exposure[:1].upper() + exposure[1:])}.</p>"
+    locking = st["decode"].attrs.get("locking_note")
+    if locking:
+        summary += (f"<p class=bad>{esc(locking[:1].upper() + locking[1:])}"
+                    f"{_locking_depth(st, poses, st['decode'].attrs.get('locking'))}.</p>")
     summary += truth_note
     sections = [("summary", "Summary", summary)]
     sections.append(("calibration", "Calibration", _calibration_section(st["calibrate"], st["rectify"], out_dir)))

@@ -107,6 +107,56 @@ def exposure_note(summaries) -> str | None:
             "measure them")
 
 
+# Located stripe boundaries that lock to the pixel grid are said where both hold:
+# - decode's ``boundary_locking_px`` is over LOCKED_PX (camera px RMS). Evenly spread
+#   positions read ~0.01 px (the real statue 0.006-0.009, the paper-size simulation 0.009);
+#   but the T-joint's flat faces, whose boundaries repeat at a few phases, read up to 0.056
+#   however blurred (the phases are the geometry's there, not the pixels'). A sharp
+#   projector seen through 2 x 2 rays a pixel reads 0.12-0.13; one ray a pixel 0.27-0.29.
+# - and ``unmixed_boundary_share`` is over UNMIXED_SHARE: boundaries with neither pixel
+#   graded by it. A camera that integrates over its pixels leaves ~20 % at the sharpest;
+#   every simulated default and the real statue below 0.06 (mostly 0); the 2 x 2 rays 0.45,
+#   the one ray 1.0, one ray and a projector blur of 0.3 px 0.33 (locking 0.06 px, and
+#   four times the default's error).
+LOCKED_PX = 0.05
+UNMIXED_SHARE = 0.25
+AXIS_CODES = {"x": "column", "y": "row"}
+
+
+def worst_locking(summaries) -> dict | None:
+    """The pose, camera and code whose boundaries lock to the pixel grid the most, where
+    they lock by more than :data:`LOCKED_PX` with more than :data:`UNMIXED_SHARE` of them
+    unmixed (``px``, ``pose``, ``camera``, ``code``, and ``n_poses`` so); else None."""
+    locked = [(q.get("boundary_locking_px"), s["pose"], cam, ax)
+              for s in summaries for cam in CAMERAS for ax in AXIS_CODES
+              for q in [camera_quality(s, cam).get(ax) or {}]
+              if (q.get("boundary_locking_px") or 0.0) > LOCKED_PX
+              and (q.get("unmixed_boundary_share") or 0.0) > UNMIXED_SHARE]
+    if not locked:
+        return None
+    px, pose, cam, ax = max(locked)
+    return {"px": px, "pose": pose, "camera": cam, "code": AXIS_CODES[ax],
+            "n_poses": len({p for _, p, _, _ in locked})}
+
+
+def locking_note(summaries) -> str | None:
+    """One line for the archive where the located stripe boundaries lock to the pixel grid
+    (:func:`worst_locking`), else None."""
+    w = worst_locking(summaries)
+    if w is None:
+        return None
+    return (f"stripe boundaries lock to the pixel grid: their positions between two pixels "
+            f"bunch at a few places instead of spreading evenly (pose {w['pose']}, {w['camera']} "
+            f"camera, {w['code']} code: {w['px']:.2f} px RMS from even; {w['n_poses']} of "
+            f"{len(summaries)} poses so). The pixels at the boundaries read "
+            "only a few levels between dark and lit (an image rendered with one or a few rays a "
+            "pixel, or a projector far sharper than the camera resolves), so each boundary is "
+            "located to about that many px, not to the noise, and the points are off by about as "
+            "many px of disparity. The error is systematic: the local plane noise does not show "
+            "it. A camera that integrates over its pixels, or a slightly defocused projector, "
+            "would measure to the noise")
+
+
 def camera_tasks(n_poses: int, cores: int) -> tuple:
     """(items, threads): the decode tasks, ``(pose index, camera)`` each, and the threads
     inside each task.
@@ -155,12 +205,16 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         exposure = exposure_note(summaries)
         if exposure:
             log.warning("archive %s: %s", ing.attrs["archive"], exposure)
+        locking = locking_note(summaries)
+        if locking:
+            log.warning("archive %s: %s", ing.attrs["archive"], locking)
         failed = {}
         for s in summaries:
             for cam in CAMERAS:
                 if s[cam]["failed"]:
                     failed.setdefault(s["pose"], []).append(f"{cam} camera: {s[cam]['why']}")
         w.set_attrs(pose_summary=summaries, decode_notes=notes, exposure_note=exposure,
+                    locking_note=locking, locking=worst_locking(summaries),
                     failed_poses={p: "; ".join(v) for p, v in failed.items()})
         for pose, why in failed.items():
             log.warning("archive %s, pose %s failed: %s; the other poses go on",
