@@ -313,6 +313,9 @@ def test_the_stage_says_the_worst_locking_of_the_archive_once():
     assert worst_locking(summaries) == {"px": 0.27, "pose": "p1", "camera": "left", "code": "row",
                                         "n_poses": 2}
     assert "pose p1, left camera, row code: 0.27 px" in locking_note(summaries)
+    assert worst_locking(summaries, codes=("column",)) == {
+        "px": 0.2, "pose": "p2", "camera": "right", "code": "column", "n_poses": 2}
+    assert worst_locking(summaries[3:], codes=("row",)) is None       # p2: only its column code
     assert "2 of 4 poses" in locking_note(summaries)
 
 
@@ -1123,7 +1126,7 @@ def test_boundary_locking_reads_even_positions_as_none_and_one_position_as_a_pix
 def test_frames_without_mixed_pixels_say_how_far_their_boundaries_lock():
     """One ray a pixel and a sharp projector (an aliased rendering): every boundary falls
     midway between two pixels that read dark and lit, and the coordinates are off by about
-    the locking (0.26 camera px) times the projector px a camera px spans, ~15x the error
+    the locking (0.27 camera px) times the projector px a camera px spans, ~15x the error
     of an area-sampled view, whose boundaries spread evenly (measured: locking x 0.273,
     y 0.267 px, every boundary unmixed; coordinate RMS x 0.61, y 0.38 projector px, against
     locking 0.014 / 0.016, no boundary unmixed, and RMS 0.043 / 0.031)."""

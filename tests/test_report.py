@@ -77,8 +77,10 @@ def test_every_reason_has_its_own_colour_in_the_maps():
 
 
 def test_boundaries_locked_to_the_pixel_grid_are_said_in_mm_of_depth(tiny_archive, tiny_results, tmp_path):
-    """Where decode says the stripe boundaries lock to the pixel grid, the summary says it
-    and what that many px of disparity is in depth: Z**2 / (f b) at the pose's median Z."""
+    """Where decode says the stripe boundaries lock to the pixel grid, the summary says it,
+    and for the code matched along the baseline what that many px are in depth: Z**2 /
+    (f b) at the pose's median Z, f that camera's. Where only the other code (a check)
+    locks, the line has no millimetres."""
     import shutil
 
     import numpy as np
@@ -89,20 +91,27 @@ def test_boundaries_locked_to_the_pixel_grid_are_said_in_mm_of_depth(tiny_archiv
     stage = {"ingest": "ingest", "calibrate": "calibrate", "decode": "decode", "rectify": "rectify",
              "fine": "match_fine", "fill": "fill", "triangulate": "triangulate", "merge": "merge"}
     stores = {k: tiny_results / "work" / f"{v}.zarr" for k, v in stage.items()}
-    stores["decode"] = tmp_path / "decode.zarr"
-    shutil.copytree(tiny_results / "work" / "decode.zarr", stores["decode"])
-    dec = zarr.open_group(str(stores["decode"]), mode="r+")
-    summaries = [dict(s) for s in dec.attrs["pose_summary"]]
-    summaries[1]["left"]["quality"]["x"].update(boundary_locking_px=0.25, unmixed_boundary_share=1.0)
-    dec.attrs.update(locking_note=locking_note(summaries),
-                     locking={"px": 0.25, "pose": "pose01", "camera": "left", "code": "column",
-                              "n_poses": 1})
-    html = build_report(stores, tiny_archive, tmp_path / "report", tiny_results).read_text()
-    assert "Stripe boundaries lock to the pixel grid" in html and "pose pose01, left camera, column code: 0.25 px" in html
     cal = zarr.open_group(str(stores["calibrate"]), mode="r")
+    assert cal.attrs["matching_code"] == "column"
     z = zarr.open_group(str(stores["triangulate"]), mode="r")["depth"][1]
     z_med = float(np.median(z[np.isfinite(z)]))
-    mm = 0.25 * z_med ** 2 / (float(cal["P1"][...][0, 0]) * cal.attrs["baseline_mm"])
-    assert 0.01 < mm < 5 and f"about <b>{mm:.2f} mm</b> of depth" in html
+    mm = 0.25 * z_med ** 2 / (float(cal["K2"][...][0, 0]) * cal.attrs["baseline_mm"])
+    assert 0.01 < mm < 5
+
+    def report_with(axis, name):
+        stores["decode"] = tmp_path / f"{name}.zarr"
+        shutil.copytree(tiny_results / "work" / "decode.zarr", stores["decode"])
+        dec = zarr.open_group(str(stores["decode"]), mode="r+")
+        summaries = [dict(s) for s in dec.attrs["pose_summary"]]
+        summaries[1]["right"]["quality"][axis].update(boundary_locking_px=0.25,
+                                                      unmixed_boundary_share=1.0)
+        dec.attrs.update(pose_summary=summaries, locking_note=locking_note(summaries))
+        return build_report(stores, tiny_archive, tmp_path / name, tiny_results).read_text()
+
+    html = report_with("x", "column")
+    assert "Stripe boundaries lock to the pixel grid" in html and "pose pose01, right camera, column code: 0.25 px" in html
+    assert f"at least about <b>{mm:.2f} mm</b> of depth" in html
+    html = report_with("y", "row")
+    assert "pose pose01, right camera, row code: 0.25 px" in html and "mm</b> of depth" not in html
     plain = (tiny_results / "report" / "index.html").read_text()
     assert "lock to the pixel grid" not in plain

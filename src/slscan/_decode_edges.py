@@ -188,13 +188,16 @@ def boundary_locking(hist: np.ndarray) -> float:
     Over many boundaries of a real scene, where a boundary falls between two pixels is
     evenly spread (its sub-pixel phase has nothing to do with the pixel grid), so the
     located positions should be too. Where they bunch (peak locking, as particle image
-    velocimetry calls it), each is off by about the difference between its position and
-    where the evenly spread ones of its rank lie (the histogram's cumulative share), and a
-    bunch of share ``m`` at one position holds boundaries spread over ``m`` px: ``m /
-    sqrt(12)`` px RMS about it. An image with no mixed pixel at a boundary (rendered with
-    one ray a pixel, or a projector far sharper than the camera resolves) puts every
+    velocimetry calls it), each is off by at least about the difference between its
+    position and where the evenly spread ones of its rank lie (the histogram's cumulative
+    share), and a bunch of share ``m`` at one position holds boundaries spread over ``m``
+    px: ``m / sqrt(12)`` px RMS about it. (This is the distance between the positions'
+    spread and an even one; it is the error itself where the located position grows with
+    the true one, and less than it where noise shuffles them.) An image with no mixed
+    pixel at a boundary (rendered with one ray a pixel and a sharp projector) puts every
     boundary midway between its pixels: 1 / sqrt(12) = 0.29 px. Evenly spread positions
-    give ~0.006 px (the bins' own width, and 1 / sqrt(6 n) for n boundaries).
+    give ~0.006 px from the bins (their width / sqrt(12)) and 1 / sqrt(6 n) from the
+    chance of n boundaries, more where neighbouring lines repeat each other's phases.
 
     Returns
     -------
@@ -246,6 +249,7 @@ def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linea
     f0 = signal(li, pi, bit).astype(np.float64)
     f1 = signal(li, pi + 1, bit).astype(np.float64)
     a0, a1 = np.abs(f0), np.abs(f1)
+    # (a NaN signal, a crossing not located, is not counted)
     counts["unmixed"] = int(np.count_nonzero(np.minimum(a0, a1) >= UNMIXED_LEVEL))
     # f0 and f1 have opposite signs by construction (bit ``bit`` is the only one that differs
     # between stripes lo and lo + 1, and it keeps its value over the stripes beyond): the zero

@@ -197,8 +197,8 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
     "threshold (no inverses: lower quality)", "mixed (...)" or "none (no row code)" -- and
     statistics, among them ``boundary_locking_px``: how far the located stripe boundaries
     lock to the pixel grid, :func:`slscan._decode_edges.boundary_locking`, None below
-    :data:`LOCKING_MIN_BOUNDARIES` boundaries, and ``unmixed_boundary_share``: the share of
-    boundaries neither of whose pixels is graded by it, both reading at least
+    :data:`LOCKING_MIN_BOUNDARIES` located boundaries, and ``unmixed_boundary_share``: the
+    share of located boundaries neither of whose pixels is graded by it, both reading at least
     :data:`slscan._decode_edges.UNMIXED_LEVEL`), ``noise_dn`` and ``shadow_threshold_dn`` (one frame's noise and the shadow
     threshold at ``noise_level_dn``, the median (W + B) / 2 of the pixels not in shadow, so
     that they compare between pattern sets), ``saturation_dn``, ``white``,
@@ -1176,6 +1176,7 @@ def _axis_quality(plan: _Plan, ax, r, counts, tol) -> dict:
     hist = cv2.calcHist([r], [0], None, [256], [0, 256]).ravel().astype(np.int64)
     lit = r.size - hist[reasons.SHADOW] - hist[reasons.SATURATED]
     n_valid = int(hist[reasons.VALID])
+    located = int(counts["phase_hist"].sum())   # crossings with a position (NaN signals have none)
     return {
         "mode": plan.mode[ax],
         "stripes": plan.n[ax],
@@ -1185,8 +1186,8 @@ def _axis_quality(plan: _Plan, ax, r, counts, tol) -> dict:
         "boundaries_located": counts["crossings"],
         "boundaries_rejected": counts["crossings_rejected"],
         "boundary_locking_px": (boundary_locking(counts["phase_hist"])
-                                if counts["crossings"] >= LOCKING_MIN_BOUNDARIES else None),
-        "unmixed_boundary_share": counts["unmixed"] / max(counts["crossings"], 1),
+                                if located >= LOCKING_MIN_BOUNDARIES else None),
+        "unmixed_boundary_share": counts["unmixed"] / max(located, 1),
         "neighbour_tol": int(tol),
         "reason_counts": {reasons.NAMES[int(c)]: int(hist[c]) for c in np.flatnonzero(hist)},
     }

@@ -16,7 +16,7 @@ from ..evaluate import distances_to_mesh, open_truth, pose_accuracy, read_mesh
 from ..ply import read_ply
 from ..triangulate import disparity_to_points
 from ..archive import CAMERAS
-from ..steps.decode import camera_quality
+from ..steps.decode import camera_quality, worst_locking
 from ..store import open_store
 from . import figures, render
 from .page import esc, figure, fmt, matrix, page, table
@@ -39,21 +39,26 @@ def _uncertainty_paragraph(u: dict) -> str:
             f'{" (of " + esc(u["of"]) + ")" if u.get("of") else ""}.</p>')
 
 
-def _locking_depth(st, poses, worst) -> str:
-    """What the boundaries' locking (decode's ``locking`` attribute) makes in depth, at the
-    median depth of its pose: one px of disparity is ``Z**2 / (f b)`` mm there."""
-    if not worst or worst.get("pose") not in poses:
+def _locking_depth(st, poses) -> str:
+    """What the boundaries' locking makes in depth: that of the code matched along the
+    baseline (:func:`slscan.steps.decode.worst_locking`), at the median depth of its pose,
+    where one px of its camera is ``Z**2 / (f b)`` mm of depth. Empty where that code does
+    not lock (the other is only a check) or there is no depth to say it at."""
+    code = st["calibrate"].attrs.get("matching_code") or "column"
+    worst = worst_locking(st["decode"].attrs.get("pose_summary") or [], codes=(code,))
+    baseline = st["calibrate"].attrs.get("baseline_mm")
+    if not worst or worst["pose"] not in poses or not baseline:
         return ""
     depth = st["triangulate"]["depth"][poses.index(worst["pose"])]
     z = depth[np.isfinite(depth)]
-    baseline = st["calibrate"].attrs.get("baseline_mm")
-    if z.size == 0 or not baseline:
+    if z.size == 0:
         return ""
     z_med = float(np.median(z))
-    f = float(st["calibrate"]["P1"][...][0, 0])
+    f = float(st["calibrate"]["K1" if worst["camera"] == "left" else "K2"][...][0, 0])
     mm = worst["px"] * z_med ** 2 / (f * float(baseline))
-    return (f"; at pose {esc(worst['pose'])}'s median depth of {z_med:.0f} mm, "
-            f"{worst['px']:.2f} px of disparity is about <b>{mm:.2f} mm</b> of depth")
+    return (f"; the {esc(code)} code, matched along the baseline, locks by {worst['px']:.2f} px "
+            f"(pose {esc(worst['pose'])}, {esc(worst['camera'])} camera): at that pose's median "
+            f"depth of {z_med:.0f} mm, at least about <b>{mm:.2f} mm</b> of depth")
 
 
 def _calibration_section(cal, rect, out: Path) -> str:
@@ -282,7 +287,7 @@ def build_report(stores: dict, archive, out_dir: Path, results_dir: Path) -> Pat
     locking = st["decode"].attrs.get("locking_note")
     if locking:
         summary += (f"<p class=bad>{esc(locking[:1].upper() + locking[1:])}"
-                    f"{_locking_depth(st, poses, st['decode'].attrs.get('locking'))}.</p>")
+                    f"{_locking_depth(st, poses)}.</p>")
     summary += truth_note
     sections = [("summary", "Summary", summary)]
     sections.append(("calibration", "Calibration", _calibration_section(st["calibrate"], st["rectify"], out_dir)))

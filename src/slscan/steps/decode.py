@@ -123,12 +123,14 @@ UNMIXED_SHARE = 0.25
 AXIS_CODES = {"x": "column", "y": "row"}
 
 
-def worst_locking(summaries) -> dict | None:
-    """The pose, camera and code whose boundaries lock to the pixel grid the most, where
-    they lock by more than :data:`LOCKED_PX` with more than :data:`UNMIXED_SHARE` of them
-    unmixed (``px``, ``pose``, ``camera``, ``code``, and ``n_poses`` so); else None."""
+def worst_locking(summaries, codes=("column", "row")) -> dict | None:
+    """The pose, camera and code (of ``codes``) whose boundaries lock to the pixel grid the
+    most, where they lock by more than :data:`LOCKED_PX` with more than
+    :data:`UNMIXED_SHARE` of them unmixed (``px``, ``pose``, ``camera``, ``code``, and
+    ``n_poses`` so); else None."""
     locked = [(q.get("boundary_locking_px"), s["pose"], cam, ax)
               for s in summaries for cam in CAMERAS for ax in AXIS_CODES
+              if AXIS_CODES[ax] in codes
               for q in [camera_quality(s, cam).get(ax) or {}]
               if (q.get("boundary_locking_px") or 0.0) > LOCKED_PX
               and (q.get("unmixed_boundary_share") or 0.0) > UNMIXED_SHARE]
@@ -148,13 +150,16 @@ def locking_note(summaries) -> str | None:
     return (f"stripe boundaries lock to the pixel grid: their positions between two pixels "
             f"bunch at a few places instead of spreading evenly (pose {w['pose']}, {w['camera']} "
             f"camera, {w['code']} code: {w['px']:.2f} px RMS from even; {w['n_poses']} of "
-            f"{len(summaries)} poses so). The pixels at the boundaries read "
-            "only a few levels between dark and lit (an image rendered with one or a few rays a "
-            "pixel, or a projector far sharper than the camera resolves), so each boundary is "
-            "located to about that many px, not to the noise, and the points are off by about as "
-            "many px of disparity. The error is systematic: the local plane noise does not show "
-            "it. A camera that integrates over its pixels, or a slightly defocused projector, "
-            "would measure to the noise")
+            f"{len(summaries)} poses so). The pixels at the boundaries read only a few levels "
+            "between dark and lit, so that neither grades where the boundary cuts it (an image "
+            "rendered with one or a few rays a pixel and a sharp projector; or a camera that "
+            "does not average the light over its pixels: a small fill factor, sharpening, "
+            "nearest-neighbour scaling). Each boundary is then located to at least about that "
+            "many px, not to the noise, and where this is the code matched along the baseline "
+            "the points are off by as many px of disparity. The error is systematic: the local "
+            "plane noise does not show it. A projector defocused by about half a camera pixel, "
+            "or more rays a pixel, would measure to the noise (one ray a pixel with the "
+            "simulator's default projector blur: as accurate as its default)")
 
 
 def camera_tasks(n_poses: int, cores: int) -> tuple:
@@ -214,7 +219,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                 if s[cam]["failed"]:
                     failed.setdefault(s["pose"], []).append(f"{cam} camera: {s[cam]['why']}")
         w.set_attrs(pose_summary=summaries, decode_notes=notes, exposure_note=exposure,
-                    locking_note=locking, locking=worst_locking(summaries),
+                    locking_note=locking,
                     failed_poses={p: "; ".join(v) for p, v in failed.items()})
         for pose, why in failed.items():
             log.warning("archive %s, pose %s failed: %s; the other poses go on",
