@@ -183,6 +183,9 @@ def test_no_inverses_is_flagged_lower_quality():
     d = decode(view["frames"], pset)
     assert d["quality"]["x"]["mode"] == MODE_THRESHOLD == d["quality"]["y"]["mode"]
     assert any("inverse" in n for n in d["quality"]["notes"])
+    # without inverses the response cannot be checked: said, as the frames are decoded as they are
+    from slscan.decode import UNCHECKED_RESPONSE_NOTE
+    assert UNCHECKED_RESPONSE_NOTE in d["quality"]["notes"] and d["quality"]["response"]["gamma"] is None
     sc = _scores(view, d, pset)
     for ax in "xy":
         assert sc[ax]["index"] >= 0.995 and sc[ax]["rms"] <= 0.15, sc
@@ -926,6 +929,8 @@ def test_a_camera_turned_by_90_degrees_decodes_the_same_maps(paper_view, paper_d
         np.testing.assert_array_equal(d[k], paper_decoded[k].T, err_msg=k)
     assert TURNED_NOTE in d["quality"]["notes"]
     assert TURNED_NOTE not in paper_decoded["quality"]["notes"]
+    from slscan.decode import UNCHECKED_RESPONSE_NOTE
+    assert UNCHECKED_RESPONSE_NOTE not in paper_decoded["quality"]["notes"]
 
 
 def test_working_on_the_lit_columns_only_changes_nothing(wide_stripe_scenes, paper_view, monkeypatch):

@@ -230,6 +230,8 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
             plan.notes.append(NOT_POWER_LAW_NOTE)
     elif response["plateau_residual"] is not None and abs(response["plateau_residual"]) > PLATEAU_TOLERANCE:
         plan.notes.append(UNSTEADY_NOTE)
+    elif response["gamma"] is None and p["noise"] is None:
+        plan.notes.append(UNCHECKED_RESPONSE_NOTE)
     if p["noise"] is not None:
         model = NoiseModel(float(p["noise"]) ** 2, 0.0, 0.0)
     else:
@@ -486,6 +488,11 @@ UNSTEADY_NOTE = ("the light changed between the frames (pattern + inverse differ
                  "black even on the stripes' plateaus: an exposure that follows the scene, a "
                  "projector warming up, room light?): thresholds and stripe edges may be off; "
                  "fix the exposure and let the projector warm up")
+UNCHECKED_RESPONSE_NOTE = ("the frames' response could not be checked (that needs patterns with "
+                           "their inverses, a white and a black frame, and stripe edges in "
+                           "view): decoded as they are, taken as linear in light; frames "
+                           "encoded through a tone curve (sRGB, gamma) would bias the bits' "
+                           "thresholds and the stripe edges: write linear frames")
 NOT_POWER_LAW_NOTE = ("the frames' response is not a power law (after linearising, pattern + "
                       "inverse still differs from white + black by level: an S-shaped or "
                       "film-like tone curve?): the linearisation is approximate and the "
