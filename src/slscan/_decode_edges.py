@@ -262,7 +262,7 @@ def _span_coords(s, offset: int, edges, trans_bit, signal, *, extrapolate, linea
         x_noise = pair_noise / np.maximum(np.abs(f0 - f1), 1e-6)
     if linearize and signal_noise is not None:
         single = first & np.append(first[1:], True)     # the only boundary of its pair
-        sharp, frac_sharp = _sharp_steps(s, li, pi, bit, f0, f1, np.where(single, sl, -1), sr,
+        sharp, frac_sharp = _sharp_steps(s, li, pi, bit, a0, a1, np.where(single, sl, -1), sr,
                                          signal, pair_noise, plateau_sigmas)
         # A blurred step is close to an erf (~ tanh); atanh makes it close to a straight
         # line, so that the linear interpolation's bias towards the midpoint of the two
@@ -677,7 +677,7 @@ def _steps(s, max_jump: int):
 _MAX_PLATEAU_TOL = 0.25   # normalised signal (plateau ~1)
 
 
-def _sharp_steps(s, li, pi, bit, f0, f1, sa, sb, signal, pair_noise, n_sigma):
+def _sharp_steps(s, li, pi, bit, a0, a1, sa, sb, signal, pair_noise, n_sigma):
     """Crossings whose step is sharper than a pixel, and their position on the pixel ramp.
 
     A step narrower than a pixel leaves one of the two pixels beside it at the plateau: the
@@ -687,9 +687,9 @@ def _sharp_steps(s, li, pi, bit, f0, f1, sa, sb, signal, pair_noise, n_sigma):
     two-sample fit on atanh, which needs both pixels on the slope, would put such a step
     by up to ~0.2 px off (towards the pixel grid).
 
-    ``sa``, ``sb`` are the stripes at ``pi`` and ``pi + 1``, ``sa`` -1 where the pixels hold
-    more than this one boundary between them (not a single ramp); ``pair_noise`` the
-    signal's noise sigma at ``pi``.
+    ``a0``, ``a1`` are the magnitudes of the signal at ``pi`` and ``pi + 1``; ``sa``, ``sb``
+    the stripes there, ``sa`` -1 where the pixels hold more than this one boundary between
+    them (not a single ramp); ``pair_noise`` the signal's noise sigma at ``pi``.
 
     Returns
     -------
@@ -698,7 +698,6 @@ def _sharp_steps(s, li, pi, bit, f0, f1, sa, sb, signal, pair_noise, n_sigma):
         Position of the step from pixel ``pi`` (0..1), meaningful where ``sharp``.
     """
     n = s.shape[1]
-    a0, a1 = np.abs(f0), np.abs(f1)
     # the plateau candidate is the pixel that reads more; the other is the mixed one
     right = a1 >= a0
     out = np.where(right, pi + 2, pi - 1)

@@ -13,8 +13,8 @@ boundary, located by linear interpolation of ``atanh`` of the signal between the
 (a blurred step is close to an erf ~ tanh, so this removes most of the interpolation bias,
 and a step wide enough to reach the pixels beside the pair is fitted to those as well:
 weighted least squares on atanh, :func:`slscan._decode_edges._wide_steps`;
-``linearize_edges=False`` gives the plain linear crossing of the two). A step sharper than a pixel (a
-focused projector: the pixel beyond one of the two already reads as much, within
+``linearize_edges=False`` gives the plain linear crossing of the two). A step sharper than
+a pixel (a focused projector: the pixel beyond one of the two already reads as much, within
 ``n_sigma`` of the noise) leaves only the other pixel mixed, and is placed from that pixel's
 area coverage instead (on synthetic views without blur 0.11 -> 0.026 projector px RMS;
 blurred ones do not change). The crossing's coordinate is the
@@ -198,10 +198,11 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
     statistics, among them ``boundary_locking_px``: how far the located stripe boundaries
     lock to the pixel grid, :func:`slscan._decode_edges.boundary_locking`, None below
     :data:`LOCKING_MIN_BOUNDARIES` located boundaries, and ``unmixed_boundary_share``: the
-    share of located boundaries neither of whose pixels is graded by it, both reading at least
-    :data:`slscan._decode_edges.UNMIXED_LEVEL`), ``noise_dn`` and ``shadow_threshold_dn`` (one frame's noise and the shadow
-    threshold at ``noise_level_dn``, the median (W + B) / 2 of the pixels not in shadow, so
-    that they compare between pattern sets), ``saturation_dn``, ``white``,
+    share of located boundaries neither of whose pixels is graded by it, both reading at
+    least :data:`slscan._decode_edges.UNMIXED_LEVEL`), ``noise_dn`` and
+    ``shadow_threshold_dn`` (one frame's noise and the shadow threshold at
+    ``noise_level_dn``, the median (W + B) / 2 of the pixels not in shadow, so that they
+    compare between pattern sets), ``saturation_dn``, ``white``,
     ``black`` (where they came from), ``notes`` (what was missing and what was done),
     ``overexposed_fraction_of_lit`` (:func:`_overexposed_share`) and ``response`` (the
     frames' response exponent, :func:`_response`). Where the frames were linearised, the
