@@ -14,7 +14,10 @@ triangulates (library calls in pipeline order), then reports:
   their measured 9 x 9 neighbours (themselves left out; pixels with >= 30 neighbours), and
   of points with fewer than two of their 8 neighbours within 5 mm in 3D (isolated).
 
-Usage: .venv/bin/python bench/real.py  (writes bench/out/real.json)
+Decode leaves out the finest bits whose stripes the cameras see narrower than
+:data:`slscan.stripe_width.MIN_STRIPE_PX`, as the decode stage does; ``--all-bits`` keeps them.
+
+Usage: .venv/bin/python bench/real.py [--all-bits]  (writes bench/out/real.json)
 """
 
 from __future__ import annotations
@@ -33,7 +36,9 @@ from slscan.calibfile import read_calibration_file
 from slscan.decode import decode
 from slscan.evaluate_real import plane_noise
 from slscan.images import read_gray
-from slscan.importers.opencv import import_opencv, opencv_pattern_set
+from slscan.importers.opencv import import_opencv
+from slscan.patterns import coarsened, opencv_pattern_set
+from slscan.stripe_width import MIN_STRIPE_PX, bit_pair_reader, code_levels
 from slscan.match import disparity_range, match_coarse, match_fine
 from slscan.rectify import rectification, rectify_maps, remap_decoded
 from slscan.selfcal import refine_if_needed
@@ -85,12 +90,16 @@ def main() -> int:
         imp = import_opencv(REAL / "images_statue_front_side.yaml",
                             REAL / "calibrationParameters.yml", (1280, 800), arc)
         t["import_s"] = time.perf_counter() - t0
-        pset = opencv_pattern_set(1280, 800)
+        full = opencv_pattern_set(1280, 800)
         t0 = time.perf_counter()
+        files = {cam: sorted((arc / "poses/pose00" / cam).iterdir()) for cam in ("left", "right")}
+        levels = code_levels([bit_pair_reader(lambda i, c=cam: read_gray(files[c][i]), full.sequence)
+                              for cam in files], {"x": full.bits_x, "y": full.bits_y},
+                             0.0 if "--all-bits" in sys.argv else MIN_STRIPE_PX)
+        pset, keep = coarsened(full, levels["x"]["dropped_bits"], levels["y"]["dropped_bits"])
         maps = {}
         for cam in ("left", "right"):
-            files = sorted((arc / "poses/pose00" / cam).iterdir())
-            maps[cam] = decode(np.stack([read_gray(p) for p in files]), pset)
+            maps[cam] = decode(np.stack([read_gray(files[cam][i]) for i in keep]), pset)
         t["decode_s"] = time.perf_counter() - t0
         calib = read_calibration_file(arc / "calib/calibration.yml")
     t0 = time.perf_counter()
@@ -115,7 +124,7 @@ def main() -> int:
     before = rep["check_before"][0]["rms_row_px"]
     after = (rep["check_after"] or rep["check_before"])[0]["rms_row_px"]
     out = {
-        "left_list": imp["left"], "pairing_why": imp["why"],
+        "code_levels": levels, "left_list": imp["left"], "pairing_why": imp["why"],
         "measured_points": measured, "opencv_points": OPENCV_POINTS,
         "points_ratio": measured / OPENCV_POINTS,
         "plane_noise_median_mm": noise["median_mm"], "plane_noise_p90_mm": noise["p90_mm"],
@@ -142,6 +151,9 @@ def main() -> int:
         print(f"{r[0]:32} {r[1]:>12}  {r[2]:38} {r[3]}")
     print("timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in t.items()))
     print(f"refinement: {rep['reason']}")
+    print("finest stripes seen (camera px), bits left out: " + ", ".join(
+        f"{ax} {lv['stripe_px']:.2f}, {lv['dropped_bits']}" if lv["stripe_px"] else f"{ax} ?, 0"
+        for ax, lv in levels.items()))
     print(f"coarse match: {out['coarse_matched_px']:,} px; fine-match reasons: {out['fine_reasons']}")
     return 0
 

@@ -1147,3 +1147,54 @@ def test_frames_without_mixed_pixels_say_how_far_their_boundaries_lock():
         assert good[ax]["boundary_locking_px"] < 0.03, good[ax]
         assert d["quality"][ax]["unmixed_boundary_share"] > 0.95
         assert good[ax]["unmixed_boundary_share"] < 0.05
+
+
+def test_stripes_finer_than_a_pixel_are_measured_and_their_bits_left_out():
+    """OpenCV's 1-projector-px stripes seen 0.42 / 0.57 camera px wide (2.375 / 1.75
+    projector px a camera px): the frames tell the width within 10 %; without the bits that
+    leave stripes under 1.5 camera px (2 of each code) the coordinates are 6x as close to
+    the truth and 4x as many pixels decode (measured 0.27 -> 0.041 projector px RMS, 23.5 ->
+    99 % valid). The paper set's stripes (2.8 / 2.1 camera px) keep every bit."""
+    from slscan.patterns import coarsened, opencv_pattern_set
+    from slscan.stripe_width import bit_pair_reader, code_levels
+
+    def err(d, view, key, truth):
+        e = d[key] - view[truth]
+        ok = np.isfinite(e)
+        return float(np.sqrt(np.mean(e[ok] ** 2))), float(ok.mean())
+
+    full = opencv_pattern_set(1280, 800)
+    view = render_views(full, H, W, noise_dn=1.5)
+    levels = code_levels([bit_pair_reader(lambda i: view["frames"][i], full.sequence)],
+                         {"x": full.bits_x, "y": full.bits_y})
+    assert abs(levels["x"]["stripe_px"] / (W / 760) - 1) < 0.1, levels
+    assert abs(levels["y"]["stripe_px"] / (H / 420) - 1) < 0.1, levels
+    assert (levels["x"]["dropped_bits"], levels["y"]["dropped_bits"]) == (2, 2)
+    coarse, frames = coarsened(full, 2, 2)
+    all_bits, fewer = decode(view["frames"], full), decode(view["frames"][frames], coarse)
+    for key, truth in (("col_coord", "u"), ("row_coord", "v")):
+        (rms_all, valid_all), (rms, valid) = err(all_bits, view, key, truth), err(fewer, view, key, truth)
+        assert rms < 0.06 and rms < rms_all / 3 and valid > 0.97, (key, rms, rms_all, valid)
+        if key == "col_coord":
+            assert valid_all < 0.5, valid_all
+
+    paper = render_views(PAPER, H, W, noise_dn=1.5)
+    kept = code_levels([bit_pair_reader(lambda i: paper["frames"][i], PAPER.sequence)],
+                       {"x": 7, "y": 7})
+    assert abs(kept["x"]["stripe_px"] / (W / 760 * PAPER.stripe_px_x) - 1) < 0.1, kept
+    assert (kept["x"]["dropped_bits"], kept["y"]["dropped_bits"]) == (0, 0)
+    assert code_levels([bit_pair_reader(lambda i: view["frames"][i], full.sequence)],
+                       {"x": full.bits_x, "y": 0}, min_stripe_px=0)["x"]["dropped_bits"] == 0
+
+
+def test_the_width_is_unknown_without_a_bit_to_read_it_by():
+    """A bit with too few runs, or no reference (no inverse, no white and black), tells no
+    width, and nothing is dropped then."""
+    from slscan.stripe_width import bit_pair_reader, bits_to_drop, code_levels, stripe_width_px
+
+    flat = np.full((64, 64), 100, np.uint8)
+    assert stripe_width_px(lambda k: (flat, flat), 7, "x") is None
+    assert bit_pair_reader(lambda i: flat, ["x0", "x1"])("x", 0) is None
+    assert code_levels([bit_pair_reader(lambda i: flat, ["x0", "x1"])], {"x": 2}) == {
+        "x": {"stripe_px": None, "dropped_bits": 0}}
+    assert [bits_to_drop(w, 11) for w in (None, 0.0, 1.5, 1.49, 0.3, 1e-4)] == [0, 0, 0, 1, 3, 10]

@@ -9,7 +9,8 @@ from slscan.calibfile import read_calibration_file
 from slscan.decode import decode
 from slscan.evaluate_real import plane_noise
 from slscan.images import read_gray
-from slscan.importers.opencv import import_opencv, opencv_pattern_set
+from slscan.importers.opencv import import_opencv
+from slscan.patterns import opencv_pattern_set
 from slscan.selfcal import refine_if_needed
 
 from conftest import REAL as _REAL

@@ -82,3 +82,27 @@ def test_pattern_value_outside_is_dark():
 def test_bad_pattern_sets(kw, msg):
     with pytest.raises(SlscanError, match=msg):
         make_pattern_set(**kw)
+
+
+def test_a_coarsened_set_is_the_finer_sets_coarse_bits_renamed():
+    """Without the m finest bits, stripe s of the set lies in stripe s >> m; the coarse set's
+    frames are the finer set's frames of its coarse bits, and its boundaries are theirs."""
+    from slscan.patterns import coarsened, opencv_pattern_set, stripe_index
+
+    full = opencv_pattern_set(1280, 800)
+    coarse, frames = coarsened(full, 2, 1)
+    assert (coarse.bits_x, coarse.bits_y, coarse.stripe_px_x, coarse.stripe_px_y) == (9, 9, 4, 2)
+    assert coarse.sequence[:2] == ("x8", "x8i") and "x0" in coarse.sequence and "y8i" in coarse.sequence
+    assert len(coarse.sequence) == len(full.sequence) - 6 == len(frames)
+    assert [full.sequence[i] for i in frames if full.sequence[i].startswith(("white", "black"))] \
+        == ["white", "black"]
+    shown, coarse_shown = render_frames(full), render_frames(coarse)
+    for j, i in enumerate(frames):
+        assert np.array_equal(coarse_shown[coarse.sequence[j]], shown[full.sequence[i]])
+    u = np.arange(1280)
+    assert np.array_equal(stripe_index(u, coarse.stripe_px_x), stripe_index(u, full.stripe_px_x) >> 2)
+    assert np.allclose(stripe_edges(coarse, "y"), stripe_edges(full, "y")[::2])
+    same, all_frames = coarsened(full)
+    assert same.sequence == full.sequence and all_frames == list(range(len(full.sequence)))
+    with pytest.raises(ValueError, match="cannot drop 11 of the 11 bits of x"):
+        coarsened(full, 11, 0)

@@ -451,3 +451,52 @@ def test_frames_of_an_srgb_camera_measure_the_part(tiny_archive, tmp_path):
         d = distances_to_mesh(pts, *read_mesh(Path(str(tiny_archive) + ".truth") / "meshes" / f"{pose}.ply"))
         rms = float(np.sqrt(np.mean(d ** 2)))
         assert rms < 0.065 and len(pts) > 19000, (pose, rms, len(pts))
+
+
+def test_stripes_finer_than_the_cameras_pixels_are_decoded_without_their_finest_bits(tmp_path):
+    """The tiny scene lit by OpenCV's layout from a 1280 x 800 projector: its finest stripes
+    fall a quarter of a camera px wide. Decode measures that on the first pose, leaves out
+    the finest bits of both cameras alike (3 column bits: stripes of 2.25 px), says so, and
+    the cloud lies on the true surface as the tiny scene's own does (0.044 mm RMS, 21,000
+    points; 0.24 mm leaving out 2, 1.12 px stripes); with every bit decoded (min_stripe_px: 0) the pixels alias the stripe
+    boundaries and almost none is located: the run stops with the pose's why, no traceback."""
+    import shutil
+
+    from slscan.calibfile import write_calibration_file
+
+    spec = yaml.safe_load((REPO / "data/scenes/tiny.yaml").read_text())
+    spec.update(patterns="opencv", projector=[1280, 800], poses=1, seed=3)
+    (tmp_path / "fine.yaml").write_text(yaml.safe_dump(spec))
+    archive = tmp_path / "fine"
+    slscan("simulate", "--scene", tmp_path / "fine.yaml", "--out", archive)
+    # the true calibration, so that the cloud's error is the decoding's (the tiny scene's
+    # eight board views place the points to about +-2 mm)
+    t = zarr.open_group(str(archive) + ".truth/truth.zarr", mode="r").attrs
+    shutil.rmtree(archive / "calib")
+    (archive / "calib").mkdir()
+    write_calibration_file(archive / "calib" / "calibration.yml",
+                           {k: np.asarray(t[k], float) for k in ("K1", "D1", "K2", "D2", "R", "T")}
+                           | {"image_size": t["image_size"]})
+    out = tmp_path / "fewer"
+    slscan("run", archive, "--results", out, "--cores", "2")
+    dec = zarr.open_group(str(out / "fine" / "work" / "decode.zarr"), mode="r").attrs
+    levels = dec["code_levels"]
+    assert 0.2 < levels["x"]["stripe_px"] < 0.35 and levels["x"]["dropped_bits"] == 3, levels
+    assert levels["y"]["dropped_bits"] >= 2, levels
+    assert "finest column bits" in dec["decode_notes"][0], dec["decode_notes"]
+    assert "finest column bits" in (out / "fine" / "report" / "index.html").read_text()
+    c = read_ply(out / "fine" / "clouds" / "pose00.ply")
+    pts = np.column_stack([c["x"], c["y"], c["z"]])[c["filled"] == 0]
+    d = distances_to_mesh(pts, *read_mesh(Path(str(archive) + ".truth") / "meshes" / "pose00.ply"))
+    rms = float(np.sqrt(np.mean(d ** 2)))
+    assert rms < 0.07 and len(pts) > 19000, (rms, len(pts))
+
+    cfg = yaml.safe_load((REPO / "config.yaml").read_text())
+    cfg["decode"]["min_stripe_px"] = 0
+    (tmp_path / "all_bits.yaml").write_text(yaml.safe_dump(cfg))
+    r = slscan("run", archive, "--results", tmp_path / "all", "--cores", "2",
+               "--config", tmp_path / "all_bits.yaml", check=False)
+    said = r.stdout + r.stderr
+    assert r.returncode != 0 and "every pose failed to decode" in said, said[-2000:]
+    assert "boundaries not located" in said and "min_stripe_px" in said and "Traceback" not in said
+    assert not (tmp_path / "all" / "fine" / "clouds").exists()

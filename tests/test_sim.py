@@ -307,6 +307,12 @@ def test_scene_specs(tmp_path):
         check_scene({"width": 3.5})
     with pytest.raises(SlscanError, match="workpiece"):
         check_scene({"workpiece": "teapot"})
+    assert check_scene({"patterns": "opencv", "projector": [1280, 800]})["projector"] == [1280, 800]
+    with pytest.raises(SlscanError, match="patterns must be one of paper, opencv, got 'gray'"):
+        check_scene({"patterns": "gray"})
+    for bad in ([1280], [1280, 0.5], 1280, [True, 800]):
+        with pytest.raises(SlscanError, match="projector must be"):
+            check_scene({"projector": bad})
     bad = tmp_path / "bad.yaml"
     bad.write_text("noise: [1, 2\n")
     with pytest.raises(SlscanError, match="bad.yaml"):

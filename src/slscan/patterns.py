@@ -128,6 +128,21 @@ def paper_sequence(bits_x: int = 7, bits_y: int = 7, inverses: bool = True) -> l
     return seq
 
 
+def opencv_pattern_set(width: int, height: int, inverses: bool = True) -> PatternSet:
+    """OpenCV GrayCodePattern's frames for a ``width`` x ``height`` projector.
+
+    One projector px a stripe with ``ceil(log2(size))`` bits each way; each code beside its
+    inverse, most significant first, columns then rows, white and black last.
+    """
+    bx, by = math.ceil(math.log2(width)), math.ceil(math.log2(height))
+    seq = []
+    for axis, bits in (("x", bx), ("y", by)):
+        for k in reversed(range(bits)):
+            seq += [f"{axis}{k}", f"{axis}{k}i"] if inverses else [f"{axis}{k}"]
+    seq += ["white", "black"]
+    return make_pattern_set(width, height, bx, by, 1, 1, sequence=seq)
+
+
 def make_pattern_set(width: int = 854, height: int = 480, bits_x: int = 7, bits_y: int = 7,
                      stripe_px_x: float | None = None, stripe_px_y: float | None = None,
                      sequence: list | None = None, inverses: bool = True) -> PatternSet:
@@ -141,6 +156,40 @@ def make_pattern_set(width: int = 854, height: int = 480, bits_x: int = 7, bits_
                       float(stripe_px_x), float(stripe_px_y), seq)
     check_pattern_set(pset)
     return pset
+
+
+def coarsened(pset: PatternSet, drop_x: int = 0, drop_y: int = 0) -> tuple:
+    """The pattern set without the ``drop_x`` finest column bits and ``drop_y`` finest row
+    bits, and the frames of ``pset``'s sequence it is made of.
+
+    Stripe ``s`` of ``pset`` lies in stripe ``s >> m`` of the coarser set, whose Gray code
+    is ``g >> m``: bit ``k`` of the coarser code is bit ``k + m`` of ``pset``'s, so its
+    frames are those patterns, renamed; the stripes are ``2**m`` times as wide.
+
+    Returns
+    -------
+    coarse : PatternSet
+    frames : list of int
+        ``coarse.sequence[j]`` is frame ``frames[j]`` of ``pset.sequence``.
+    """
+    drop = {"x": int(drop_x), "y": int(drop_y)}
+    for ax, m in drop.items():
+        bits = pset.bits_x if ax == "x" else pset.bits_y
+        if m and not 0 <= m < bits:
+            raise ValueError(f"cannot drop {m} of the {bits} bits of {ax}")
+    seq, frames = [], []
+    for i, name in enumerate(pset.sequence):
+        p = parse_name(name)
+        if p.kind in drop:
+            if p.bit < drop[p.kind]:
+                continue
+            name = f"{p.kind}{p.bit - drop[p.kind]}{'i' if p.inverse else ''}"
+        seq.append(name)
+        frames.append(i)
+    coarse = PatternSet(pset.width, pset.height, pset.bits_x - drop["x"], pset.bits_y - drop["y"],
+                        pset.stripe_px_x * 2 ** drop["x"], pset.stripe_px_y * 2 ** drop["y"],
+                        tuple(seq))
+    return coarse, frames
 
 
 def check_pattern_set(pset: PatternSet) -> None:

@@ -12,7 +12,6 @@ importer decodes a pose under both pairings and keeps the one the epipolar check
 from __future__ import annotations
 
 import logging
-import math
 import os
 import shutil
 from pathlib import Path
@@ -26,22 +25,11 @@ from ..decode import decode
 from ..epipolar import CHECKED_MAPS, epipolar_check
 from ..errors import SlscanError
 from ..images import read_gray
-from ..patterns import make_pattern_set
+from ..patterns import opencv_pattern_set
 from ..rectify import rectification, rectify_maps, remap_decoded
 from ..rig import dump_rig, make_rig
 
 log = logging.getLogger("slscan")
-
-
-def opencv_pattern_set(width: int, height: int):
-    """OpenCV GrayCodePattern's frames for a ``width`` x ``height`` projector."""
-    bx, by = math.ceil(math.log2(width)), math.ceil(math.log2(height))
-    seq = []
-    for axis, bits in (("x", bx), ("y", by)):
-        for k in reversed(range(bits)):
-            seq += [f"{axis}{k}", f"{axis}{k}i"]
-    seq += ["white", "black"]
-    return make_pattern_set(width, height, bx, by, 1, 1, sequence=seq)
 
 
 def _resolve(listed: str, base: Path) -> Path:

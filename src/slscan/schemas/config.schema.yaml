@@ -66,6 +66,11 @@ properties:
         minimum: 16
         default: 256
         description: rows decoded at a time (bounds memory)
+      min_stripe_px:
+        type: number
+        minimum: 0
+        default: 1.5
+        description: the finest code bits whose stripes the cameras see narrower than this (camera px, measured on the first pose's frames) are left out, as their boundaries read as noise (a stripe w px wide holds a whole pixel between its two cut ones in a share w - 1 of its phases); 0 keeps every bit
   match:
     type: object
     default: {}

@@ -26,6 +26,11 @@ SCENE_KEYS = {
               "checkerboard: inner corners [cols, rows] and square size, mm"),
     "working_distance": (500.0, "mm from the baseline's midpoint to the turntable axis"),
     "baseline": (120.0, "mm between the camera centres"),
+    "projector": ([854, 480], "projector width, height, px (the paper's DLP: 854 x 480)"),
+    "patterns": ("paper", "the pattern set: paper (white, black, each axis's codes most significant "
+                          "first, then their inverses; stripes of width / 2**bits projector px) or "
+                          "opencv (OpenCV's GrayCodePattern: 1-px stripes, ceil(log2(size)) bits, "
+                          "each code beside its inverse, white and black last; bits is not used)"),
     "bits": ([7, 7], "Gray-code bits [columns, rows] (or one number for both)"),
     "inverses": (True, "project every code pattern with its inverse"),
     "noise": (1.0, "sensor noise scale: 0 none, 1 a 10 ke- full well (shot) + 0.5 DN read noise"),
@@ -52,6 +57,7 @@ _RANGES = {
     "shininess": (1.0, 10000.0), "projector_blur_px": (0.0, 20.0),
     "projector_black": (0.0, 0.5), "supersample": (1, 8), "seed": (0, 2 ** 63 - 1),
 }
+PATTERN_SETS = ("paper", "opencv")
 _INTS = {"width", "height", "poses", "board_views", "supersample", "bit_depth", "seed"}
 _FLOATS = {"right_scale", "step_deg", "start_deg", "working_distance", "baseline", "noise", "ambient",
            "albedo", "specular", "interreflection", "shininess", "projector_blur_px", "projector_black"}
@@ -110,6 +116,13 @@ def check_scene(spec: dict, where: str = "scene") -> dict:
                           f"choose one of {sorted(WORKPIECES)}")
     if scene["bit_depth"] not in (8, 16):
         raise SlscanError(f"{where}: bit_depth must be 8 or 16, got {scene['bit_depth']!r}")
+    if scene["patterns"] not in PATTERN_SETS:
+        raise SlscanError(f"{where}: patterns must be one of {', '.join(PATTERN_SETS)}, "
+                          f"got {scene['patterns']!r}")
+    proj = scene["projector"]
+    if (not isinstance(proj, list) or len(proj) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) and 2 <= v <= 16384 for v in proj)):
+        raise SlscanError(f"{where}: projector must be [width, height] in px, each 2..16384, got {proj!r}")
     if scene["encoding"] not in ENCODINGS:
         raise SlscanError(f"{where}: encoding must be one of {', '.join(ENCODINGS)}, "
                           f"got {scene['encoding']!r}")

@@ -19,7 +19,7 @@ import numpy as np
 import open3d as o3d
 
 from ..calibrate import camera_size
-from ..patterns import make_pattern_set
+from ..patterns import PatternSet, make_pattern_set, opencv_pattern_set
 from ..rig import dump_rig, make_rig
 from ..store import output_store
 from .board import board_poses, pixel_centres, render_board_view
@@ -81,10 +81,8 @@ def simulate(out_dir, spec: dict | None = None) -> Path:
 def _write(archive: Path, truth_dir: Path, scene: dict) -> None:
     w, h = scene["width"], scene["height"]
     geom = make_rig_geometry(w, h, scene["working_distance"], scene["baseline"],
-                             right_size=right_size(scene))
-    bits_x, bits_y = scene["bits"]
-    pset = make_pattern_set(*geom["proj_size"], bits_x=bits_x, bits_y=bits_y,
-                            inverses=scene["inverses"])
+                             projector_size=scene["projector"], right_size=right_size(scene))
+    pset = scene_pattern_set(scene, geom["proj_size"])
     board = {"type": "checkerboard", **copy.deepcopy(scene["board"])}
     rig = make_rig(pset, board=board, turntable={"axis": "y", "step_deg": scene["step_deg"]})
     archive.mkdir(parents=True)
@@ -125,6 +123,14 @@ def _write(archive: Path, truth_dir: Path, scene: dict) -> None:
                 _store_truth(arrays, camera, k, truth)
         for f in pending:
             f.result()
+
+
+def scene_pattern_set(scene: dict, projector_size) -> PatternSet:
+    """The pattern set a checked scene projects from a projector of ``projector_size`` (w, h)."""
+    if scene["patterns"] == "opencv":
+        return opencv_pattern_set(*projector_size, inverses=scene["inverses"])
+    bits_x, bits_y = scene["bits"]
+    return make_pattern_set(*projector_size, bits_x=bits_x, bits_y=bits_y, inverses=scene["inverses"])
 
 
 def _write_board_views(archive: Path, geom: dict, scene: dict) -> dict:

@@ -13,9 +13,10 @@ from .. import reasons
 from ..archive import CAMERAS
 from ..decode import decode
 from ..parallel import map_tasks, threads_per_task
-from ..patterns import from_rig
+from ..patterns import PatternSet, coarsened, from_rig
 from ..errors import SlscanError
 from ..store import open_store, output_store, task_output
+from ..stripe_width import MIN_STRIPE_PX, bit_pair_reader, code_levels
 
 log = logging.getLogger("slscan")
 STAGE = "decode"
@@ -36,19 +37,25 @@ FAILED_POSE_SHARE = 0.002
 OVEREXPOSED_SHARE = 0.05
 
 
-def pose_verdict(reason_counts: dict, white: np.ndarray) -> tuple:
+def pose_verdict(reason_counts: dict, white: np.ndarray, located: int | None = None) -> tuple:
     """(failed, why) of one camera: a pose fails when almost nothing decodes.
 
     ``reason_counts``: pixels per reason name (the decoder's ``quality["x"]["reason_counts"]``).
-    Why is told from the white frame: mostly at the sensor's maximum is overexposure (every
-    frame saturated reads as white = black, i.e. as a shadow), else a dark scene.
+    ``located``: of the decoded pixels, those with a column coordinate (None: all of them);
+    a stripe without located boundaries has nothing to match. Why is told from the white
+    frame: mostly at the sensor's maximum is overexposure (every frame saturated reads as
+    white = black, i.e. as a shadow), else a dark scene.
     """
     valid_name = reasons.NAMES[reasons.VALID]
-    valid = reason_counts.get(valid_name, 0) / max(white.size, 1)
+    decoded = reason_counts.get(valid_name, 0)
+    valid = (decoded if located is None else min(decoded, located)) / max(white.size, 1)
     if valid >= FAILED_POSE_SHARE:
         return False, None
     full = np.iinfo(white.dtype).max if white.dtype.kind in "ui" else float(np.nanmax(white))
-    if float(np.mean(white >= full)) > 0.5:
+    if decoded / max(white.size, 1) >= FAILED_POSE_SHARE:
+        hint = ("stripes decoded, but their boundaries not located: finer stripes than the "
+                "camera resolves? (decode: min_stripe_px)")
+    elif float(np.mean(white >= full)) > 0.5:
         hint = "saturated: exposure too long or projector too bright?"
     elif float(np.percentile(white, 99)) < 0.1 * full:
         hint = "all dark: projector off or not aimed at the part?"
@@ -58,19 +65,60 @@ def pose_verdict(reason_counts: dict, white: np.ndarray) -> tuple:
     return True, f"{100 * valid:.2f}% of pixels decoded ({hint})"
 
 
-def _decode_camera(item, ingest, tmp_store, params):
-    """Decode one camera of one pose; one task. Returns its summary."""
+def _decode_camera(item, ingest, tmp_store, params, pset, keep):
+    """Decode one camera of one pose with ``pset``, made of the frames ``keep`` of the
+    archive's sequence (None: all); one task. Returns its summary."""
     index, cam = item
-    ing = zarr.open_group(ingest, mode="r")
+    frames = zarr.open_group(ingest, mode="r")[f"{cam}/frames"]
     out = task_output(tmp_store)
-    res = decode(ing[f"{cam}/frames"][index], from_rig(ing.attrs["rig"]), **params)
+    stack = frames[index] if keep is None else frames.get_orthogonal_selection((index, keep))
+    res = decode(stack, pset, **params)
     for name in MAPS:
         out[f"{cam}/{name}"][index] = res[name]
     out[f"{cam}/white"][index] = res["white"]
     # the column code's reasons are the pixels' reasons: the decoder has counted them
     by_reason = dict(res["quality"]["x"]["reason_counts"])
-    failed, why = pose_verdict(by_reason, res["white"])
+    located = int(np.count_nonzero(res["col_coord"] == res["col_coord"]))    # not NaN
+    failed, why = pose_verdict(by_reason, res["white"], located)
     return {"failed": failed, "why": why, "quality": res.get("quality"), "reason_counts": by_reason}
+
+
+# poses read, first to last, until one tells the finest stripes' width (a failed first pose)
+LEVEL_POSES = 3
+
+
+def code_levels_of(ing, pset: PatternSet, min_stripe_px: float) -> dict:
+    """:func:`~slscan.stripe_width.code_levels` of the first pose whose frames tell the
+    column code's width (of the first :data:`LEVEL_POSES`), both cameras."""
+    bits = {"x": pset.bits_x, "y": pset.bits_y}
+    levels = {}
+    for i in range(min(LEVEL_POSES, ing[f"{CAMERAS[0]}/frames"].shape[0])):
+        readers = [bit_pair_reader(lambda j, f=ing[f"{cam}/frames"]: f[i, j], pset.sequence)
+                   for cam in CAMERAS]
+        levels = code_levels(readers, bits, min_stripe_px)
+        if levels.get("x", {}).get("stripe_px") is not None:
+            break
+    return levels
+
+
+def levels_note(levels: dict, pset: PatternSet, min_stripe_px: float) -> str | None:
+    """One line where finest bits are left out (:func:`code_levels_of`), else None."""
+    parts = []
+    for ax, lv in levels.items():
+        m = lv["dropped_bits"]
+        if m:
+            code = AXIS_CODES[ax]
+            parts.append(f"the {f'{m} ' * (m > 1)}finest {code} bit{'s' * (m > 1)} ({code} stripes of "
+                         f"{pset.stripe_px(ax):.3g} projector px, {lv['stripe_px']:.2f} camera px "
+                         f"wide) left out: {code} stripes of {pset.stripe_px(ax) * 2 ** m:.3g} "
+                         f"projector px ({lv['stripe_px'] * 2 ** m:.2f} camera px) decoded")
+    if not parts:
+        return None
+    return (f"the cameras see the finest stripes narrower than {min_stripe_px:g} camera px, so "
+            "that most hold no whole pixel between the two their boundaries cut and each "
+            "boundary they place reads as noise: "
+            + "; ".join(parts) + " (decode: min_stripe_px). A pattern set whose finest stripes a camera resolves "
+            "would need fewer frames")
 
 
 def camera_quality(summary: dict, cam: str) -> dict:
@@ -183,7 +231,12 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     """inputs: ``ingest``; outputs: ``store`` (decode.zarr, raw grids)."""
     ing = open_store(inputs["ingest"], "ingest")
     poses = ing.attrs["poses"]
-    kernel_params = {k: v for k, v in params.items() if v is not None}
+    kernel_params = {k: v for k, v in params.items() if v is not None and k != "min_stripe_px"}
+    full = from_rig(ing.attrs["rig"])
+    min_px = params.get("min_stripe_px", MIN_STRIPE_PX)
+    levels = code_levels_of(ing, full, min_px)
+    pset, keep = coarsened(full, *(levels.get(ax, {}).get("dropped_bits", 0) for ax in "xy"))
+    keep = None if len(keep) == len(full.sequence) else keep
     items, threads = camera_tasks(len(poses), CPU_COUNT)   # the threaded scheduler's workers
     kernel_params.setdefault("threads", threads)
     with output_store(outputs["store"], STAGE, params, {"ingest": inputs["ingest"]},
@@ -199,12 +252,16 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
             w.create(f"{cam}/white", shape, frames.dtype, ("pose", "y", "x"), "DN",
                      description="white frame (gray level of the points)")
         done = map_tasks(partial(_decode_camera, ingest=inputs["ingest"],
-                                 tmp_store=str(w.root.store.root), params=kernel_params),
+                                 tmp_store=str(w.root.store.root), params=kernel_params,
+                                 pset=pset, keep=keep),
                          items, what="pose cameras")
         summaries = [{"pose": p} for p in poses]
         for (i, cam), summary in zip(items, done):
             summaries[i][cam] = summary
         notes = decode_notes(summaries)
+        dropped = levels_note(levels, full, min_px)
+        if dropped:
+            notes.insert(0, dropped)
         for note in notes:      # what the pattern set lacks holds for every pose: said once
             log.warning("archive %s: %s", ing.attrs["archive"], note)
         exposure = exposure_note(summaries)
@@ -219,6 +276,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                 if s[cam]["failed"]:
                     failed.setdefault(s["pose"], []).append(f"{cam} camera: {s[cam]['why']}")
         w.set_attrs(pose_summary=summaries, decode_notes=notes, exposure_note=exposure,
+                    code_levels=levels,
                     locking_note=locking,
                     failed_poses={p: "; ".join(v) for p, v in failed.items()})
         for pose, why in failed.items():

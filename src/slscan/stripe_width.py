@@ -1,0 +1,208 @@
+"""How wide a camera sees the finest stripes, and how many of the finest code bits to leave out.
+
+Decode places a stripe boundary from the share of light of the pixel it cuts, read between
+the levels of the whole pixels either side (:mod:`slscan._decode_edges`). A stripe ``w``
+camera px wide holds a whole pixel between the two its boundaries cut in a share ``w - 1``
+of its phases (``1 <= w <= 2``; always from two px on), and below one px it is under the
+pixels' Nyquist limit (bit 0 is a square wave of period two stripes): the pixels alias it.
+Where the finest stripes hold a whole pixel less than half the time, their boundaries read
+as noise. This is what a 1-px-stripe set (OpenCV's GrayCodePattern) gives a camera with
+fewer pixels across the part than the projector has. The coarser bits alone code stripes
+of ``2**m`` projector px that the camera does resolve.
+
+Measured with the simulator (true calibration, 2 poses, T-joint / bracket; OpenCV's set
+from a 1280 x 800 projector): at 640 x 480 the finest stripes are 0.53 camera px, and the
+RMS to the true surface was 0.21 / 0.20 mm with every bit, 0.068 / 0.061 without one and
+0.040 (T-joint) without two; at 320 x 240 (0.28 px, the tiny scene) 0.24 mm without two,
+0.044 without three. At 1280 x 960 (1.1 px) every bit measured 0.011 mm, one fewer 0.014 (what the rule
+keeps there: a loss of 3 um).
+The real statue (1.5 px, kept) measured more points with its finest bit (1.17 M against
+1.10 M), its local plane noise a little higher (0.091 against 0.081 mm).
+
+The width is measured on the frames: a Gray bit ``k`` (below the most significant) is lit in
+runs of ``2**(k + 1)`` stripes, so the median length of its whole runs along the coded
+direction, over a bit whose runs are long enough to be sure of, is ``2**(k + 1)`` times the
+finest stripe's width in camera px.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Callable
+
+import numpy as np
+
+#: narrowest finest stripe (camera px) kept: half of its phases hold a whole pixel (see above)
+MIN_STRIPE_PX = 1.5
+#: a bit's runs must be at least this long (camera px, median) to tell the width by
+RELIABLE_RUN_PX = 8.0
+#: ... over at least this many whole runs
+MIN_RUNS = 30
+#: every this many lines are read
+LINE_STEP = 8
+#: undecided pixels between two decided ones: more than this many (camera px) are no edge
+MAX_GAP_PX = 16
+#: a pixel is decided where |pattern - reference| is at least this share of its 99th percentile
+DECIDED_SHARE = 0.25
+
+
+def run_lengths(pattern: np.ndarray, reference: np.ndarray, axis: str) -> np.ndarray:
+    """Lengths of the whole runs of one bit along the coded direction (camera px).
+
+    Parameters
+    ----------
+    pattern, reference : (H, W) array
+        A bit's frame and what it is read against (its inverse, or the mid level between
+        white and black), gray levels of any dtype.
+    axis : {"x", "y"}
+        ``x``: a column code, runs along image rows; ``y``: a row code, along columns.
+
+    Returns
+    -------
+    runs : (n,) int64
+        Distances between consecutive changes of the bit along a line (each at the middle
+        of its ramp: the undecided pixels between two decided ones of either value, closer
+        to the reference than :data:`DECIDED_SHARE` of the bit's signal) with no longer gap
+        (:data:`MAX_GAP_PX`) between them; every :data:`LINE_STEP`-th line.
+    """
+    d = np.asarray(pattern, np.float32) - np.asarray(reference, np.float32)
+    if axis == "y":
+        d = d.T
+    d = d[::LINE_STEP]
+    mag = np.abs(d)
+    top = float(np.percentile(mag, 99)) if mag.size else 0.0
+    if top <= 0:
+        return np.zeros(0, np.int64)
+    line, pos = np.nonzero(mag >= DECIDED_SHARE * top)     # decided pixels, line by line
+    if pos.size < 3:
+        return np.zeros(0, np.int64)
+    bit = d[line, pos] > 0
+    same = line[1:] == line[:-1]
+    gap = pos[1:] - pos[:-1]
+    # between two decided pixels of a line: a change of the bit over a short undecided gap
+    # (the edge's own ramp) is a boundary, at their middle; a long gap (a shadow, the part's
+    # edge) cuts the runs either side of it
+    cut = ~same | (gap > MAX_GAP_PX)
+    change = ~cut & (bit[1:] != bit[:-1])
+    at = 0.5 * (pos[1:] + pos[:-1])
+    cuts = np.cumsum(cut)
+    k = np.flatnonzero(change)
+    whole = cuts[k[1:]] == cuts[k[:-1]]
+    return np.round(at[k[1:]] - at[k[:-1]])[whole].astype(np.int64)
+
+
+def stripe_width_px(bit_frames: Callable[[int], tuple | None], bits: int, axis: str) -> float | None:
+    """Median width (camera px) of the finest stripes of one code, or None where no bit tells.
+
+    Parameters
+    ----------
+    bit_frames : callable ``k -> (pattern, reference)`` or None
+        Bit ``k``'s frame and its reference (:func:`run_lengths`), None where it has none.
+    bits : int
+        The code's bits.
+    axis : {"x", "y"}
+
+    The finest bit whose whole runs are at least :data:`RELIABLE_RUN_PX` long (median, over
+    :data:`MIN_RUNS` runs at least) tells it, where the next bit's runs are about twice as
+    long (a bit aliased by the pixels could read long runs that the next does not double).
+    """
+    medians = {}
+
+    def median(k):
+        if k not in medians:
+            pair = bit_frames(k) if 0 <= k < bits - 1 else None
+            runs = run_lengths(*pair, axis) if pair is not None else np.zeros(0)
+            medians[k] = float(np.median(runs)) if runs.size >= MIN_RUNS else None
+        return medians[k]
+
+    for k in range(bits - 1):               # the most significant bit has one run a side
+        r = median(k)
+        if r is None or r < RELIABLE_RUN_PX:
+            continue
+        nxt = median(k + 1)
+        if nxt is not None and not 1.5 <= nxt / r <= 2.5:
+            continue
+        return r / 2 ** (k + 1)
+    return None
+
+
+def bits_to_drop(width_px: float | None, bits: int, min_stripe_px: float = MIN_STRIPE_PX) -> int:
+    """How many of the finest bits to leave out so that the finest stripe kept is at least
+    ``min_stripe_px`` camera px wide (0 where the width is unknown; one bit always kept)."""
+    if width_px is None or not width_px > 0 or bits <= 1:
+        return 0
+    m = 0
+    while width_px * 2 ** m < min_stripe_px and m < bits - 1:
+        m += 1
+    return m
+
+
+def bit_pair_reader(read_frame: Callable[[int], np.ndarray], sequence) -> Callable:
+    """``k -> (pattern, reference)`` per axis for :func:`stripe_width_px`, reading frames of
+    one camera on demand.
+
+    Parameters
+    ----------
+    read_frame : callable ``i -> (H, W) array``
+        Frame ``i`` of ``sequence`` (DN).
+    sequence : sequence of str
+        The pattern set's frame names.
+
+    Returns
+    -------
+    pairs : callable ``(axis, k) -> (pattern, reference) or None``
+        The reference is bit ``k``'s inverse where the set has it, else the mid level of the
+        white and black frames, else None (nothing to read the bit against).
+    """
+    where = {name: i for i, name in enumerate(sequence)}
+
+    @lru_cache(maxsize=1)       # serves every bit (stripe_width_px reads each bit once)
+    def mid():
+        return 0.5 * (read_frame(where["white"]).astype(np.float32)
+                      + read_frame(where["black"]).astype(np.float32))
+
+    def pairs(axis, k):
+        i = where.get(f"{axis}{k}")
+        if i is None:
+            return None
+        j = where.get(f"{axis}{k}i")
+        if j is not None:
+            return read_frame(i), read_frame(j)
+        if "white" in where and "black" in where:
+            return read_frame(i), mid()
+        return None
+
+    return pairs
+
+
+def code_levels(cameras_pairs, bits: dict, min_stripe_px: float = MIN_STRIPE_PX) -> dict:
+    """Per code, the narrowest finest stripe the cameras see and the bits to leave out.
+
+    Parameters
+    ----------
+    cameras_pairs : iterable of callables
+        One :func:`bit_pair_reader` per camera (of the same pose).
+    bits : dict
+        ``{"x": bits_x, "y": bits_y}``: the codes' bits (0: no such code).
+    min_stripe_px : float
+        Narrowest finest stripe kept (camera px); 0 keeps every bit.
+
+    Returns
+    -------
+    levels : dict
+        ``{axis: {"stripe_px": float or None, "dropped_bits": int}}``: the narrowest width
+        of any camera (None where none tells), and the bits to drop so that the finest kept
+        is at least ``min_stripe_px`` wide. Both cameras drop the same bits, so that their
+        stripe indices stay the same code.
+    """
+    cameras_pairs = list(cameras_pairs)
+    levels = {}
+    for axis, n in bits.items():
+        if n <= 0:
+            continue
+        widths = [w for pairs in cameras_pairs
+                  for w in [stripe_width_px(lambda k: pairs(axis, k), n, axis)] if w is not None]
+        width = min(widths) if widths else None
+        drop = bits_to_drop(width, n, min_stripe_px) if min_stripe_px > 0 else 0
+        levels[axis] = {"stripe_px": width, "dropped_bits": drop}
+    return levels
