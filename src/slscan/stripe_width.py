@@ -27,6 +27,7 @@ finest stripe's width in camera px.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 from typing import Callable
 
@@ -38,8 +39,9 @@ MIN_STRIPE_PX = 1.5
 RELIABLE_RUN_PX = 8.0
 #: ... over at least this many whole runs
 MIN_RUNS = 30
-#: every this many lines are read
-LINE_STEP = 8
+#: every this many lines are read, or fewer where that leaves under MIN_LINES lines
+LINE_STEP = 32
+MIN_LINES = 64
 #: undecided pixels between two decided ones: more than this many (camera px) are no edge
 MAX_GAP_PX = 16
 #: a pixel is decided where |pattern - reference| is at least this share of its 99th percentile
@@ -63,12 +65,15 @@ def run_lengths(pattern: np.ndarray, reference: np.ndarray, axis: str) -> np.nda
         Distances between consecutive changes of the bit along a line (each at the middle
         of its ramp: the undecided pixels between two decided ones of either value, closer
         to the reference than :data:`DECIDED_SHARE` of the bit's signal) with no longer gap
-        (:data:`MAX_GAP_PX`) between them; every :data:`LINE_STEP`-th line.
+        (:data:`MAX_GAP_PX`) between them; every :data:`LINE_STEP`-th line (at least
+        :data:`MIN_LINES` lines where the image has them).
     """
-    d = np.asarray(pattern, np.float32) - np.asarray(reference, np.float32)
+    pattern, reference = np.asarray(pattern), np.asarray(reference)
     if axis == "y":
-        d = d.T
-    d = d[::LINE_STEP]
+        pattern, reference = pattern.T, reference.T
+    step = max(1, min(LINE_STEP, pattern.shape[0] // MIN_LINES))
+    # the lines first: a whole frame in float would cost more than the runs
+    d = pattern[::step].astype(np.float32) - reference[::step].astype(np.float32)
     mag = np.abs(d)
     top = float(np.percentile(mag, 99)) if mag.size else 0.0
     if top <= 0:
@@ -195,13 +200,18 @@ def code_levels(cameras_pairs, bits: dict, min_stripe_px: float = MIN_STRIPE_PX)
         is at least ``min_stripe_px`` wide. Both cameras drop the same bits, so that their
         stripe indices stay the same code.
     """
+    axes = [(axis, n) for axis, n in bits.items() if n > 0]
+
+    def widths_of(pairs):
+        return {axis: stripe_width_px(lambda k: pairs(axis, k), n, axis) for axis, n in axes}
+
     cameras_pairs = list(cameras_pairs)
+    # the cameras side by side: reading their frames is most of the cost, and frees the GIL
+    with ThreadPoolExecutor(max(1, len(cameras_pairs))) as pool:
+        per_camera = list(pool.map(widths_of, cameras_pairs))
     levels = {}
-    for axis, n in bits.items():
-        if n <= 0:
-            continue
-        widths = [w for pairs in cameras_pairs
-                  for w in [stripe_width_px(lambda k: pairs(axis, k), n, axis)] if w is not None]
+    for axis, n in axes:
+        widths = [w[axis] for w in per_camera if w[axis] is not None]
         width = min(widths) if widths else None
         drop = bits_to_drop(width, n, min_stripe_px) if min_stripe_px > 0 else 0
         levels[axis] = {"stripe_px": width, "dropped_bits": drop}
