@@ -12,7 +12,7 @@ decode:
   min_modulation: 0.2
   shadow_snr: 4.0
   band_rows: 256
-  min_stripe_px: 1.5   # finest bits seen narrower (camera px) are left out; 0 keeps all
+  min_stripe_px: 1.25  # finest bits seen narrower (camera px) are left out; 0 keeps all
 match:
   z_min_mm: null
   z_max_mm: null

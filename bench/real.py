@@ -37,8 +37,8 @@ from slscan.decode import decode
 from slscan.evaluate_real import plane_noise
 from slscan.images import read_gray
 from slscan.importers.opencv import import_opencv
-from slscan.patterns import coarsened, opencv_pattern_set
-from slscan.stripe_width import MIN_STRIPE_PX, bit_pair_reader, code_levels
+from slscan.patterns import opencv_pattern_set
+from slscan.stripe_width import MIN_STRIPE_PX, decoded_set, pattern_set_levels
 from slscan.match import disparity_range, match_coarse, match_fine
 from slscan.rectify import rectification, rectify_maps, remap_decoded
 from slscan.selfcal import refine_if_needed
@@ -93,10 +93,9 @@ def main() -> int:
         full = opencv_pattern_set(1280, 800)
         t0 = time.perf_counter()
         files = {cam: sorted((arc / "poses/pose00" / cam).iterdir()) for cam in ("left", "right")}
-        levels = code_levels([bit_pair_reader(lambda i, c=cam: read_gray(files[c][i]), full.sequence)
-                              for cam in files], {"x": full.bits_x, "y": full.bits_y},
-                             0.0 if "--all-bits" in sys.argv else MIN_STRIPE_PX)
-        pset, keep = coarsened(full, levels["x"]["dropped_bits"], levels["y"]["dropped_bits"])
+        levels = pattern_set_levels(full, [lambda i, c=cam: read_gray(files[c][i]) for cam in files],
+                                    0.0 if "--all-bits" in sys.argv else MIN_STRIPE_PX)
+        pset, keep = decoded_set(full, levels)
         maps = {}
         for cam in ("left", "right"):
             maps[cam] = decode(np.stack([read_gray(files[cam][i]) for i in keep]), pset)

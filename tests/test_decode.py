@@ -1152,7 +1152,7 @@ def test_frames_without_mixed_pixels_say_how_far_their_boundaries_lock():
 def test_stripes_finer_than_a_pixel_are_measured_and_their_bits_left_out():
     """OpenCV's 1-projector-px stripes seen 0.42 / 0.57 camera px wide (2.375 / 1.75
     projector px a camera px): the frames tell the width within 10 %; without the bits that
-    leave stripes under 1.5 camera px (2 of each code) the coordinates are 6x as close to
+    leave stripes under 1.25 camera px (2 of each code) the coordinates are 6x as close to
     the truth and 4x as many pixels decode (measured 0.27 -> 0.041 projector px RMS, 23.5 ->
     99 % valid). The paper set's stripes (2.8 / 2.1 camera px) keep every bit."""
     from slscan.patterns import coarsened, opencv_pattern_set
@@ -1185,16 +1185,74 @@ def test_stripes_finer_than_a_pixel_are_measured_and_their_bits_left_out():
     assert (kept["x"]["dropped_bits"], kept["y"]["dropped_bits"]) == (0, 0)
     assert code_levels([bit_pair_reader(lambda i: view["frames"][i], full.sequence)],
                        {"x": full.bits_x, "y": 0}, min_stripe_px=0)["x"]["dropped_bits"] == 0
+    # two cameras: the narrower's; a camera turned by 90 deg: the same widths, read down it
+    both = code_levels([bit_pair_reader(lambda i: paper["frames"][i], PAPER.sequence),
+                        bit_pair_reader(lambda i: view["frames"][i], full.sequence)],
+                       {"x": 7, "y": 7})
+    assert both["x"]["stripe_px"] == levels["x"]["stripe_px"], both
+    # the stage reads on from a failed (flat) first pose to the next
+    from slscan.steps.decode import code_levels_of
+    poses = np.stack([np.full_like(view["frames"], 40), view["frames"]])
+    read = code_levels_of({"left/frames": poses, "right/frames": poses}, full, 1.25)
+    assert read == {ax: {**levels[ax], "pose": 1} for ax in "xy"}, read
+    turned = np.ascontiguousarray(view["frames"].transpose(0, 2, 1))
+    sideways = code_levels([bit_pair_reader(lambda i: turned[i], full.sequence)],
+                           {"x": full.bits_x, "y": full.bits_y})
+    for ax in "xy":
+        assert abs(sideways[ax]["stripe_px"] / levels[ax]["stripe_px"] - 1) < 0.05, sideways
+
+
+def test_a_camera_with_stripes_but_no_located_boundaries_fails_its_pose():
+    """Stripes decoded, hardly any boundary located: nothing to match, so the pose fails and
+    says both shares and what to look at, as one that decodes nothing does."""
+    from slscan.steps.decode import pose_verdict
+
+    white = np.full((100, 100), 120, np.uint8)
+    counts = {"valid": 5000, "shadow": 5000}
+    assert pose_verdict(counts, white) == (False, None)
+    assert pose_verdict(counts, white, located=5000) == (False, None)
+    failed, why = pose_verdict(counts, white, located=3)
+    assert failed and why.startswith("50.00% of pixels decoded, 0.03% with their stripe "
+                                     "boundaries located") and "min_stripe_px" in why, why
+    failed, why = pose_verdict({"valid": 3, "shadow": 9997}, np.zeros((100, 100), np.uint8))
+    assert failed and "all dark" in why, why
+
+
+def test_runs_are_whole_between_edges_and_cut_at_long_gaps():
+    """Runs between the middles of consecutive edges along a line; decided pixels more than
+    MAX_GAP_PX apart (a shadow between them) cut the runs either side."""
+    from slscan.stripe_width import MAX_GAP_PX, run_lengths, stripe_width_px
+
+    line = np.where((np.arange(200) // 10) % 2 == 1, 200, 0).astype(np.float32)
+    line[95:95 + MAX_GAP_PX + 1] = 100                     # undecided: at the reference
+    frames = np.tile(line, (64, 1))
+    ref = np.full_like(frames, 100)
+    runs = run_lengths(frames, ref, "x")
+    # edges at 9.5, ..., 89.5 before the gap and 119.5, ..., 189.5 after: 8 + 7 runs a line
+    assert runs.size == 15 * 64 and np.all(runs == 10.0), runs
+    assert np.array_equal(run_lengths(frames.T, ref.T, "y"), runs)
+    whole = np.where((np.arange(200) // 10) % 2 == 1, 200, 0).astype(np.float32)
+    assert run_lengths(np.tile(whole, (64, 1)), ref, "x").size == 18 * 64     # no gap
+    whole[92:92 + MAX_GAP_PX - 1] = 100       # decided pixels MAX_GAP_PX apart: an edge's ramp
+    ramped = run_lengths(np.tile(whole, (64, 1)), ref, "x")
+    assert ramped.size == 18 * 64 and sorted(set(ramped)) == [9.5, 10.0, 10.5], set(ramped)
+    ramp = np.tile(np.where((np.arange(200) // 9) % 2 == 1, 200, 0).astype(np.float32), (64, 1))
+    ramp[:, 9::9] = 100                                    # one undecided pixel at each edge
+    assert np.allclose(run_lengths(ramp, ref, "x"), 9.0)
+    assert stripe_width_px(lambda k: None, 7, "x") is None
 
 
 def test_the_width_is_unknown_without_a_bit_to_read_it_by():
     """A bit with too few runs, or no reference (no inverse, no white and black), tells no
     width, and nothing is dropped then."""
-    from slscan.stripe_width import bit_pair_reader, bits_to_drop, code_levels, stripe_width_px
+    from slscan.stripe_width import (MIN_RUNS, bit_pair_reader, bits_to_drop, code_levels,
+                                     stripe_width_px, typical_run)
 
     flat = np.full((64, 64), 100, np.uint8)
     assert stripe_width_px(lambda k: (flat, flat), 7, "x") is None
+    assert typical_run(np.full(MIN_RUNS - 1, 20.0)) is None
+    assert typical_run(np.r_[np.full(MIN_RUNS, 20.0), 1.0, 500.0]) == 20.0
     assert bit_pair_reader(lambda i: flat, ["x0", "x1"])("x", 0) is None
     assert code_levels([bit_pair_reader(lambda i: flat, ["x0", "x1"])], {"x": 2}) == {
         "x": {"stripe_px": None, "dropped_bits": 0}}
-    assert [bits_to_drop(w, 11) for w in (None, 0.0, 1.5, 1.49, 0.3, 1e-4)] == [0, 0, 0, 1, 3, 10]
+    assert [bits_to_drop(w, 11) for w in (None, 0.0, 1.25, 1.24, 0.3, 1e-4)] == [0, 0, 0, 1, 3, 10]

@@ -482,7 +482,8 @@ def test_stripes_finer_than_the_cameras_pixels_are_decoded_without_their_finest_
     dec = zarr.open_group(str(out / "fine" / "work" / "decode.zarr"), mode="r").attrs
     levels = dec["code_levels"]
     assert 0.2 < levels["x"]["stripe_px"] < 0.35 and levels["x"]["dropped_bits"] == 3, levels
-    assert levels["y"]["dropped_bits"] >= 2, levels
+    assert levels["y"]["dropped_bits"] >= 2 and levels["x"]["pose"] == 0, levels
+    assert dec["decoded_patterns"]["bits_x"] == 11 - 3 and dec["decoded_patterns"]["stripe_px_x"] == 8
     assert "finest column bits" in dec["decode_notes"][0], dec["decode_notes"]
     assert "finest column bits" in (out / "fine" / "report" / "index.html").read_text()
     c = read_ply(out / "fine" / "clouds" / "pose00.ply")
@@ -498,5 +499,6 @@ def test_stripes_finer_than_the_cameras_pixels_are_decoded_without_their_finest_
                "--config", tmp_path / "all_bits.yaml", check=False)
     said = r.stdout + r.stderr
     assert r.returncode != 0 and "every pose failed to decode" in said, said[-2000:]
-    assert "boundaries not located" in said and "min_stripe_px" in said and "Traceback" not in said
+    assert "with their stripe boundaries located" in said and "min_stripe_px" in said, said[-2000:]
+    assert "Traceback" not in said
     assert not (tmp_path / "all" / "fine" / "clouds").exists()

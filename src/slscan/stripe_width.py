@@ -5,22 +5,26 @@ the levels of the whole pixels either side (:mod:`slscan._decode_edges`). A stri
 camera px wide holds a whole pixel between the two its boundaries cut in a share ``w - 1``
 of its phases (``1 <= w <= 2``; always from two px on), and below one px it is under the
 pixels' Nyquist limit (bit 0 is a square wave of period two stripes): the pixels alias it.
-Where the finest stripes hold a whole pixel less than half the time, their boundaries read
-as noise. This is what a 1-px-stripe set (OpenCV's GrayCodePattern) gives a camera with
-fewer pixels across the part than the projector has. The coarser bits alone code stripes
-of ``2**m`` projector px that the camera does resolve.
+Where few of the finest stripes hold a whole pixel, their boundaries are far noisier. This
+is what a 1-px-stripe set (OpenCV's GrayCodePattern) gives a camera with fewer pixels
+across the part than the projector has. The coarser bits alone code stripes of ``2**m``
+projector px that the camera does resolve.
 
-Measured with the simulator (true calibration, 2 poses, T-joint / bracket; OpenCV's set
-from a 1280 x 800 projector): at 640 x 480 the finest stripes are 0.53 camera px, and the
-RMS to the true surface was 0.21 / 0.20 mm with every bit, 0.068 / 0.061 without one and
-0.040 (T-joint) without two; at 320 x 240 (0.28 px, the tiny scene) 0.24 mm without two,
-0.044 without three. At 1280 x 960 (1.1 px) every bit measured 0.011 mm, one fewer 0.014 (what the rule
-keeps there: a loss of 3 um).
-The real statue (1.5 px, kept) measured more points with its finest bit (1.17 M against
-1.10 M), its local plane noise a little higher (0.091 against 0.081 mm).
+Measured (true calibration, 2 poses, T-joint / bracket, OpenCV's set from a 1280 x 800
+projector): at 640 x 480 the finest stripes are 0.53 camera px, and the RMS to the true
+surface was 0.21 / 0.20 mm with every bit, 0.068 / 0.061 mm without one (1.06 px stripes)
+and 0.040 / 0.039 mm without two (2.1 px); the tiny scene at 320 x 240 (0.28 px) 0.24 mm
+without two (1.12 px), 0.044 mm without three. At 1280 x 960 (1.1 px, sharp edges spread
+by the projector's blur over about a camera px) every bit measured 0.011 mm, one fewer
+0.014. The real statue's finest stripes are 1.5 px: with them it measures more points
+(1.17 M against 1.10 M without its finest bits) and its epipolar check passes (0.46 px
+against 0.50-0.53), its local plane noise a little higher (0.091 against 0.081 mm).
+:data:`MIN_STRIPE_PX` lies between: stripes that hold a whole pixel in a quarter of their
+phases. Nothing narrower was seen to measure better with its finest bit than without, and
+the real capture, at 1.5 px, sits 20 % above it.
 
 The width is measured on the frames: a Gray bit ``k`` (below the most significant) is lit in
-runs of ``2**(k + 1)`` stripes, so the median length of its whole runs along the coded
+runs of ``2**(k + 1)`` stripes, so the typical length of its whole runs along the coded
 direction, over a bit whose runs are long enough to be sure of, is ``2**(k + 1)`` times the
 finest stripe's width in camera px.
 """
@@ -33,16 +37,18 @@ from typing import Callable
 
 import numpy as np
 
-#: narrowest finest stripe (camera px) kept: half of its phases hold a whole pixel (see above)
-MIN_STRIPE_PX = 1.5
-#: a bit's runs must be at least this long (camera px, median) to tell the width by
+from .patterns import PatternSet, coarsened
+
+#: narrowest finest stripe (camera px) kept: a quarter of its phases hold a whole pixel
+MIN_STRIPE_PX = 1.25
+#: a bit's runs must be at least this long (camera px, typical_run) to tell the width by
 RELIABLE_RUN_PX = 8.0
 #: ... over at least this many whole runs
 MIN_RUNS = 30
 #: every this many lines are read, or fewer where that leaves under MIN_LINES lines
 LINE_STEP = 32
 MIN_LINES = 64
-#: undecided pixels between two decided ones: more than this many (camera px) are no edge
+#: two decided pixels more than this many px apart (a shadow between them) are no edge
 MAX_GAP_PX = 16
 #: a pixel is decided where |pattern - reference| is at least this share of its 99th percentile
 DECIDED_SHARE = 0.25
@@ -61,8 +67,8 @@ def run_lengths(pattern: np.ndarray, reference: np.ndarray, axis: str) -> np.nda
 
     Returns
     -------
-    runs : (n,) int64
-        Distances between consecutive changes of the bit along a line (each at the middle
+    runs : (n,) float64
+        Distances (in steps of half a px) between consecutive changes of the bit along a line (each at the middle
         of its ramp: the undecided pixels between two decided ones of either value, closer
         to the reference than :data:`DECIDED_SHARE` of the bit's signal) with no longer gap
         (:data:`MAX_GAP_PX`) between them; every :data:`LINE_STEP`-th line (at least
@@ -77,10 +83,10 @@ def run_lengths(pattern: np.ndarray, reference: np.ndarray, axis: str) -> np.nda
     mag = np.abs(d)
     top = float(np.percentile(mag, 99)) if mag.size else 0.0
     if top <= 0:
-        return np.zeros(0, np.int64)
+        return np.zeros(0)
     line, pos = np.nonzero(mag >= DECIDED_SHARE * top)     # decided pixels, line by line
     if pos.size < 3:
-        return np.zeros(0, np.int64)
+        return np.zeros(0)
     bit = d[line, pos] > 0
     same = line[1:] == line[:-1]
     gap = pos[1:] - pos[:-1]
@@ -93,11 +99,25 @@ def run_lengths(pattern: np.ndarray, reference: np.ndarray, axis: str) -> np.nda
     cuts = np.cumsum(cut)
     k = np.flatnonzero(change)
     whole = cuts[k[1:]] == cuts[k[:-1]]
-    return np.round(at[k[1:]] - at[k[:-1]])[whole].astype(np.int64)
+    return (at[k[1:]] - at[k[:-1]])[whole]
+
+
+def typical_run(runs: np.ndarray) -> float | None:
+    """Mean of the middle half of ``runs`` (camera px), None under :data:`MIN_RUNS` of them.
+
+    Robust to the few runs a shadow or a depth edge cuts short, as a median is, but not
+    held to the half-pixel steps in which each run is measured: over many runs at many
+    phases it resolves their length to a small fraction of a pixel.
+    """
+    runs = np.sort(np.asarray(runs, np.float64))
+    if runs.size < MIN_RUNS:
+        return None
+    q = runs.size // 4
+    return float(np.mean(runs[q:runs.size - q]))
 
 
 def stripe_width_px(bit_frames: Callable[[int], tuple | None], bits: int, axis: str) -> float | None:
-    """Median width (camera px) of the finest stripes of one code, or None where no bit tells.
+    """Width (camera px) of the finest stripes of one code, or None where no bit tells.
 
     Parameters
     ----------
@@ -106,25 +126,25 @@ def stripe_width_px(bit_frames: Callable[[int], tuple | None], bits: int, axis: 
     bits : int
         The code's bits.
     axis : {"x", "y"}
+        The direction the runs are measured along (:func:`run_lengths`).
 
-    The finest bit whose whole runs are at least :data:`RELIABLE_RUN_PX` long (median, over
-    :data:`MIN_RUNS` runs at least) tells it, where the next bit's runs are about twice as
-    long (a bit aliased by the pixels could read long runs that the next does not double).
+    The finest bit whose whole runs are at least :data:`RELIABLE_RUN_PX` long
+    (:func:`typical_run`) tells it, where the next bit's runs are about twice as long (a bit
+    aliased by the pixels could read long runs that the next does not double).
     """
-    medians = {}
+    typical = {}
 
-    def median(k):
-        if k not in medians:
+    def run_of(k):
+        if k not in typical:
             pair = bit_frames(k) if 0 <= k < bits - 1 else None
-            runs = run_lengths(*pair, axis) if pair is not None else np.zeros(0)
-            medians[k] = float(np.median(runs)) if runs.size >= MIN_RUNS else None
-        return medians[k]
+            typical[k] = typical_run(run_lengths(*pair, axis)) if pair is not None else None
+        return typical[k]
 
     for k in range(bits - 1):               # the most significant bit has one run a side
-        r = median(k)
+        r = run_of(k)
         if r is None or r < RELIABLE_RUN_PX:
             continue
-        nxt = median(k + 1)
+        nxt = run_of(k + 1)
         if nxt is not None and not 1.5 <= nxt / r <= 2.5:
             continue
         return r / 2 ** (k + 1)
@@ -196,23 +216,72 @@ def code_levels(cameras_pairs, bits: dict, min_stripe_px: float = MIN_STRIPE_PX)
     -------
     levels : dict
         ``{axis: {"stripe_px": float or None, "dropped_bits": int}}``: the narrowest width
-        of any camera (None where none tells), and the bits to drop so that the finest kept
+        of any camera (None where none tells), measured along the image axis it is the
+        narrower along (a camera may be turned by 90 deg), and the bits to drop so that the finest kept
         is at least ``min_stripe_px`` wide. Both cameras drop the same bits, so that their
         stripe indices stay the same code.
     """
-    axes = [(axis, n) for axis, n in bits.items() if n > 0]
-
-    def widths_of(pairs):
-        return {axis: stripe_width_px(lambda k: pairs(axis, k), n, axis) for axis, n in axes}
-
     cameras_pairs = list(cameras_pairs)
     # the cameras side by side: reading their frames is most of the cost, and frees the GIL
     with ThreadPoolExecutor(max(1, len(cameras_pairs))) as pool:
-        per_camera = list(pool.map(widths_of, cameras_pairs))
+        per_camera = list(pool.map(lambda pairs: camera_widths(pairs, bits), cameras_pairs))
+    return levels_of(per_camera, bits, min_stripe_px)
+
+
+def camera_widths(pairs: Callable, bits: dict) -> dict:
+    """``{axis: width or None}`` of one camera's frames (:func:`stripe_width_px`), along the
+    image axis it is the narrower along: a camera turned by 90 deg sees a code's stripes
+    change down its columns, and along the stripes the runs are long, few, or not doubled.
+
+    ``pairs``: a :func:`bit_pair_reader`; ``bits``: as :func:`code_levels` takes them.
+    """
+    widths = {}
+    for axis, n in bits.items():
+        if n <= 0:
+            continue
+        pair = lru_cache(maxsize=None)(lambda k, axis=axis: pairs(axis, k))
+        found = [w for along in ("x", "y") for w in [stripe_width_px(pair, n, along)] if w is not None]
+        widths[axis] = min(found) if found else None
+    return widths
+
+
+def levels_of(per_camera, bits: dict, min_stripe_px: float = MIN_STRIPE_PX) -> dict:
+    """:func:`code_levels` from each camera's :func:`camera_widths`: the narrowest, and the
+    bits to leave out for it."""
     levels = {}
-    for axis, n in axes:
-        widths = [w[axis] for w in per_camera if w[axis] is not None]
+    for axis, n in bits.items():
+        if n <= 0:
+            continue
+        widths = [w[axis] for w in per_camera if w.get(axis) is not None]
         width = min(widths) if widths else None
         drop = bits_to_drop(width, n, min_stripe_px) if min_stripe_px > 0 else 0
         levels[axis] = {"stripe_px": width, "dropped_bits": drop}
     return levels
+
+
+def coded_bits(pset: PatternSet) -> dict:
+    """``{axis: bits}`` of the codes ``pset`` projects whole: a code that lacks bits is not
+    decoded (decode's notes say so), so nothing is left out of it."""
+    return {ax: n for ax, n in (("x", pset.bits_x), ("y", pset.bits_y)) if pset.coded(ax)}
+
+
+def pattern_set_levels(pset: PatternSet, readers, min_stripe_px: float = MIN_STRIPE_PX) -> dict:
+    """:func:`code_levels` of the codes ``pset`` projects whole.
+
+    Parameters
+    ----------
+    pset : PatternSet
+    readers : iterable of callables ``i -> (H, W) array``
+        Frame ``i`` of ``pset.sequence`` of one pose, one reader per camera.
+    min_stripe_px : float
+
+    Of the codes it projects whole (:func:`coded_bits`).
+    """
+    return code_levels([bit_pair_reader(r, pset.sequence) for r in readers], coded_bits(pset),
+                       min_stripe_px)
+
+
+def decoded_set(pset: PatternSet, levels: dict) -> tuple:
+    """(coarser set, frames of ``pset.sequence`` it is made of): ``pset`` without the bits
+    ``levels`` (:func:`code_levels`) leave out (:func:`~slscan.patterns.coarsened`)."""
+    return coarsened(pset, *(levels.get(ax, {}).get("dropped_bits", 0) for ax in "xy"))

@@ -28,6 +28,7 @@ from ..images import read_gray
 from ..patterns import opencv_pattern_set
 from ..rectify import rectification, rectify_maps, remap_decoded
 from ..rig import dump_rig, make_rig
+from ..stripe_width import decoded_set, pattern_set_levels
 
 log = logging.getLogger("slscan")
 
@@ -77,7 +78,8 @@ def choose_pairing(lists: dict, pset, calib: dict, calib_swapped: dict | None = 
     calibration with the image sizes taken the other way round, for a file that records no
     sizes and lists of two sizes.
 
-    Each list is decoded once; both pairings are rectified with the calibration and judged
+    Each list is decoded once (without the finest bits its stripes are too narrow for:
+    :func:`slscan.stripe_width.pattern_set_levels`); both pairings are rectified with the calibration and judged
     by the epipolar check (rows of the same projector code must agree, disparities must be
     positive). A pairing whose check passes while the other's fails wins. A calibration
     that fits these images poorly may fail both: then the pairing with positive disparities
@@ -94,9 +96,13 @@ def choose_pairing(lists: dict, pset, calib: dict, calib_swapped: dict | None = 
     SlscanError
         When neither pairing is clearly better.
     """
+    # without the bits finer than the cameras resolve, as the decode stage does: aliased
+    # stripes would judge the pairings by noise
+    levels = pattern_set_levels(pset, [lambda i, f=f: read_gray(f[i]) for f in lists.values()])
+    coarse, keep = decoded_set(pset, levels)
     decoded = {}
     for cam, files in lists.items():
-        d = decode(np.stack([read_gray(p) for p in files]), pset)
+        d = decode(np.stack([read_gray(files[i]) for i in keep]), coarse)
         decoded[cam] = {k: d[k] for k in CHECKED_MAPS}
     sizes = {cam: decoded[cam]["reason"].shape[::-1] for cam in decoded}
     by_pairing = {("cam1", "cam2"): calib, ("cam2", "cam1"): calib_swapped or calib}

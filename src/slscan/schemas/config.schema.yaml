@@ -69,8 +69,8 @@ properties:
       min_stripe_px:
         type: number
         minimum: 0
-        default: 1.5
-        description: the finest code bits whose stripes the cameras see narrower than this (camera px, measured on the first pose's frames) are left out, as their boundaries read as noise (a stripe w px wide holds a whole pixel between its two cut ones in a share w - 1 of its phases); 0 keeps every bit
+        default: 1.25
+        description: the finest code bits whose stripes the cameras see narrower than this (camera px, measured on the frames of the first pose that tells it) are left out, as their boundaries are far noisier (a stripe w px wide holds a whole pixel between its two cut ones in a share w - 1 of its phases); 0 keeps every bit
   match:
     type: object
     default: {}

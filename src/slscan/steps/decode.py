@@ -13,16 +13,19 @@ from .. import reasons
 from ..archive import CAMERAS
 from ..decode import decode
 from ..parallel import map_tasks, threads_per_task
-from ..patterns import PatternSet, coarsened, from_rig
+from ..patterns import PatternSet, from_rig
 from ..errors import SlscanError
 from ..store import open_store, output_store, task_output
-from ..stripe_width import MIN_STRIPE_PX, bit_pair_reader, code_levels
+from ..stripe_width import (MIN_STRIPE_PX, bit_pair_reader, camera_widths, coded_bits,
+                            decoded_set, levels_of, pattern_set_levels)
 
 log = logging.getLogger("slscan")
 STAGE = "decode"
 MAPS = {  # name: (dtype (None: the frames'), units, description)
-    "col_index": ("int16", "stripe", "column stripe index, -1 invalid"),
-    "row_index": ("int16", "stripe", "row stripe index, -1 invalid or no row code"),
+    "col_index": ("int16", "stripe", "column stripe index of the decoded code (attrs "
+                  "decoded_patterns), -1 invalid"),
+    "row_index": ("int16", "stripe", "row stripe index of the decoded code (attrs "
+                  "decoded_patterns), -1 invalid or no row code"),
     "col_coord": ("float32", "projector px", "continuous projector column u, NaN invalid"),
     "row_coord": ("float32", "projector px", "continuous projector row v, NaN invalid"),
     "contrast": (None, "DN", "white - black contrast (the frames' dtype)"),
@@ -47,15 +50,16 @@ def pose_verdict(reason_counts: dict, white: np.ndarray, located: int | None = N
     white = black, i.e. as a shadow), else a dark scene.
     """
     valid_name = reasons.NAMES[reasons.VALID]
-    decoded = reason_counts.get(valid_name, 0)
-    valid = (decoded if located is None else min(decoded, located)) / max(white.size, 1)
+    decoded = reason_counts.get(valid_name, 0) / max(white.size, 1)
+    valid = decoded if located is None else min(decoded, located / max(white.size, 1))
     if valid >= FAILED_POSE_SHARE:
         return False, None
+    if decoded >= FAILED_POSE_SHARE:
+        return True, (f"{100 * decoded:.2f}% of pixels decoded, {100 * valid:.2f}% with their "
+                      "stripe boundaries located (finer stripes than the camera resolves? "
+                      "decode: min_stripe_px)")
     full = np.iinfo(white.dtype).max if white.dtype.kind in "ui" else float(np.nanmax(white))
-    if decoded / max(white.size, 1) >= FAILED_POSE_SHARE:
-        hint = ("stripes decoded, but their boundaries not located: finer stripes than the "
-                "camera resolves? (decode: min_stripe_px)")
-    elif float(np.mean(white >= full)) > 0.5:
+    if float(np.mean(white >= full)) > 0.5:
         hint = "saturated: exposure too long or projector too bright?"
     elif float(np.percentile(white, 99)) < 0.1 * full:
         hint = "all dark: projector off or not aimed at the part?"
@@ -65,9 +69,10 @@ def pose_verdict(reason_counts: dict, white: np.ndarray, located: int | None = N
     return True, f"{100 * valid:.2f}% of pixels decoded ({hint})"
 
 
-def _decode_camera(item, ingest, tmp_store, params, pset, keep):
+def _decode_camera(item, ingest, tmp_store, params, pset, keep, measure=False):
     """Decode one camera of one pose with ``pset``, made of the frames ``keep`` of the
-    archive's sequence (None: all); one task. Returns its summary."""
+    archive's sequence (None: all); one task. Returns its summary, with ``widths``
+    (:func:`~slscan.stripe_width.camera_widths`) where ``measure``."""
     index, cam = item
     frames = zarr.open_group(ingest, mode="r")[f"{cam}/frames"]
     out = task_output(tmp_store)
@@ -80,28 +85,33 @@ def _decode_camera(item, ingest, tmp_store, params, pset, keep):
     by_reason = dict(res["quality"]["x"]["reason_counts"])
     located = int(np.count_nonzero(res["col_coord"] == res["col_coord"]))    # not NaN
     failed, why = pose_verdict(by_reason, res["white"], located)
-    return {"failed": failed, "why": why, "quality": res.get("quality"), "reason_counts": by_reason}
+    summary = {"failed": failed, "why": why, "quality": res.get("quality"), "reason_counts": by_reason}
+    if measure:
+        summary["widths"] = camera_widths(bit_pair_reader(stack.__getitem__, pset.sequence),
+                                          coded_bits(pset))
+    return summary
 
 
 # poses read, first to last, until one tells the finest stripes' width (a failed first pose)
 LEVEL_POSES = 3
 
 
-def code_levels_of(ing, pset: PatternSet, min_stripe_px: float) -> dict:
-    """:func:`~slscan.stripe_width.code_levels` of the first pose whose frames tell the
-    column code's width (of the first :data:`LEVEL_POSES`), both cameras."""
-    bits = {"x": pset.bits_x, "y": pset.bits_y}
-    levels = {}
-    for i in range(min(LEVEL_POSES, ing[f"{CAMERAS[0]}/frames"].shape[0])):
-        readers = [bit_pair_reader(lambda j, f=ing[f"{cam}/frames"]: f[i, j], pset.sequence)
-                   for cam in CAMERAS]
-        levels = code_levels(readers, bits, min_stripe_px)
+def code_levels_of(ing, pset: PatternSet, min_stripe_px: float, first: int = 0) -> dict:
+    """:func:`~slscan.stripe_width.code_levels` of the first pose from ``first`` on whose
+    frames tell the column code's width (up to pose :data:`LEVEL_POSES` - 1), both cameras;
+    each code's entry also holds that ``pose`` (its index)."""
+    levels, i = {}, first
+    for i in range(first, min(LEVEL_POSES, ing[f"{CAMERAS[0]}/frames"].shape[0])):
+        levels = pattern_set_levels(pset, [lambda j, f=ing[f"{cam}/frames"], i=i: f[i, j]
+                                           for cam in CAMERAS], min_stripe_px)
         if levels.get("x", {}).get("stripe_px") is not None:
             break
+    for lv in levels.values():
+        lv["pose"] = i
     return levels
 
 
-def levels_note(levels: dict, pset: PatternSet, min_stripe_px: float) -> str | None:
+def levels_note(levels: dict, pset: PatternSet, min_stripe_px: float, poses) -> str | None:
     """One line where finest bits are left out (:func:`code_levels_of`), else None."""
     parts = []
     for ax, lv in levels.items():
@@ -109,16 +119,17 @@ def levels_note(levels: dict, pset: PatternSet, min_stripe_px: float) -> str | N
         if m:
             code = AXIS_CODES[ax]
             parts.append(f"the {f'{m} ' * (m > 1)}finest {code} bit{'s' * (m > 1)} ({code} stripes of "
-                         f"{pset.stripe_px(ax):.3g} projector px, {lv['stripe_px']:.2f} camera px "
+                         f"{pset.stripe_px(ax):.3g} projector px, about {lv['stripe_px']:.2g} camera px "
                          f"wide) left out: {code} stripes of {pset.stripe_px(ax) * 2 ** m:.3g} "
-                         f"projector px ({lv['stripe_px'] * 2 ** m:.2f} camera px) decoded")
+                         f"projector px (about {lv['stripe_px'] * 2 ** m:.2g} camera px) decoded")
     if not parts:
         return None
-    return (f"the cameras see the finest stripes narrower than {min_stripe_px:g} camera px, so "
-            "that most hold no whole pixel between the two their boundaries cut and each "
-            "boundary they place reads as noise: "
-            + "; ".join(parts) + " (decode: min_stripe_px). A pattern set whose finest stripes a camera resolves "
-            "would need fewer frames")
+    pose = poses[next(iter(levels.values()))["pose"]]
+    return (f"the cameras see the finest stripes narrower than {min_stripe_px:g} camera px (pose "
+            f"{pose}, the narrower camera), so that most hold no whole pixel between the two "
+            "their boundaries cut and the boundaries they place are far noisier: "
+            + "; ".join(parts) + " (decode: min_stripe_px). A pattern set whose finest stripes a "
+            "camera resolves would need fewer frames")
 
 
 def camera_quality(summary: dict, cam: str) -> dict:
@@ -234,9 +245,6 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     kernel_params = {k: v for k, v in params.items() if v is not None and k != "min_stripe_px"}
     full = from_rig(ing.attrs["rig"])
     min_px = params.get("min_stripe_px", MIN_STRIPE_PX)
-    levels = code_levels_of(ing, full, min_px)
-    pset, keep = coarsened(full, *(levels.get(ax, {}).get("dropped_bits", 0) for ax in "xy"))
-    keep = None if len(keep) == len(full.sequence) else keep
     items, threads = camera_tasks(len(poses), CPU_COUNT)   # the threaded scheduler's workers
     kernel_params.setdefault("threads", threads)
     with output_store(outputs["store"], STAGE, params, {"ingest": inputs["ingest"]},
@@ -251,15 +259,29 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                          attrs={"legend": reasons.legend()} if name.endswith("reason") else None)
             w.create(f"{cam}/white", shape, frames.dtype, ("pose", "y", "x"), "DN",
                      description="white frame (gray level of the points)")
-        done = map_tasks(partial(_decode_camera, ingest=inputs["ingest"],
-                                 tmp_store=str(w.root.store.root), params=kernel_params,
-                                 pset=pset, keep=keep),
-                         items, what="pose cameras")
+        task = partial(_decode_camera, ingest=inputs["ingest"], tmp_store=str(w.root.store.root),
+                       params=kernel_params)
+        # The first pose's cameras decode with every bit and measure the finest stripes'
+        # width on the frames they hold (reading them apart cost 0.85 s at paper size); only
+        # where bits are to be left out does it decode again, and every pose without them.
+        first = [it for it in items if it[0] == 0]
+        done = map_tasks(partial(task, pset=full, keep=None, measure=True), first, what="pose cameras")
+        levels = levels_of([s.pop("widths") for s in done], coded_bits(full), min_px)
+        for lv in levels.values():
+            lv["pose"] = 0
+        if levels.get("x", {}).get("stripe_px") is None and len(poses) > 1:
+            levels = code_levels_of(ing, full, min_px, first=1)     # the first pose failed
+        pset, keep = decoded_set(full, levels)
+        if len(keep) == len(full.sequence):
+            done += map_tasks(partial(task, pset=full, keep=None), items[len(first):],
+                              what="pose cameras")
+        else:
+            done = map_tasks(partial(task, pset=pset, keep=keep), items, what="pose cameras")
         summaries = [{"pose": p} for p in poses]
         for (i, cam), summary in zip(items, done):
             summaries[i][cam] = summary
         notes = decode_notes(summaries)
-        dropped = levels_note(levels, full, min_px)
+        dropped = levels_note(levels, full, min_px, poses)
         if dropped:
             notes.insert(0, dropped)
         for note in notes:      # what the pattern set lacks holds for every pose: said once
@@ -276,7 +298,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                 if s[cam]["failed"]:
                     failed.setdefault(s["pose"], []).append(f"{cam} camera: {s[cam]['why']}")
         w.set_attrs(pose_summary=summaries, decode_notes=notes, exposure_note=exposure,
-                    code_levels=levels,
+                    code_levels=levels, decoded_patterns=pset.to_rig()["patterns"],
                     locking_note=locking,
                     failed_poses={p: "; ".join(v) for p, v in failed.items()})
         for pose, why in failed.items():
