@@ -92,13 +92,12 @@ def main() -> int:
         t["import_s"] = time.perf_counter() - t0
         full = opencv_pattern_set(1280, 800)
         t0 = time.perf_counter()
-        files = {cam: sorted((arc / "poses/pose00" / cam).iterdir()) for cam in ("left", "right")}
-        levels = pattern_set_levels(full, [lambda i, c=cam: read_gray(files[c][i]) for cam in files],
+        stacks = {cam: np.stack([read_gray(f) for f in sorted((arc / "poses/pose00" / cam).iterdir())])
+                  for cam in ("left", "right")}
+        levels = pattern_set_levels(full, [st.__getitem__ for st in stacks.values()],
                                     0.0 if "--all-bits" in sys.argv else MIN_STRIPE_PX)
         pset, keep = decoded_set(full, levels)
-        maps = {}
-        for cam in ("left", "right"):
-            maps[cam] = decode(np.stack([read_gray(files[cam][i]) for i in keep]), pset)
+        maps = {cam: decode(stacks.pop(cam)[keep], pset) for cam in ("left", "right")}
         t["decode_s"] = time.perf_counter() - t0
         calib = read_calibration_file(arc / "calib/calibration.yml")
     t0 = time.perf_counter()

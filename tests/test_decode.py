@@ -1190,16 +1190,32 @@ def test_stripes_finer_than_a_pixel_are_measured_and_their_bits_left_out():
                         bit_pair_reader(lambda i: view["frames"][i], full.sequence)],
                        {"x": 7, "y": 7})
     assert both["x"]["stripe_px"] == levels["x"]["stripe_px"], both
-    # the stage reads on from a failed (flat) first pose to the next
-    from slscan.steps.decode import code_levels_of
-    poses = np.stack([np.full_like(view["frames"], 40), view["frames"]])
-    read = code_levels_of({"left/frames": poses, "right/frames": poses}, full, 1.25)
+    # the stage decodes on from a failed (flat) first pose to the next, and no further
+    from slscan.steps.decode import first_levels
+    from slscan.stripe_width import camera_widths
+    poses = [np.full_like(view["frames"], 40), view["frames"], view["frames"]]
+    asked = []
+
+    def decode_pose(i):
+        asked.append(i)
+        widths = camera_widths(bit_pair_reader(poses[i].__getitem__, full.sequence),
+                               {"x": full.bits_x, "y": full.bits_y}, turned=False)
+        return [{"pose": i, "cam": cam, "widths": dict(widths)} for cam in ("left", "right")]
+
+    read, done = first_levels(decode_pose, len(poses), {"x": full.bits_x, "y": full.bits_y}, 1.25)
     assert read == {ax: {**levels[ax], "pose": 1} for ax in "xy"}, read
+    assert asked == [0, 1] and [(d["pose"], d["cam"]) for d in done] == [
+        (0, "left"), (0, "right"), (1, "left"), (1, "right")] and not any("widths" in d for d in done)
+    # a camera turned by 90 deg: the same widths, read down it (told, or found along both axes)
     turned = np.ascontiguousarray(view["frames"].transpose(0, 2, 1))
     sideways = code_levels([bit_pair_reader(lambda i: turned[i], full.sequence)],
                            {"x": full.bits_x, "y": full.bits_y})
+    told = camera_widths(bit_pair_reader(turned.__getitem__, full.sequence),
+                         {"x": full.bits_x, "y": full.bits_y}, turned=True)
     for ax in "xy":
         assert abs(sideways[ax]["stripe_px"] / levels[ax]["stripe_px"] - 1) < 0.05, sideways
+        assert told[ax] == sideways[ax]["stripe_px"], (told, sideways)
+    assert decode(turned, full)["quality"]["turned"] and not all_bits["quality"]["turned"]
 
 
 def test_a_camera_with_stripes_but_no_located_boundaries_fails_its_pose():

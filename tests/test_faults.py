@@ -172,19 +172,24 @@ def test_calibration_file_with_wrong_shapes(sim_copy, tmp_path):
 
 # -- poses that fail, cameras swapped ---------------------------------------------------------------
 
-@pytest.mark.parametrize("level,why", [(0, "all dark"), (255, "saturated")])
-def test_dark_or_saturated_pose_fails_alone(sim_copy, tmp_path, level, why):
-    for p in (sim_copy / "poses" / "pose01").rglob("*.png"):
+@pytest.mark.parametrize("level,why,pose", [(0, "all dark", 1), (255, "saturated", 1), (0, "all dark", 0)])
+def test_dark_or_saturated_pose_fails_alone(sim_copy, tmp_path, level, why, pose):
+    """A failed first pose also tells decode nothing of the stripes' width: the next does."""
+    bad, good = f"pose{pose:02d}", f"pose{1 - pose:02d}"
+    for p in (sim_copy / "poses" / bad).rglob("*.png"):
         cv2.imwrite(str(p), np.full(cv2.imread(str(p), 0).shape, level, np.uint8))
     before = tree_hash(sim_copy)
     r = slscan("run", sim_copy, "--results", tmp_path / "r", check=False)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert "Traceback" not in r.stdout + r.stderr
-    warn = [ln for ln in (r.stdout + r.stderr).splitlines() if "pose01" in ln and "failed" in ln]
+    warn = [ln for ln in (r.stdout + r.stderr).splitlines() if bad in ln and "failed" in ln]
     assert warn and why in warn[0], r.stdout[-3000:]
     out = tmp_path / "r" / "tiny"
-    assert (out / "clouds" / "pose00.ply").is_file() and not (out / "clouds" / "pose01.ply").exists()
+    assert (out / "clouds" / f"{good}.ply").is_file() and not (out / "clouds" / f"{bad}.ply").exists()
     assert (out / "report" / "index.html").is_file()
+    levels = zarr.open_group(out / "work" / "decode.zarr", mode="r").attrs["code_levels"]
+    assert {ax: lv["pose"] for ax, lv in levels.items()} == {"x": 1 - pose, "y": 1 - pose}, levels
+    assert all(lv["stripe_px"] > 1.25 for lv in levels.values()), levels
     assert tree_hash(sim_copy) == before
 
 

@@ -204,8 +204,9 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
     ``noise_level_dn``, the median (W + B) / 2 of the pixels not in shadow, so that they
     compare between pattern sets), ``saturation_dn``, ``white``,
     ``black`` (where they came from), ``notes`` (what was missing and what was done),
-    ``overexposed_fraction_of_lit`` (:func:`_overexposed_share`) and ``response`` (the
-    frames' response exponent, :func:`_response`). Where the frames were linearised, the
+    ``overexposed_fraction_of_lit`` (:func:`_overexposed_share`), ``response`` (the
+    frames' response exponent, :func:`_response`) and ``turned`` (True where the column code
+    ran down the image, a camera turned by 90 deg, and the frames were decoded transposed). Where the frames were linearised, the
     noise, thresholds and saturation level in ``quality`` are in the 16-bit linear levels
     decode worked in; ``white`` and ``contrast`` stay in the frames' own.
 
@@ -272,6 +273,7 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
         quality[ax] = _axis_quality(plan, ax, out["r" + ax], total, ctx.tol[ax])
     quality["overexposed_fraction_of_lit"] = _overexposed_share(out, sat, quality["x"])
     quality["response"] = response
+    quality["turned"] = False
     if response["linearised"]:
         # what is stored is in the frames' own levels (the points' gray, the archive's DN)
         result["white"], result["contrast"] = _encoded_white_contrast(encoded, plan)
@@ -378,6 +380,7 @@ def _decode_turned(frames: np.ndarray, pset: PatternSet, params: dict) -> dict:
     del turned
     out = {k: (cv2.transpose(v) if isinstance(v, np.ndarray) else v) for k, v in res.items()}
     out["quality"]["notes"] = [*out["quality"].get("notes", []), TURNED_NOTE]
+    out["quality"]["turned"] = True
     return out
 
 

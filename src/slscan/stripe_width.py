@@ -68,11 +68,11 @@ def run_lengths(pattern: np.ndarray, reference: np.ndarray, axis: str) -> np.nda
     Returns
     -------
     runs : (n,) float64
-        Distances (in steps of half a px) between consecutive changes of the bit along a line (each at the middle
-        of its ramp: the undecided pixels between two decided ones of either value, closer
-        to the reference than :data:`DECIDED_SHARE` of the bit's signal) with no longer gap
-        (:data:`MAX_GAP_PX`) between them; every :data:`LINE_STEP`-th line (at least
-        :data:`MIN_LINES` lines where the image has them).
+        Distances (in steps of half a px) between consecutive changes of the bit along a
+        line (each at the middle of its ramp: the undecided pixels between two decided ones
+        of either value, closer to the reference than :data:`DECIDED_SHARE` of the bit's
+        signal) with no longer gap (:data:`MAX_GAP_PX`) between them; every
+        :data:`LINE_STEP`-th line (at least :data:`MIN_LINES` lines where the image has them).
     """
     pattern, reference = np.asarray(pattern), np.asarray(reference)
     if axis == "y":
@@ -217,9 +217,9 @@ def code_levels(cameras_pairs, bits: dict, min_stripe_px: float = MIN_STRIPE_PX)
     levels : dict
         ``{axis: {"stripe_px": float or None, "dropped_bits": int}}``: the narrowest width
         of any camera (None where none tells), measured along the image axis it is the
-        narrower along (a camera may be turned by 90 deg), and the bits to drop so that the finest kept
-        is at least ``min_stripe_px`` wide. Both cameras drop the same bits, so that their
-        stripe indices stay the same code.
+        narrower along (a camera may be turned by 90 deg), and the bits to drop so that the
+        finest kept is at least ``min_stripe_px`` wide. Both cameras drop the same bits, so
+        that their stripe indices stay the same code.
     """
     cameras_pairs = list(cameras_pairs)
     # the cameras side by side: reading their frames is most of the cost, and frees the GIL
@@ -228,19 +228,28 @@ def code_levels(cameras_pairs, bits: dict, min_stripe_px: float = MIN_STRIPE_PX)
     return levels_of(per_camera, bits, min_stripe_px)
 
 
-def camera_widths(pairs: Callable, bits: dict) -> dict:
-    """``{axis: width or None}`` of one camera's frames (:func:`stripe_width_px`), along the
-    image axis it is the narrower along: a camera turned by 90 deg sees a code's stripes
-    change down its columns, and along the stripes the runs are long, few, or not doubled.
+def camera_widths(pairs: Callable, bits: dict, turned: bool | None = None) -> dict:
+    """``{axis: width or None}`` of one camera's frames (:func:`stripe_width_px`).
 
-    ``pairs``: a :func:`bit_pair_reader`; ``bits``: as :func:`code_levels` takes them.
+    Parameters
+    ----------
+    pairs : callable
+        A :func:`bit_pair_reader`.
+    bits : dict
+        As :func:`code_levels` takes them.
+    turned : bool or None
+        Whether the column code runs down the image (a camera turned by 90 deg), as decode
+        found it (its quality's ``turned``): each code is measured along the one image axis
+        it changes along. None: along both, the narrower kept (along the stripes the runs
+        are long, few, or not doubled, and tell nothing).
     """
     widths = {}
     for axis, n in bits.items():
         if n <= 0:
             continue
         pair = lru_cache(maxsize=None)(lambda k, axis=axis: pairs(axis, k))
-        found = [w for along in ("x", "y") for w in [stripe_width_px(pair, n, along)] if w is not None]
+        alongs = ("x", "y") if turned is None else (("y" if axis == "x" else "x") if turned else axis,)
+        found = [w for along in alongs for w in [stripe_width_px(pair, n, along)] if w is not None]
         widths[axis] = min(found) if found else None
     return widths
 
@@ -274,8 +283,6 @@ def pattern_set_levels(pset: PatternSet, readers, min_stripe_px: float = MIN_STR
     readers : iterable of callables ``i -> (H, W) array``
         Frame ``i`` of ``pset.sequence`` of one pose, one reader per camera.
     min_stripe_px : float
-
-    Of the codes it projects whole (:func:`coded_bits`).
     """
     return code_levels([bit_pair_reader(r, pset.sequence) for r in readers], coded_bits(pset),
                        min_stripe_px)

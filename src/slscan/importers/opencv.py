@@ -78,8 +78,9 @@ def choose_pairing(lists: dict, pset, calib: dict, calib_swapped: dict | None = 
     calibration with the image sizes taken the other way round, for a file that records no
     sizes and lists of two sizes.
 
-    Each list is decoded once (without the finest bits its stripes are too narrow for:
-    :func:`slscan.stripe_width.pattern_set_levels`); both pairings are rectified with the calibration and judged
+    Each list is read once and decoded once (without the finest bits its stripes are too
+    narrow for: :func:`slscan.stripe_width.pattern_set_levels`, measured on the frames read);
+    both pairings are rectified with the calibration and judged
     by the epipolar check (rows of the same projector code must agree, disparities must be
     positive). A pairing whose check passes while the other's fails wins. A calibration
     that fits these images poorly may fail both: then the pairing with positive disparities
@@ -98,11 +99,12 @@ def choose_pairing(lists: dict, pset, calib: dict, calib_swapped: dict | None = 
     """
     # without the bits finer than the cameras resolve, as the decode stage does: aliased
     # stripes would judge the pairings by noise
-    levels = pattern_set_levels(pset, [lambda i, f=f: read_gray(f[i]) for f in lists.values()])
+    stacks = {cam: np.stack([read_gray(f) for f in files]) for cam, files in lists.items()}
+    levels = pattern_set_levels(pset, [st.__getitem__ for st in stacks.values()])
     coarse, keep = decoded_set(pset, levels)
     decoded = {}
-    for cam, files in lists.items():
-        d = decode(np.stack([read_gray(files[i]) for i in keep]), coarse)
+    for cam in list(stacks):
+        d = decode(stacks.pop(cam)[keep], coarse)
         decoded[cam] = {k: d[k] for k in CHECKED_MAPS}
     sizes = {cam: decoded[cam]["reason"].shape[::-1] for cam in decoded}
     by_pairing = {("cam1", "cam2"): calib, ("cam2", "cam1"): calib_swapped or calib}

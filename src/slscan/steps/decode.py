@@ -17,7 +17,7 @@ from ..patterns import PatternSet, from_rig
 from ..errors import SlscanError
 from ..store import open_store, output_store, task_output
 from ..stripe_width import (MIN_STRIPE_PX, bit_pair_reader, camera_widths, coded_bits,
-                            decoded_set, levels_of, pattern_set_levels)
+                            decoded_set, levels_of)
 
 log = logging.getLogger("slscan")
 STAGE = "decode"
@@ -87,32 +87,39 @@ def _decode_camera(item, ingest, tmp_store, params, pset, keep, measure=False):
     failed, why = pose_verdict(by_reason, res["white"], located)
     summary = {"failed": failed, "why": why, "quality": res.get("quality"), "reason_counts": by_reason}
     if measure:
+        # along the image axis decode found each code to change along
         summary["widths"] = camera_widths(bit_pair_reader(stack.__getitem__, pset.sequence),
-                                          coded_bits(pset))
+                                          coded_bits(pset), res["quality"]["turned"])
     return summary
 
 
-# poses read, first to last, until one tells the finest stripes' width (a failed first pose)
+# poses decoded with every bit, first to last, until one tells the finest stripes' width
 LEVEL_POSES = 3
 
 
-def code_levels_of(ing, pset: PatternSet, min_stripe_px: float, first: int = 0) -> dict:
-    """:func:`~slscan.stripe_width.code_levels` of the first pose from ``first`` on whose
-    frames tell the column code's width (up to pose :data:`LEVEL_POSES` - 1), both cameras;
-    each code's entry also holds that ``pose`` (its index)."""
-    levels, i = {}, first
-    for i in range(first, min(LEVEL_POSES, ing[f"{CAMERAS[0]}/frames"].shape[0])):
-        levels = pattern_set_levels(pset, [lambda j, f=ing[f"{cam}/frames"], i=i: f[i, j]
-                                           for cam in CAMERAS], min_stripe_px)
+def first_levels(decode_pose, n_poses: int, bits: dict, min_stripe_px: float) -> tuple:
+    """(levels, summaries): the :func:`~slscan.stripe_width.levels_of` of the first pose
+    whose cameras tell the column code's width, up to pose :data:`LEVEL_POSES` - 1 (the
+    first may have failed), each code's entry holding that ``pose`` (its index); and the
+    summaries of the poses so decoded, in order.
+
+    ``decode_pose``: pose index -> its cameras' summaries, each with its ``widths``
+    (:func:`~slscan.stripe_width.camera_widths`), which are taken out.
+    """
+    done, levels, i = [], {}, 0
+    for i in range(min(LEVEL_POSES, n_poses)):
+        cams = decode_pose(i)
+        done += cams
+        levels = levels_of([c.pop("widths") for c in cams], bits, min_stripe_px)
         if levels.get("x", {}).get("stripe_px") is not None:
             break
     for lv in levels.values():
         lv["pose"] = i
-    return levels
+    return levels, done
 
 
 def levels_note(levels: dict, pset: PatternSet, min_stripe_px: float, poses) -> str | None:
-    """One line where finest bits are left out (:func:`code_levels_of`), else None."""
+    """One line where finest bits are left out (:func:`first_levels`), else None."""
     parts = []
     for ax, lv in levels.items():
         m = lv["dropped_bits"]
@@ -264,16 +271,13 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         # The first pose's cameras decode with every bit and measure the finest stripes'
         # width on the frames they hold (reading them apart cost 0.85 s at paper size); only
         # where bits are to be left out does it decode again, and every pose without them.
-        first = [it for it in items if it[0] == 0]
-        done = map_tasks(partial(task, pset=full, keep=None, measure=True), first, what="pose cameras")
-        levels = levels_of([s.pop("widths") for s in done], coded_bits(full), min_px)
-        for lv in levels.values():
-            lv["pose"] = 0
-        if levels.get("x", {}).get("stripe_px") is None and len(poses) > 1:
-            levels = code_levels_of(ing, full, min_px, first=1)     # the first pose failed
+        def decode_pose(i):
+            return map_tasks(partial(task, pset=full, keep=None, measure=True),
+                             [it for it in items if it[0] == i], what="pose cameras")
+        levels, done = first_levels(decode_pose, len(poses), coded_bits(full), min_px)
         pset, keep = decoded_set(full, levels)
         if len(keep) == len(full.sequence):
-            done += map_tasks(partial(task, pset=full, keep=None), items[len(first):],
+            done += map_tasks(partial(task, pset=full, keep=None), items[len(done):],
                               what="pose cameras")
         else:
             done = map_tasks(partial(task, pset=pset, keep=keep), items, what="pose cameras")
