@@ -193,6 +193,22 @@ def test_dark_or_saturated_pose_fails_alone(sim_copy, tmp_path, level, why, pose
     assert tree_hash(sim_copy) == before
 
 
+def test_a_turntable_that_did_not_turn_is_said(sim_copy, tmp_path):
+    """The same view twice (pose01 a copy of pose00: a stalled turntable, a folder copied
+    twice): no turntable to register them by (registration used to stop with an internal
+    error there); the run finishes with pose00's model and says why pose01 is not in it."""
+    shutil.rmtree(sim_copy / "poses" / "pose01")
+    shutil.copytree(sim_copy / "poses" / "pose00", sim_copy / "poses" / "pose01")
+    r = slscan("run", sim_copy, "--results", tmp_path / "r", check=False)
+    out = r.stdout + r.stderr
+    assert r.returncode == 0 and "Traceback" not in out and "internal error" not in out, out[-3000:]
+    warn = [ln for ln in out.splitlines() if "pose pose01 left out of the merged model" in ln]
+    assert warn and "the poses did not turn" in warn[0], out[-3000:]
+    res = tmp_path / "r" / "tiny"
+    assert (res / "merged.ply").is_file() and (res / "merged_mesh.ply").is_file(), sorted(res.iterdir())
+    assert "the poses did not turn" in (res / "report" / "index.html").read_text()
+
+
 def test_overexposed_pose_is_said_and_its_lost_pixels_say_why(sim_copy, tmp_path):
     """Twice the light on one pose clips the lit pattern beside many stripe boundaries: the
     pose still measures what it can; the log and the report say that the exposure costs

@@ -239,6 +239,51 @@ def test_turntable_consensus_from_multi_step_edges():
     assert tt1["inliers"] == [0, 2] and abs(abs(tt1["step_deg"]) - 60.0) < 1e-6, tt1
 
 
+def test_neighbour_pairs_that_span_no_step_or_several_are_counted():
+    """A turntable that stalls gives the same view twice (0 steps), one that skips gives 2:
+    each pair's motion is a whole number of consensus steps about its axis, or it keeps 1
+    (a slid or tilted motion, a pair not registered). No motion turning: no consensus."""
+    from slscan.merge_register import _screw, step_counts, turntable_consensus
+    axis = np.array([0.02, 0.9996, -0.01])
+    axis /= np.linalg.norm(axis)
+    point = np.array([3.0, -20.0, 500.0])
+    tilted = np.array([0.3, 0.95, 0.0]) / np.linalg.norm([0.3, 0.95, 0.0])
+    motions = [_screw(axis, point, 60.0), _screw(axis, point, 0.5), _screw(axis, point, 121.0),
+               _screw(axis, point, 30.0), _screw(tilted, point, 60.0), None, _screw(axis, point, 180.0)]
+    counts = step_counts(motions, {"axis": axis, "step_deg": 60.0})
+    assert counts.tolist() == [1, 0, 2, 1, 1, 1, 3], counts
+    assert step_counts(motions[:3], {"axis": -axis, "step_deg": -60.0}).tolist() == [1, 0, 2]
+    assert turntable_consensus([np.eye(4), _screw(axis, point, 0.3)]) is None
+    assert abs(turntable_consensus([np.eye(4), _screw(axis, point, 60.0)])["step_deg"]) == pytest.approx(60.0)
+
+
+def test_a_stalled_turntable_registers_its_repeated_view(vessel):
+    """Poses 0, 1, 1 again (new noise: the turntable stalled), 2, 3: taken a step each, every
+    pose after the stall was predicted 60 deg off; the pair now spans 0 steps. Two views of
+    one pose alone show no turntable and say so."""
+    clouds, part_to_left, _ = vessel
+    rng = np.random.default_rng(7)
+    again = clouds[1] + rng.normal(0.0, NOISE_MM, clouds[1].shape)
+    order = [0, 1, 1, 2, 3]
+    res = register_poses([clouds[0], clouds[1], again, clouds[2], clouds[3]])
+    assert res["registered"].all(), res["reasons"]
+    assert res["turntable"]["steps_spanned"] == [1, 0, 1, 1], res["turntable"]
+    err = pose_errors(res["transforms"], part_to_left[order], [clouds[0], clouds[1], again, clouds[2], clouds[3]])
+    assert err[:, 0].max() < 0.1 and err[:, 1].max() < 0.2, err
+    from slscan.steps.merge import uneven_steps
+    ids = ["p0", "p1", "p1b", "p2", "p3"]
+    assert uneven_steps(res["turntable"], ids) == [
+        "poses p1 and p1b show the same view: the turntable did not turn between them "
+        "(registered as one place)"]
+    assert uneven_steps({"steps_spanned": [2], "step_deg": -45.0}, ids) == [
+        "poses p0 and p1 are 2 turntable steps of 45.0 deg apart, not one (steps skipped, or "
+        "poses missing)"]
+    assert uneven_steps(None, ids) == []
+    lone = register_poses([clouds[1], again])
+    assert not lone["registered"].any() and lone["turntable"] is None
+    assert all(r.startswith("the poses did not turn") for r in lone["reasons"]), lone["reasons"]
+
+
 def _true_turntable(part_to_left):
     """Axis (3,), a point of the axis line (3,) mm and the step (deg) of the simulated
     turntable, from the true motion of pose 0 into pose 1."""
@@ -268,7 +313,7 @@ def test_the_axis_line_is_fitted_to_every_pose(bracket, bracket_poses):
     true = _true_turntable(bracket[1])
     across = np.cross(true["axis"], [1.0, 0.0, 0.0])
     start = {**true, "point": true["point"] + 12.0 * across / np.linalg.norm(across)}
-    axis, point, angles = _coarse_turntable(bracket_poses, start)
+    axis, point, angles = _coarse_turntable(bracket_poses, start, np.arange(6))
     assert _line_offset(axis, point, true) < 0.3, point
     assert np.degrees(np.arccos(min(1.0, abs(axis @ true["axis"])))) < 0.05, axis
     assert np.allclose(np.degrees(angles), -60.0 * np.arange(6)), angles   # the consensus's

@@ -769,7 +769,8 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
     dict or None
         ``axis`` (3,) unit vector, ``point`` (3,) mm (a point of the axis line),
         ``step_deg`` (right-handed about ``axis``), ``inliers`` (indices into ``relative``).
-        None when ``relative`` is empty.
+        None when ``relative`` is empty or no motion turns by at least
+        ``max(MIN_STEP_DEG, 2 * step_tol_deg)`` a step (a stalled turntable: no axis).
     """
     if not relative:
         return None
@@ -778,10 +779,15 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
     ang = np.linalg.norm(rv, axis=1)
     axes = rv / np.maximum(ang, 1e-12)[:, None]
     # Candidates: every per-step angle a motion allows, s * phi = +-theta (mod 2 pi), |phi| <= pi.
-    cands = [(axes[k], (sign * ang[k] + 2 * np.pi * m) / steps[k])
-             for k in range(len(relative)) for sign in (1, -1)
+    # A step within twice the tolerance of none could be a stall's as well: it would give no
+    # axis, and leave the poses that did turn without a model.
+    least = np.deg2rad(max(MIN_STEP_DEG, 2.0 * step_tol_deg))
+    cands = [(axes[k], phi) for k in range(len(relative)) for sign in (1, -1)
              for m in range(-abs(steps[k]), abs(steps[k]) + 1)
-             if abs(sign * ang[k] + 2 * np.pi * m) <= np.pi * abs(steps[k]) + 1e-9]
+             for phi in [(sign * ang[k] + 2 * np.pi * m) / steps[k]]
+             if abs(sign * ang[k] + 2 * np.pi * m) <= np.pi * abs(steps[k]) + 1e-9 and abs(phi) >= least]
+    if not cands:
+        return None
 
     def support(axis, phi):
         rot = np.array([_rotation_deg(cv2.Rodrigues(axis * phi * s)[0].T @ t[:3, :3])
@@ -804,6 +810,8 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
     sign = np.sign(axes[inl] @ best[1])
     w = np.sin(np.minimum(ang[inl], np.pi - 1e-6) / 2.0)
     axis = ((axes[inl] * sign[:, None]) * w[:, None]).sum(axis=0)
+    if not np.linalg.norm(axis) > 0:        # no inlier turned: no axis to tell
+        return None
     axis /= np.linalg.norm(axis)
     # Step: least squares over the inliers' angles about that axis, each unwrapped to its
     # prediction (a motion of s steps weighs s times more: its angle is s steps' worth).
@@ -830,13 +838,62 @@ def _chained(steps):
     return pose
 
 
-def _coarse_turntable(data, tt):
+def step_counts(relative, tt, axis_tol_deg=2.0, step_tol_deg=2.0) -> np.ndarray:
+    """How many turntable steps each neighbour motion spans: 1, or the whole number ``m``
+    (0 to :data:`MAX_STEPS_SPANNED`) of the consensus step whose rotation about its axis the
+    motion is within ``step_tol_deg`` of (and whose axis, where it turns 20 deg or more,
+    within ``axis_tol_deg``).
+
+    A turntable that stalls between two poses gives the same view twice (0 steps); one that
+    skips a step gives 2. Taken as one step, such a pair disagrees with the turntable, and
+    re-registered turning one step it fits wrongly, or not at all (a part nearly symmetric
+    about the axis fits at any angle), and so do the poses after it. A motion that is no
+    whole number of steps (ICP slid along a plate, a pair that did not register) keeps 1.
+
+    Parameters
+    ----------
+    relative : list of (4, 4) float arrays or None
+        Each neighbour pair's motion (pose k -> pose k + 1), None where not registered.
+    tt : dict
+        :func:`turntable_consensus`'s ``axis`` and ``step_deg``.
+
+    Returns
+    -------
+    counts : (len(relative),) int
+    """
+    axis = np.asarray(tt["axis"], np.float64)
+    counts = np.ones(len(relative), int)
+    for k, t in enumerate(relative):
+        if t is None:
+            continue
+        rv = _rotvec(t[:3, :3])
+        ang = float(np.linalg.norm(rv))
+        if ang >= np.deg2rad(20.0) and np.degrees(np.arccos(min(1.0, abs(rv @ axis) / ang))) > axis_tol_deg:
+            continue
+        for m in range(MAX_STEPS_SPANNED + 1):
+            pred = cv2.Rodrigues(axis * np.deg2rad(m * tt["step_deg"]))[0]
+            if _rotation_deg(pred.T @ t[:3, :3]) <= step_tol_deg:
+                counts[k] = m
+                break
+    return counts
+
+
+#: a consensus step smaller than this (deg) cannot be told from a stalled turntable
+MIN_STEP_DEG = 1.0
+#: the most steps a neighbour pair is taken to span (a turntable that skipped steps)
+MAX_STEPS_SPANNED = 3
+
+
+def _coarse_turntable(data, tt, position):
     """The consensus's axis line fitted to every usable pose at once, over all levels but
     the finest (:func:`turntable_adjust`, the poses turned by the consensus step).
 
     The angles stay: a step's rotation is what a sliding pair still gets right, and freed
     here, a group of poses tied to the others only by thin rims (a plate's back views)
     turned 15 deg away while the line came back from 12 mm off (the bracket, 320 x 240).
+
+    ``position`` (P,): each pose's place on the turntable, in steps from the first pose
+    (:func:`step_counts` summed).
 
     Returns
     -------
@@ -846,7 +903,7 @@ def _coarse_turntable(data, tt):
     p = data.p
     n = len(data.pcd)
     nodes = [k for k in range(n) if data.usable[k]]
-    angles = np.deg2rad(-(np.arange(n) - nodes[0]) * tt["step_deg"])
+    angles = np.deg2rad(-(np.asarray(position) - position[nodes[0]]) * tt["step_deg"])
     axis, point = tt["axis"], tt["point"]
     min_cos = np.cos(np.deg2rad(p["normal_max_deg"]))
     # The kernel is the partners' distance, and stays: from a line mm off, the residuals are
@@ -1092,7 +1149,9 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
         ``loop_closure_deg`` (rotation left after chaining a full turn of neighbour pairs;
         None unless the poses make a full turn), ``angles_deg`` {pose index: rotation of
         that pose into the reference frame about ``axis``, deg} after the turntable
-        adjustment (None with ``motion='free'``), or None. ``voxel_mm`` coarse voxel,
+        adjustment (None with ``motion='free'``), ``steps_spanned`` (the consensus steps
+        each neighbour pair turned, :func:`step_counts`: 0 where the turntable stalled), or
+        None. ``voxel_mm`` coarse voxel,
         ``levels_mm`` the ICP voxel levels, ``spacing_mm`` point spacing,
         ``correspondence_mm`` the finest correspondence distance, ``reference`` the pose
         whose frame is used (0 unless pose 0 itself failed).
@@ -1137,15 +1196,28 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
     single = [(k, edges[(k, (k + 1) % n)]["transform"]) for k in range(n if n > 2 else 1)
               if edges[(k, (k + 1) % n)]["accepted"]]
     tt = turntable_consensus([t for _, t in single], None, p["axis_tol_deg"], p["step_tol_deg"])
-    if tt is None:  # no single step registered: nothing to chain the poses with
-        return _result(n, [None] * n, edges, data, spacing, 0, None, p)
+    if tt is None:  # no single step registered, or none turned: nothing to chain the poses with
+        res = _result(n, [None] * n, edges, data, spacing, 0, None, p)
+        if single:
+            turned = max(_rotation_deg(t[:3, :3]) for _, t in single)
+            least = max(MIN_STEP_DEG, 2.0 * p["step_tol_deg"])
+            for k in sorted({i for i, _ in single} | {(i + 1) % n for i, _ in single}):
+                res["reasons"][k] = (f"the poses did not turn: the neighbour pairs that register turn "
+                                     f"{turned:.2f} deg at most, under the {least:g} deg a turntable step "
+                                     "is told by (a stalled turntable, or the same view twice)")
+        return res
     inliers = {single[m][0] for m in tt["inliers"]} if single else set()
-    full_turn = n > 2 and abs(abs(tt["step_deg"]) * n - 360.0) < 0.5 * abs(tt["step_deg"])
+    # a stalled or skipping turntable: the neighbour pairs that span no step, or several
+    counts = step_counts([edges[(k, k + 1)]["transform"] if edges[(k, k + 1)]["accepted"] else None
+                          for k in range(n - 1)], tt, p["axis_tol_deg"], p["step_tol_deg"])
+    position = np.concatenate([[0], np.cumsum(counts)])
+    tt["steps_spanned"] = counts.tolist()
+    full_turn = n > 2 and abs(abs(tt["step_deg"]) * (position[-1] + 1) - 360.0) < 0.5 * abs(tt["step_deg"])
     # 3b. The axis line from every pose at once: the consensus places it by the single
     # steps' translations, and a step between two views that share a plate slides in its
     # plane (the bracket at 800 x 600: the line 11-12 mm off, so that every edge then
     # disagreed with it); on the turntable, all the overlaps measure the line together.
-    tt["axis"], tt["point"], turn = _coarse_turntable(data, tt)
+    tt["axis"], tt["point"], turn = _coarse_turntable(data, tt, position)
 
     def predicted(i, j):
         """Pose i -> pose j on the turntable."""
@@ -1278,7 +1350,8 @@ def _result(n, poses, edges, data, spacing, ref, tt, p, loop_deg=None):
         edge_out.append(out)
     turntable = None if tt is None else {
         "axis": tt["axis"].tolist(), "point": tt["point"].tolist(), "step_deg": tt["step_deg"],
-        "loop_closure_deg": loop_deg, "angles_deg": tt.get("angles_deg")}
+        "loop_closure_deg": loop_deg, "angles_deg": tt.get("angles_deg"),
+        "steps_spanned": tt.get("steps_spanned")}
     return dict(transforms=transforms, registered=np.array(registered), fitness=fitness,
                 inlier_rmse_mm=rmse, reasons=reasons, edges=edge_out, turntable=turntable,
                 voxel_mm=float(data.levels[0]), levels_mm=[float(v) for v in data.levels],

@@ -218,6 +218,8 @@ def _merge_section(mrg, st, out: Path, truth, meshes) -> str:
     rows = [[r["pose"], "yes" if r["registered"] else '<span class="bad">no</span>', r.get("fitness"),
              r.get("rmse_mm"), esc(r.get("reason") or "")] for r in mrg.attrs["per_pose"]]
     parts.append(table(["pose", "registered", "fitness", "inlier RMSE (mm)", "note"], rows))
+    for note in mrg.attrs.get("step_notes") or []:
+        parts.append(f'<p class="bad">{esc(note)}</p>')
     if mrg.attrs.get("turntable_hint_check"):
         parts.append(f'<p class="bad">{esc(mrg.attrs["turntable_hint_check"])}</p>')
     if truth is not None:

@@ -72,6 +72,24 @@ def single_pose(points: np.ndarray, voxel_mm) -> dict:
             "voxel_mm": float(levels[0]), "spacing_mm": float(spacing)}
 
 
+def uneven_steps(turntable, pose_ids) -> list:
+    """One line per neighbour pair of poses (``pose_ids``, the usable ones in order) that the
+    turntable did not turn by one step (its ``steps_spanned``): the same view twice, or
+    steps skipped."""
+    spans = (turntable or {}).get("steps_spanned") or []
+    step = abs(float((turntable or {}).get("step_deg") or 0.0))
+    out = []
+    for k, m in enumerate(spans):
+        if m == 1:
+            continue
+        pair = f"poses {pose_ids[k]} and {pose_ids[k + 1]}"
+        out.append(f"{pair} show the same view: the turntable did not turn between them "
+                   "(registered as one place)" if m == 0 else
+                   f"{pair} are {m} turntable steps of {step:.1f} deg apart, not one "
+                   "(steps skipped, or poses missing)")
+    return out
+
+
 def _write_yaml(path: Path, data) -> None:
     tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
     tmp.write_text(yaml.safe_dump(jsonable(data), sort_keys=False))
@@ -135,11 +153,14 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     if turntable is not None:  # angles keyed by pose id (register_poses counts usable poses)
         turntable = {**turntable, "angles_deg": {
             poses[usable[k]]: a for k, a in (turntable.get("angles_deg") or {}).items()}}
+    step_notes = uneven_steps(turntable, [poses[k] for k in usable])
+    for note in step_notes:
+        log.warning("archive %s: %s", ing.attrs["archive"], note)
     hint_check = hint_disagreement(turntable, hint) if len(idx) > 1 else None
     if hint_check:
         log.warning("archive %s: %s", ing.attrs["archive"], hint_check)
     attrs = {"poses": poses, "per_pose": per_pose, "voxel_mm": reg["voxel_mm"], "cloud_voxel_mm": cloud_voxel,
-             "turntable": turntable, "turntable_hint_check": hint_check,
+             "turntable": turntable, "turntable_hint_check": hint_check, "step_notes": step_notes,
              "edges": reg.get("edges", []), "frame": "left camera of the first registered pose, mm"}
     with output_store(outputs["store"], STAGE, params, dict(inputs), attrs) as w:
         w.write("poses", transforms, ("pose", "row", "col"), "mm",
