@@ -255,6 +255,11 @@ def test_neighbour_pairs_that_span_no_step_or_several_are_counted():
     assert step_counts(motions[:3], {"axis": -axis, "step_deg": -60.0}).tolist() == [1, 0, 2]
     assert turntable_consensus([np.eye(4), _screw(axis, point, 0.3)]) is None
     assert abs(turntable_consensus([np.eye(4), _screw(axis, point, 60.0)])["step_deg"]) == pytest.approx(60.0)
+    # a fine step (3 deg, within the tolerance of none) is still a step: the nearest count
+    fine = turntable_consensus([_screw(axis, point, 3.0)] * 3 + [np.eye(4)])
+    assert abs(fine["step_deg"]) == pytest.approx(3.0)
+    assert step_counts([_screw(axis, point, 2.2), _screw(axis, point, 0.4), _screw(axis, point, 5.6)],
+                       fine).tolist() == [1, 0, 2]
 
 
 def test_a_stalled_turntable_registers_its_repeated_view(vessel):

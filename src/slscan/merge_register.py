@@ -769,8 +769,8 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
     dict or None
         ``axis`` (3,) unit vector, ``point`` (3,) mm (a point of the axis line),
         ``step_deg`` (right-handed about ``axis``), ``inliers`` (indices into ``relative``).
-        None when ``relative`` is empty or no motion turns by at least
-        ``max(MIN_STEP_DEG, 2 * step_tol_deg)`` a step (a stalled turntable: no axis).
+        None when ``relative`` is empty or no motion turns by :data:`MIN_STEP_DEG` a step
+        or more (a stalled turntable: no axis).
     """
     if not relative:
         return None
@@ -779,9 +779,9 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
     ang = np.linalg.norm(rv, axis=1)
     axes = rv / np.maximum(ang, 1e-12)[:, None]
     # Candidates: every per-step angle a motion allows, s * phi = +-theta (mod 2 pi), |phi| <= pi.
-    # A step within twice the tolerance of none could be a stall's as well: it would give no
-    # axis, and leave the poses that did turn without a model.
-    least = np.deg2rad(max(MIN_STEP_DEG, 2.0 * step_tol_deg))
+    # A step of (almost) none is a stalled turntable's: it gives no axis, and would leave the
+    # poses that did turn without a model.
+    least = np.deg2rad(MIN_STEP_DEG)
     cands = [(axes[k], phi) for k in range(len(relative)) for sign in (1, -1)
              for m in range(-abs(steps[k]), abs(steps[k]) + 1)
              for phi in [(sign * ang[k] + 2 * np.pi * m) / steps[k]]
@@ -840,9 +840,9 @@ def _chained(steps):
 
 def step_counts(relative, tt, axis_tol_deg=2.0, step_tol_deg=2.0) -> np.ndarray:
     """How many turntable steps each neighbour motion spans: 1, or the whole number ``m``
-    (0 to :data:`MAX_STEPS_SPANNED`) of the consensus step whose rotation about its axis the
-    motion is within ``step_tol_deg`` of (and whose axis, where it turns 20 deg or more,
-    within ``axis_tol_deg``).
+    (0 to :data:`MAX_STEPS_SPANNED`) of consensus steps about its axis whose rotation is the
+    nearest the motion's, where within ``step_tol_deg`` of it (and the motion's axis, where
+    it turns 20 deg or more, within ``axis_tol_deg`` of the consensus's).
 
     A turntable that stalls between two poses gives the same view twice (0 steps); one that
     skips a step gives 2. Taken as one step, such a pair disagrees with the turntable, and
@@ -870,15 +870,18 @@ def step_counts(relative, tt, axis_tol_deg=2.0, step_tol_deg=2.0) -> np.ndarray:
         ang = float(np.linalg.norm(rv))
         if ang >= np.deg2rad(20.0) and np.degrees(np.arccos(min(1.0, abs(rv @ axis) / ang))) > axis_tol_deg:
             continue
-        for m in range(MAX_STEPS_SPANNED + 1):
-            pred = cv2.Rodrigues(axis * np.deg2rad(m * tt["step_deg"]))[0]
-            if _rotation_deg(pred.T @ t[:3, :3]) <= step_tol_deg:
-                counts[k] = m
-                break
+        # the nearest whole number of steps: a step under twice the tolerance is within it
+        # of both its neighbours
+        off = [_rotation_deg(cv2.Rodrigues(axis * np.deg2rad(m * tt["step_deg"]))[0].T @ t[:3, :3])
+               for m in range(MAX_STEPS_SPANNED + 1)]
+        m = int(np.argmin(off))
+        if off[m] <= step_tol_deg:
+            counts[k] = m
     return counts
 
 
-#: a consensus step smaller than this (deg) cannot be told from a stalled turntable
+#: a consensus step smaller than this (deg) is a stalled turntable's (ICP's rotations are
+#: good to a few hundredths of a degree)
 MIN_STEP_DEG = 1.0
 #: the most steps a neighbour pair is taken to span (a turntable that skipped steps)
 MAX_STEPS_SPANNED = 3
@@ -1200,11 +1203,11 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
         res = _result(n, [None] * n, edges, data, spacing, 0, None, p)
         if single:
             turned = max(_rotation_deg(t[:3, :3]) for _, t in single)
-            least = max(MIN_STEP_DEG, 2.0 * p["step_tol_deg"])
             for k in sorted({i for i, _ in single} | {(i + 1) % n for i, _ in single}):
                 res["reasons"][k] = (f"the poses did not turn: the neighbour pairs that register turn "
-                                     f"{turned:.2f} deg at most, under the {least:g} deg a turntable step "
-                                     "is told by (a stalled turntable, or the same view twice)")
+                                     f"{turned:.2f} deg at most, under the {MIN_STEP_DEG:g} deg a "
+                                     "turntable step is told by (a stalled turntable, or the same "
+                                     "view twice)")
         return res
     inliers = {single[m][0] for m in tt["inliers"]} if single else set()
     # a stalled or skipping turntable: the neighbour pairs that span no step, or several
