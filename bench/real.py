@@ -97,7 +97,9 @@ def main() -> int:
         levels = pattern_set_levels(full, [st.__getitem__ for st in stacks.values()],
                                     0.0 if "--all-bits" in sys.argv else MIN_STRIPE_PX)
         pset, keep = decoded_set(full, levels)
-        maps = {cam: decode(stacks.pop(cam)[keep], pset) for cam in ("left", "right")}
+        whole = len(keep) == len(full.sequence)
+        maps = {cam: decode(st if whole else st[keep], pset)
+                for cam in ("left", "right") for st in [stacks.pop(cam)]}
         t["decode_s"] = time.perf_counter() - t0
         calib = read_calibration_file(arc / "calib/calibration.yml")
     t0 = time.perf_counter()

@@ -262,6 +262,42 @@ def test_neighbour_pairs_that_span_no_step_or_several_are_counted():
                        fine).tolist() == [1, 0, 2]
 
 
+def test_a_stall_is_no_motion_that_a_step_does_not_fit_as_well():
+    """A pair counted 0 steps stays so only where the part does not move (a slide is no
+    stall) and, registered from one step's turn, it fits less (a stall's views overlap
+    less turned) or slides back; where the turn fits as well (a part symmetric about the
+    axis), the regular step is kept."""
+    from slscan.merge_register import _confirm_stalls, _screw
+
+    axis, point, centre = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 500.0]), np.array([0.0, 0.0, 480.0])
+    tt = {"axis": axis, "point": point, "step_deg": 45.0}
+    one = _screw(axis, point, 45.0)
+
+    class Poses:
+        p = {"step_tol_deg": 2.0}
+
+        def __init__(self, result):
+            self.result = result
+
+        def refine(self, i, j, init):
+            assert np.allclose(init, one)
+            return self.result
+
+        def edge_ok(self, fit, rmse):
+            return fit >= 0.2
+
+    slid = np.eye(4)
+    slid[:3, 3] = [15.0, 0.0, 0.0]
+    still = {"transform": np.eye(4), "fitness": 0.98}
+    cases = [(still, (one, 0.6, 0.1), 0),        # turned, the views overlap less: a stall
+             (still, (np.eye(4), 0.98, 0.1), 0),  # slid back to no motion: a stall
+             (still, (one, 0.95, 0.1), 1),        # fits as well turned: symmetric, a step
+             ({"transform": slid, "fitness": 0.9}, None, 1)]   # moved, not turned: no stall
+    for edge, result, want in cases:
+        got = _confirm_stalls(Poses(result), {(0, 1): edge}, np.array([0]), tt, centre, 2.0)
+        assert got.tolist() == [want], (edge, result, got)
+
+
 def test_a_stalled_turntable_registers_its_repeated_view(vessel):
     """Poses 0, 1, 1 again (new noise: the turntable stalled), 2, 3: taken a step each, every
     pose after the stall was predicted 60 deg off; the pair now spans 0 steps. Two views of

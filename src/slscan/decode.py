@@ -205,8 +205,9 @@ def decode(frames: np.ndarray, pset: PatternSet, **params) -> dict:
     compare between pattern sets), ``saturation_dn``, ``white``,
     ``black`` (where they came from), ``notes`` (what was missing and what was done),
     ``overexposed_fraction_of_lit`` (:func:`_overexposed_share`), ``response`` (the
-    frames' response exponent, :func:`_response`) and ``turned`` (True where the column code
-    ran down the image, a camera turned by 90 deg, and the frames were decoded transposed). Where the frames were linearised, the
+    frames' response exponent, :func:`_response`) and ``turned`` (True where the column
+    code ran down the image, a camera turned by 90 deg, and the frames were decoded
+    transposed). Where the frames were linearised, the
     noise, thresholds and saturation level in ``quality`` are in the 16-bit linear levels
     decode worked in; ``white`` and ``contrast`` stay in the frames' own.
 

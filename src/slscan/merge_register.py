@@ -789,11 +789,13 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
     if not cands:
         return None
 
+    turned = ang >= least                # a stall's motion supports no step
+
     def support(axis, phi):
         rot = np.array([_rotation_deg(cv2.Rodrigues(axis * phi * s)[0].T @ t[:3, :3])
                         for s, t in zip(steps, relative)])
         tilt = np.degrees(np.arccos(np.clip(np.abs(axes @ axis), -1.0, 1.0)))
-        return (rot <= step_tol_deg) & ((tilt <= axis_tol_deg) | (ang < np.deg2rad(20.0)))
+        return (rot <= step_tol_deg) & ((tilt <= axis_tol_deg) | (ang < np.deg2rad(20.0))) & turned
 
     # The most support wins; among equals, the one nearest the guess, else the one whose
     # supporters span the most steps.
@@ -819,6 +821,8 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
     pred = best[2] * steps[inl]
     theta += 2 * np.pi * np.round((pred - theta) / (2 * np.pi))
     step = float(np.degrees((steps[inl] * theta).sum() / (steps[inl] ** 2).sum()))
+    if abs(step) < MIN_STEP_DEG:
+        return None
     # Point on the axis: (I - R) p = t - (a.t) a for every inlier, least squares.
     rows, rhs = [], []
     for k in inl:
@@ -848,7 +852,8 @@ def step_counts(relative, tt, axis_tol_deg=2.0, step_tol_deg=2.0) -> np.ndarray:
     skips a step gives 2. Taken as one step, such a pair disagrees with the turntable, and
     re-registered turning one step it fits wrongly, or not at all (a part nearly symmetric
     about the axis fits at any angle), and so do the poses after it. A motion that is no
-    whole number of steps (ICP slid along a plate, a pair that did not register) keeps 1.
+    whole number of steps (a turn ICP got wrong, a pair that did not register) keeps 1; the
+    caller checks a count of 0 further (:func:`_confirm_stalls`: a slide without a turn).
 
     Parameters
     ----------
@@ -880,6 +885,31 @@ def step_counts(relative, tt, axis_tol_deg=2.0, step_tol_deg=2.0) -> np.ndarray:
     return counts
 
 
+def _confirm_stalls(data, edges, counts, tt, centre, tol_mm) -> np.ndarray:
+    """``counts`` (:func:`step_counts`) with each pair counted 0 steps kept at 0 only where
+    its motion moves the part's ``centre`` within ``tol_mm`` (a slide is no stall) and the
+    pair turned one step does not fit as well: a part nearly symmetric about the axis (or
+    a fixture in view) fits a real step at no motion too, and then the regular step is
+    the likelier. Registered from one step's turn, a stall's views fit less (they overlap
+    less) or slide back to no motion."""
+    p = data.p
+    one = _screw(tt["axis"], tt["point"], tt["step_deg"])
+    counts = counts.copy()
+    for k in np.flatnonzero(counts == 0):
+        e = edges[(k, k + 1)]
+        if _discrepancy(e["transform"], np.eye(4), centre)[1] > tol_mm:
+            counts[k] = 1
+            continue
+        t, fit, rmse = data.refine(k, k + 1, one)
+        if data.edge_ok(fit, rmse) and _rotation_deg(one[:3, :3].T @ t[:3, :3]) <= p["step_tol_deg"] \
+                and fit >= STALL_FIT_SHARE * e["fitness"]:
+            counts[k] = 1
+    return counts
+
+
+#: turned one step, a pair counted as a stall that keeps this share of its overlap is taken
+#: to have turned (a part symmetric about the axis)
+STALL_FIT_SHARE = 0.9
 #: a consensus step smaller than this (deg) is a stalled turntable's (ICP's rotations are
 #: good to a few hundredths of a degree)
 MIN_STEP_DEG = 1.0
@@ -1152,9 +1182,9 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
         ``loop_closure_deg`` (rotation left after chaining a full turn of neighbour pairs;
         None unless the poses make a full turn), ``angles_deg`` {pose index: rotation of
         that pose into the reference frame about ``axis``, deg} after the turntable
-        adjustment (None with ``motion='free'``), ``steps_spanned`` (the consensus steps
-        each neighbour pair turned, :func:`step_counts`: 0 where the turntable stalled), or
-        None. ``voxel_mm`` coarse voxel,
+        adjustment (None with ``motion='free'``), ``steps_spanned`` (P - 1 counts: the
+        consensus steps each neighbour pair k, k + 1 turned, :func:`step_counts`, 0 where
+        the turntable stalled; the last-to-first pair is not counted), or None. ``voxel_mm`` coarse voxel,
         ``levels_mm`` the ICP voxel levels, ``spacing_mm`` point spacing,
         ``correspondence_mm`` the finest correspondence distance, ``reference`` the pose
         whose frame is used (0 unless pose 0 itself failed).
@@ -1213,6 +1243,7 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
     # a stalled or skipping turntable: the neighbour pairs that span no step, or several
     counts = step_counts([edges[(k, k + 1)]["transform"] if edges[(k, k + 1)]["accepted"] else None
                           for k in range(n - 1)], tt, p["axis_tol_deg"], p["step_tol_deg"])
+    counts = _confirm_stalls(data, edges, counts, tt, centre, tol_mm)
     position = np.concatenate([[0], np.cumsum(counts)])
     tt["steps_spanned"] = counts.tolist()
     full_turn = n > 2 and abs(abs(tt["step_deg"]) * (position[-1] + 1) - 360.0) < 0.5 * abs(tt["step_deg"])

@@ -103,8 +103,11 @@ def choose_pairing(lists: dict, pset, calib: dict, calib_swapped: dict | None = 
     levels = pattern_set_levels(pset, [st.__getitem__ for st in stacks.values()])
     coarse, keep = decoded_set(pset, levels)
     decoded = {}
+    whole = len(keep) == len(pset.sequence)
     for cam in list(stacks):
-        d = decode(stacks.pop(cam)[keep], coarse)
+        st = stacks.pop(cam)            # one camera's frames at a time, no copy of them all
+        d = decode(st if whole else st[keep], coarse)
+        del st
         decoded[cam] = {k: d[k] for k in CHECKED_MAPS}
     sizes = {cam: decoded[cam]["reason"].shape[::-1] for cam in decoded}
     by_pairing = {("cam1", "cam2"): calib, ("cam2", "cam1"): calib_swapped or calib}
