@@ -33,12 +33,11 @@ import cv2
 import numpy as np
 
 from slscan.calibfile import read_calibration_file
-from slscan.decode import decode
 from slscan.evaluate_real import plane_noise
 from slscan.images import read_gray
 from slscan.importers.opencv import import_opencv
 from slscan.patterns import opencv_pattern_set
-from slscan.stripe_width import MIN_STRIPE_PX, decoded_set, pattern_set_levels
+from slscan.stripe_width import MIN_STRIPE_PX, decode_stacks
 from slscan.match import disparity_range, match_coarse, match_fine
 from slscan.rectify import rectification, rectify_maps, remap_decoded
 from slscan.selfcal import refine_if_needed
@@ -94,12 +93,7 @@ def main() -> int:
         t0 = time.perf_counter()
         stacks = {cam: np.stack([read_gray(f) for f in sorted((arc / "poses/pose00" / cam).iterdir())])
                   for cam in ("left", "right")}
-        levels = pattern_set_levels(full, [st.__getitem__ for st in stacks.values()],
-                                    0.0 if "--all-bits" in sys.argv else MIN_STRIPE_PX)
-        pset, keep = decoded_set(full, levels)
-        whole = len(keep) == len(full.sequence)
-        maps = {cam: decode(st if whole else st[keep], pset)
-                for cam in ("left", "right") for st in [stacks.pop(cam)]}
+        maps, levels, pset = decode_stacks(stacks, full, 0.0 if "--all-bits" in sys.argv else MIN_STRIPE_PX)
         t["decode_s"] = time.perf_counter() - t0
         calib = read_calibration_file(arc / "calib/calibration.yml")
     t0 = time.perf_counter()

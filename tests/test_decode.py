@@ -1172,6 +1172,15 @@ def test_stripes_finer_than_a_pixel_are_measured_and_their_bits_left_out():
     assert (levels["x"]["dropped_bits"], levels["y"]["dropped_bits"]) == (2, 2)
     coarse, frames = coarsened(full, 2, 2)
     all_bits, fewer = decode(view["frames"], full), decode(view["frames"][frames], coarse)
+    # the importer's and the real-capture bench's path: measured, left out and decoded alike
+    from slscan.stripe_width import decode_stacks, decoded_set
+    stacks = {"left": view["frames"], "right": view["frames"].copy()}
+    maps, got, used = decode_stacks(stacks, full, keys=("col_coord", "reason"))
+    assert not stacks and got == levels and used == coarse and set(maps["left"]) == {"col_coord", "reason"}
+    for cam in ("left", "right"):
+        assert np.array_equal(maps[cam]["col_coord"], fewer["col_coord"], equal_nan=True)
+    assert decoded_set(full, levels)[1] == frames
+    assert decoded_set(PAPER, {"x": {"dropped_bits": 0}})[1] is None     # the whole set
     for key, truth in (("col_coord", "u"), ("row_coord", "v")):
         (rms_all, valid_all), (rms, valid) = err(all_bits, view, key, truth), err(fewer, view, key, truth)
         assert rms < 0.06 and rms < rms_all / 3 and valid > 0.97, (key, rms, rms_all, valid)

@@ -237,6 +237,15 @@ def test_turntable_consensus_from_multi_step_edges():
     # single steps only (the default) still work, the outlier left out
     tt1 = turntable_consensus([_screw(axis, point, 60.0), wrong, _screw(axis, point, 60.0)])
     assert tt1["inliers"] == [0, 2] and abs(abs(tt1["step_deg"]) - 60.0) < 1e-6, tt1
+    # one right and one wrong registration support two candidates alike: the caller's score
+    # (how well each predicts every pair) decides, else the one of the fewest steps
+    odd = _screw(np.array([0.0, 0.0, 1.0]), point, 173.0)
+    right = _screw(axis, point, 60.0)
+    for want in (0, 1):
+        tt2 = turntable_consensus([odd, right], score=lambda c: (abs(abs(c["step_deg"]) - 60.0) < 1.0) == want)
+        assert tt2["inliers"] == [want], (want, tt2)
+    assert turntable_consensus([_screw(axis, point, 100.0), right], [2, 1])["inliers"] == [1]
+    assert turntable_consensus([right, _screw(axis, point, 100.0)], [1, 2])["inliers"] == [0]
 
 
 def test_neighbour_pairs_that_span_no_step_or_several_are_counted():
@@ -294,8 +303,11 @@ def test_a_stall_is_no_motion_that_a_step_does_not_fit_as_well():
              (still, (one, 0.95, 0.1), 1),        # fits as well turned: symmetric, a step
              ({"transform": slid, "fitness": 0.9}, None, 1)]   # moved, not turned: no stall
     for edge, result, want in cases:
-        got = _confirm_stalls(Poses(result), {(0, 1): edge}, np.array([0]), tt, centre, 2.0)
+        got = _confirm_stalls(Poses(result), {(0, 1): edge}, np.array([0]), tt, centre, 2.0, [1])
         assert got.tolist() == [want], (edge, result, got)
+    # across a pose that failed, a pair that is no stall keeps its two steps
+    got = _confirm_stalls(Poses(None), {(0, 1): cases[-1][0]}, np.array([0]), tt, centre, 2.0, [2])
+    assert got.tolist() == [2], got
 
 
 def test_a_stalled_turntable_registers_its_repeated_view(vessel):
@@ -320,9 +332,32 @@ def test_a_stalled_turntable_registers_its_repeated_view(vessel):
         "poses p0 and p1 are 2 turntable steps of 45.0 deg apart, not one (steps skipped, or "
         "poses missing)"]
     assert uneven_steps(None, ids) == []
+    # a pair whose pose did not register in the end: that pose's reason says it
+    assert uneven_steps(res["turntable"], ids, registered=[True, True, False, True, True]) == []
     lone = register_poses([clouds[1], again])
     assert not lone["registered"].any() and lone["turntable"] is None
     assert all(r.startswith("the poses did not turn") for r in lone["reasons"]), lone["reasons"]
+
+
+def test_poses_that_failed_leave_their_places_on_the_table_empty(vessel):
+    """Poses 1 and 3 failed (dark, say): their neighbours are two steps apart. Taken a step
+    each, the pairs across them were predicted 60 deg off (the vessel at 8 poses, poses 1
+    and 4 failed: a pose placed 45 deg and 55 mm wrong, and said to be registered)."""
+    clouds, part_to_left, _ = vessel
+    kept = [0, 2, 4, 5]
+    res = register_poses([clouds[k] for k in kept], positions=kept, places=6)
+    assert res["registered"].all(), res["reasons"]
+    assert res["turntable"]["steps_spanned"] == [2, 2, 1], res["turntable"]
+    err = pose_errors(res["transforms"], part_to_left[kept], [clouds[k] for k in kept])
+    assert err[:, 0].max() < 0.1 and err[:, 1].max() < 0.2, err
+    from slscan.steps.merge import uneven_steps
+    ids = [f"pose{k:02d}" for k in kept]
+    assert uneven_steps(res["turntable"], ids, kept) == []      # the failed poses are said apart
+    assert uneven_steps({"steps_spanned": [1, 2, 1], "step_deg": 60.0}, ids, kept) == [
+        "poses pose00 and pose02 are 1 turntable steps of 60.0 deg apart, not the 2 their places "
+        "in the archive give (the turntable skipped or missed a step)"]
+    with pytest.raises(ValueError, match="increasing"):
+        register_poses([clouds[k] for k in kept], positions=[0, 2, 2, 5])
 
 
 def _true_turntable(part_to_left):

@@ -187,6 +187,39 @@ def test_merge_refuses_damaged_clouds_and_filled_points_they_lack(tiny_results, 
     assert not any(tmp_path.glob("merge.zarr*")) and not out["cloud"].exists()
 
 
+def test_merge_places_the_poses_by_their_index_in_the_archive(tiny_results, tmp_path, monkeypatch):
+    """A pose that failed leaves its place on the table empty: merge hands registration the
+    working poses' indices in the archive, so that the pair across it spans two steps (taken
+    as one, the vessel's 8 poses with two failed placed a pose 45 deg off, said registered)."""
+    import shutil
+
+    from slscan.steps import merge
+
+    seen = {}
+    real = merge.register_poses
+
+    def spy(*args, **kwargs):
+        seen.update(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(merge, "register_poses", spy)
+    work = tiny_results / "work"
+    tri = tmp_path / "triangulate.zarr"
+    shutil.copytree(work / "triangulate.zarr", tri)
+    g = zarr.open_group(str(tri), mode="a")
+    g.attrs["poses"] = ["pose00", "gone", "pose01"]          # the middle one failed in decode
+    g.attrs["failed_poses"] = {"gone": "too dark to decode"}
+    out = {"store": tmp_path / "merge.zarr", "cloud": tmp_path / "m.ply", "mesh": tmp_path / "mm.ply",
+           "poses": tmp_path / "poses.yaml"}
+    merge.run({"triangulate": tri, "clouds": tiny_results / "clouds", "ingest": work / "ingest.zarr"}, out, {})
+    assert seen["positions"] == [0, 2] and seen["places"] == 3, seen
+    m = zarr.open_group(str(out["store"]), mode="r")
+    per_pose = {r["pose"]: r for r in m.attrs["per_pose"]}
+    assert per_pose["gone"]["reason"] == "too dark to decode" and not per_pose["gone"]["registered"]
+    assert per_pose["pose01"]["registered"], per_pose
+    assert m.attrs["turntable"]["steps_spanned"] == [2] and m.attrs["step_notes"] == [], m.attrs["turntable"]
+
+
 def test_rectify_uses_the_calibrate_stores_rectification(tiny_results):
     """calibrate.zarr keeps no lookup maps: rectify rebuilds them from its matrices, and its
     grids are the decoded maps remapped through exactly those (pose 1, both cameras)."""

@@ -716,27 +716,29 @@ def _distinct(motions, rot_deg, dist_mm, centre):
     return out
 
 
-def _neighbour_search(data, pairs, hint, centre):
+def _neighbour_search(data, pairs, hint, centre, steps):
     """Global registration of the neighbour pairs, sharing what each pair found.
 
     Every turntable step is the same motion in the (fixed) camera frame, so a motion that
     aligns one pair is a good start for the others: the best few distinct coarse results
     of every pair are tried on every other pair. A pair whose own features failed (a flat
-    or symmetric view) is then found from its neighbours' motion. Returns
+    or symmetric view) is then found from its neighbours' motion. ``steps`` {pair: the
+    turntable steps it spans, nominally}: a pair across a pose that failed earlier spans
+    two, and is tried with a single step's motions applied twice. Returns
     {pair: (transform, fitness, rmse)}.
     """
-    n = len(data.pcd)
     tried = {}
     for i, j in pairs:
-        steps = j - i if j > i else j + n - i
-        tried[(i, j)] = sorted((data.coarse(i, j, g) for g in data.guesses(i, j, steps, hint)),
+        tried[(i, j)] = sorted((data.coarse(i, j, g) for g in data.guesses(i, j, steps[(i, j)], hint)),
                                key=lambda r: -r[0])
-    pool = _distinct(sorted((r for res in tried.values() for r in res[:data.p["shared_motions"]]),
+    # the pool holds single steps' motions (a pair of several steps gives none)
+    pool = _distinct(sorted((r for pair, res in tried.items() if steps[pair] == 1
+                             for r in res[:data.p["shared_motions"]]),
                             key=lambda r: -r[0]), 2.0, data.levels[0], centre)
     out = {}
     for pair in pairs:
         own = tried[pair]
-        shared = [data.coarse(*pair, t) for _, t in pool
+        shared = [data.coarse(*pair, np.linalg.matrix_power(t, steps[pair])) for _, t in pool
                   if not any(t is u for _, u in own[:data.p["shared_motions"]])]
         ranked = sorted(own + shared, key=lambda r: -r[0])
         out[pair] = data.finish(*pair, ranked)
@@ -745,7 +747,8 @@ def _neighbour_search(data, pairs, hint, centre):
 
 # ----------------------------------------------------------------------------- turntable
 
-def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0, guess=None):
+def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0, guess=None,
+                        score=None):
     """The rotation axis (line) and step most relative motions agree with.
 
     Parameters
@@ -763,6 +766,10 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
         An earlier consensus (``axis``, ``step_deg``). Steps that differ by 180 deg predict
         the same rotation for every even step count; among candidates of equal support the
         one whose step rotation is nearest the guess's wins.
+    score : callable, optional
+        ``score(candidate) -> float`` of a candidate result (the dict returned): among
+        candidates of equal support (and nearness to the guess), the highest wins. Without
+        it, the one whose supporters span the fewest steps.
 
     Returns
     -------
@@ -797,8 +804,10 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
         tilt = np.degrees(np.arccos(np.clip(np.abs(axes @ axis), -1.0, 1.0)))
         return (rot <= step_tol_deg) & ((tilt <= axis_tol_deg) | (ang < np.deg2rad(20.0))) & turned
 
-    # The most support wins; among equals, the one nearest the guess, else the one whose
-    # supporters span the most steps.
+    # The most support wins; among equals, the one nearest the guess, then the caller's
+    # score (how well the candidate predicts every pair: one wrong registration supports a
+    # candidate as much as one right one), else the one whose supporters span the fewest
+    # steps (a single step's views overlap the most).
     guess_r = None if guess is None else cv2.Rodrigues(
         np.asarray(guess["axis"], np.float64) * np.deg2rad(guess["step_deg"]))[0]
 
@@ -806,10 +815,30 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
         return 0.0 if guess_r is None else -_rotation_deg(cv2.Rodrigues(axis * phi)[0].T @ guess_r)
 
     scored = [(support(a, phi), a, phi) for a, phi in cands]
-    best = max(scored, key=lambda c: (c[0].sum(), near(c[1], c[2]), np.abs(steps[c[0]]).sum()))
-    inl = np.flatnonzero(best[0])
+    rank = [(c[0].sum(), near(c[1], c[2])) for c in scored]
+    top = max(rank)
+    if top[0] == 0:                          # only stalls gave candidates
+        return None
+    tied = {}                # one fit per inlier set and step (about one sense of the axis)
+    for c, r in zip(scored, rank):
+        inl = np.flatnonzero(c[0])
+        if r == top:
+            turn = np.degrees(c[2]) * np.sign(c[1] @ axes[inl[0]])
+            tied.setdefault((tuple(inl), round(float(turn), 2)), (inl, c))
+    fits = [f for f in (_consensus_fit(relative, steps, rv, ang, axes, inl, c[1], c[2])
+                        for inl, c in tied.values()) if f is not None]
+    if not fits:
+        return None
+    if score is None:
+        return min(fits, key=lambda f: np.abs(steps[f["inliers"]]).sum())
+    return max(fits, key=score)
+
+
+def _consensus_fit(relative, steps, rv, ang, axes, inl, axis_guess, phi):
+    """:func:`turntable_consensus`'s result from one candidate's inliers (None where they
+    give no axis or a step under :data:`MIN_STEP_DEG`)."""
     # Axis: the inliers' axes, sign-aligned and weighted by how well each angle defines it.
-    sign = np.sign(axes[inl] @ best[1])
+    sign = np.sign(axes[inl] @ axis_guess)
     w = np.sin(np.minimum(ang[inl], np.pi - 1e-6) / 2.0)
     axis = ((axes[inl] * sign[:, None]) * w[:, None]).sum(axis=0)
     if not np.linalg.norm(axis) > 0:        # no inlier turned: no axis to tell
@@ -818,7 +847,7 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
     # Step: least squares over the inliers' angles about that axis, each unwrapped to its
     # prediction (a motion of s steps weighs s times more: its angle is s steps' worth).
     theta = (rv[inl] @ axis)
-    pred = best[2] * steps[inl]
+    pred = phi * steps[inl]
     theta += 2 * np.pi * np.round((pred - theta) / (2 * np.pi))
     step = float(np.degrees((steps[inl] * theta).sum() / (steps[inl] ** 2).sum()))
     if abs(step) < MIN_STEP_DEG:
@@ -842,18 +871,20 @@ def _chained(steps):
     return pose
 
 
-def step_counts(relative, tt, axis_tol_deg=2.0, step_tol_deg=2.0) -> np.ndarray:
-    """How many turntable steps each neighbour motion spans: 1, or the whole number ``m``
-    (0 to :data:`MAX_STEPS_SPANNED`) of consensus steps about its axis whose rotation is the
-    nearest the motion's, where within ``step_tol_deg`` of it (and the motion's axis, where
-    it turns 20 deg or more, within ``axis_tol_deg`` of the consensus's).
+def step_counts(relative, tt, axis_tol_deg=2.0, step_tol_deg=2.0, nominal=None) -> np.ndarray:
+    """How many turntable steps each neighbour motion spans: its nominal count, or the whole
+    number ``m`` (0 to :data:`MAX_STEPS_SPANNED`, or the nominal count where more) of
+    consensus steps about its axis whose rotation is the nearest the motion's, where within
+    ``step_tol_deg`` of it (and the motion's axis, where it turns 20 deg or more, within
+    ``axis_tol_deg`` of the consensus's).
 
     A turntable that stalls between two poses gives the same view twice (0 steps); one that
     skips a step gives 2. Taken as one step, such a pair disagrees with the turntable, and
     re-registered turning one step it fits wrongly, or not at all (a part nearly symmetric
     about the axis fits at any angle), and so do the poses after it. A motion that is no
-    whole number of steps (a turn ICP got wrong, a pair that did not register) keeps 1; the
-    caller checks a count of 0 further (:func:`_confirm_stalls`: a slide without a turn).
+    whole number of steps (a turn ICP got wrong, a pair that did not register) keeps its
+    nominal count; the caller checks a count of 0 further (:func:`_confirm_stalls`: a slide
+    without a turn).
 
     Parameters
     ----------
@@ -861,13 +892,16 @@ def step_counts(relative, tt, axis_tol_deg=2.0, step_tol_deg=2.0) -> np.ndarray:
         Each neighbour pair's motion (pose k -> pose k + 1), None where not registered.
     tt : dict
         :func:`turntable_consensus`'s ``axis`` and ``step_deg``.
+    nominal : (len(relative),) int, optional
+        The steps each pair spans by the poses' places in the archive (2 across a pose that
+        failed earlier); all 1 when None.
 
     Returns
     -------
     counts : (len(relative),) int
     """
     axis = np.asarray(tt["axis"], np.float64)
-    counts = np.ones(len(relative), int)
+    counts = np.ones(len(relative), int) if nominal is None else np.array(nominal, int)
     for k, t in enumerate(relative):
         if t is None:
             continue
@@ -878,32 +912,32 @@ def step_counts(relative, tt, axis_tol_deg=2.0, step_tol_deg=2.0) -> np.ndarray:
         # the nearest whole number of steps: a step under twice the tolerance is within it
         # of both its neighbours
         off = [_rotation_deg(cv2.Rodrigues(axis * np.deg2rad(m * tt["step_deg"]))[0].T @ t[:3, :3])
-               for m in range(MAX_STEPS_SPANNED + 1)]
+               for m in range(max(MAX_STEPS_SPANNED, counts[k]) + 1)]
         m = int(np.argmin(off))
         if off[m] <= step_tol_deg:
             counts[k] = m
     return counts
 
 
-def _confirm_stalls(data, edges, counts, tt, centre, tol_mm) -> np.ndarray:
+def _confirm_stalls(data, edges, counts, tt, centre, tol_mm, nominal) -> np.ndarray:
     """``counts`` (:func:`step_counts`) with each pair counted 0 steps kept at 0 only where
     its motion moves the part's ``centre`` within ``tol_mm`` (a slide is no stall) and the
-    pair turned one step does not fit as well: a part nearly symmetric about the axis (or
-    a fixture in view) fits a real step at no motion too, and then the regular step is
-    the likelier. Registered from one step's turn, a stall's views fit less (they overlap
-    less) or slide back to no motion."""
+    pair turned its ``nominal`` steps does not fit as well: a part nearly symmetric about
+    the axis (or a fixture in view) fits a real step at no motion too, and then the regular
+    step is the likelier. Registered from one step's turn, a stall's views fit less (they
+    overlap less) or slide back to no motion."""
     p = data.p
-    one = _screw(tt["axis"], tt["point"], tt["step_deg"])
     counts = counts.copy()
     for k in np.flatnonzero(counts == 0):
         e = edges[(k, k + 1)]
         if _discrepancy(e["transform"], np.eye(4), centre)[1] > tol_mm:
-            counts[k] = 1
+            counts[k] = nominal[k]
             continue
-        t, fit, rmse = data.refine(k, k + 1, one)
-        if data.edge_ok(fit, rmse) and _rotation_deg(one[:3, :3].T @ t[:3, :3]) <= p["step_tol_deg"] \
+        turned = _screw(tt["axis"], tt["point"], nominal[k] * tt["step_deg"])
+        t, fit, rmse = data.refine(k, k + 1, turned)
+        if data.edge_ok(fit, rmse) and _rotation_deg(turned[:3, :3].T @ t[:3, :3]) <= p["step_tol_deg"] \
                 and fit >= STALL_FIT_SHARE * e["fitness"]:
-            counts[k] = 1
+            counts[k] = nominal[k]
     return counts
 
 
@@ -948,6 +982,21 @@ def _coarse_turntable(data, tt, position):
             [data.pcd[k][lv] for k in nodes], axis, point, angles[nodes], dist, dist,
             p["icp_iterations"], min_cos, 0.0, shrink=1.0, fit_angles=False)
     return axis, point, angles
+
+
+def _nominal_steps(n, positions, places) -> dict:
+    """{(k, k + 1): steps, and (n - 1, 0) for n > 2} the neighbour pairs span by the poses'
+    places in the archive (:func:`register_poses`' ``positions`` and ``places``)."""
+    pos = np.arange(n) if positions is None else np.asarray(positions)
+    if pos.shape != (n,) or pos.dtype.kind not in "iu" or (n > 1 and np.any(np.diff(pos) < 1)):
+        raise ValueError(f"positions must be {n} increasing whole numbers (one per cloud), got {positions!r}")
+    places = int(pos[-1] + 1) if places is None else int(places)
+    if n and (pos[0] < 0 or pos[-1] >= places):
+        raise ValueError(f"positions {pos.tolist()} must lie in 0 .. places - 1 = {places - 1}")
+    out = {(k, k + 1): int(pos[k + 1] - pos[k]) for k in range(n - 1)}
+    if n > 2:
+        out[(n - 1, 0)] = int(places - pos[-1] + pos[0])
+    return out
 
 
 # ----------------------------------------------------------------------------- the graph
@@ -1148,7 +1197,8 @@ def turntable_adjust(clouds, axis, point, angles, dist, kernel, iterations=20, m
     return axis, point, angles, _turntable_poses(axis, point, angles)
 
 
-def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> dict:
+def register_poses(clouds, normals=None, voxel_mm=None, hint=None, positions=None, places=None,
+                   **params) -> dict:
     """Register turntable poses into the left camera frame of pose 0.
 
     Parameters
@@ -1164,6 +1214,13 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
     hint : dict, optional
         Turntable hint ``{'axis': 'x'|'y'|'z' or 3-vector (camera frame), 'step_deg': float}``.
         Only seeds extra initial guesses; registration does not need it.
+    positions : (P,) int, optional
+        Each cloud's place among the archive's poses (increasing), where poses that failed
+        earlier are not given: a neighbour pair across one spans two turntable steps, not
+        one. ``range(P)`` when None.
+    places : int, optional
+        The archive's number of poses (a full turn's places, where the scan turns one);
+        ``positions[-1] + 1`` when None.
     **params
         Overrides of :data:`DEFAULTS`; ``motion='free'`` replaces the final turntable
         adjustment by free multi-view ICP (a part moved by hand, a wobbling table).
@@ -1184,7 +1241,7 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
         that pose into the reference frame about ``axis``, deg} after the turntable
         adjustment (None with ``motion='free'``), ``steps_spanned`` (P - 1 counts: the
         consensus steps each neighbour pair k, k + 1 turned, :func:`step_counts`, 0 where
-        the turntable stalled; the last-to-first pair is not counted), or None. ``voxel_mm`` coarse voxel,
+        the turntable stalled, 2 across a pose not given; the last-to-first pair is not counted), or None. ``voxel_mm`` coarse voxel,
         ``levels_mm`` the ICP voxel levels, ``spacing_mm`` point spacing,
         ``correspondence_mm`` the finest correspondence distance, ``reference`` the pose
         whose frame is used (0 unless pose 0 itself failed).
@@ -1199,6 +1256,7 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
         raise ValueError("hint needs 'step_deg' (and optionally 'axis'), e.g. {'axis': 'y', 'step_deg': 45}")
     pts, nrm = _check_clouds(clouds, normals)
     n = len(pts)
+    nominal = _nominal_steps(n, positions, places)
     levels, spacing = voxel_levels(pts, voxel_mm, **params)
     data = _Poses(pts, nrm, levels, p)
     if sum(data.usable) < 2:
@@ -1221,14 +1279,22 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
         if (i, j) not in both:
             add(i, j, "neighbour", None, 0.0, np.nan, "; ".join(
                 f"pose {k}: {data.unusable[k]}" for k in (i, j) if k in data.unusable))
-    for pair, res in _neighbour_search(data, both, hint, centre).items():
+    for pair, res in _neighbour_search(data, both, hint, centre, nominal).items():
         add(*pair, "neighbour", *res)
 
     # 3. turntable consensus over the accepted single steps; re-register the others
     # The last-to-first pair is one step too on a full turn (otherwise it just disagrees).
     single = [(k, edges[(k, (k + 1) % n)]["transform"]) for k in range(n if n > 2 else 1)
               if edges[(k, (k + 1) % n)]["accepted"]]
-    tt = turntable_consensus([t for _, t in single], None, p["axis_tol_deg"], p["step_tol_deg"])
+    def predicts(cand):
+        """How well a candidate turntable predicts every neighbour pair: their summed coarse
+        overlap turned by it (no ICP)."""
+        return sum(_pair_overlap(data.pcd[i][0], data.pcd[j][0],
+                                 _screw(cand["axis"], cand["point"], nominal[(i, j)] * cand["step_deg"]),
+                                 p["corr_factor"] * levels[0])[0] for i, j in both)
+
+    tt = turntable_consensus([t for _, t in single], [nominal[(k, (k + 1) % n)] for k, _ in single],
+                             p["axis_tol_deg"], p["step_tol_deg"], score=predicts)
     if tt is None:  # no single step registered, or none turned: nothing to chain the poses with
         res = _result(n, [None] * n, edges, data, spacing, 0, None, p)
         if single:
@@ -1241,12 +1307,14 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, **params) -> 
         return res
     inliers = {single[m][0] for m in tt["inliers"]} if single else set()
     # a stalled or skipping turntable: the neighbour pairs that span no step, or several
+    gaps = [nominal[(k, k + 1)] for k in range(n - 1)]
     counts = step_counts([edges[(k, k + 1)]["transform"] if edges[(k, k + 1)]["accepted"] else None
-                          for k in range(n - 1)], tt, p["axis_tol_deg"], p["step_tol_deg"])
-    counts = _confirm_stalls(data, edges, counts, tt, centre, tol_mm)
+                          for k in range(n - 1)], tt, p["axis_tol_deg"], p["step_tol_deg"], gaps)
+    counts = _confirm_stalls(data, edges, counts, tt, centre, tol_mm, gaps)
     position = np.concatenate([[0], np.cumsum(counts)])
     tt["steps_spanned"] = counts.tolist()
-    full_turn = n > 2 and abs(abs(tt["step_deg"]) * (position[-1] + 1) - 360.0) < 0.5 * abs(tt["step_deg"])
+    closing = nominal.get((n - 1, 0), 1)
+    full_turn = n > 2 and abs(abs(tt["step_deg"]) * (position[-1] + closing) - 360.0) < 0.5 * abs(tt["step_deg"])
     # 3b. The axis line from every pose at once: the consensus places it by the single
     # steps' translations, and a step between two views that share a plate slides in its
     # plane (the bracket at 800 x 600: the line 11-12 mm off, so that every edge then

@@ -222,7 +222,7 @@ def code_levels(cameras_pairs, bits: dict, min_stripe_px: float = MIN_STRIPE_PX)
         that their stripe indices stay the same code.
     """
     cameras_pairs = list(cameras_pairs)
-    # the cameras side by side: reading their frames is most of the cost, and frees the GIL
+    # the cameras side by side: the run lengths' numpy passes free the GIL
     with ThreadPoolExecutor(max(1, len(cameras_pairs))) as pool:
         per_camera = list(pool.map(lambda pairs: camera_widths(pairs, bits), cameras_pairs))
     return levels_of(per_camera, bits, min_stripe_px)
@@ -289,6 +289,46 @@ def pattern_set_levels(pset: PatternSet, readers, min_stripe_px: float = MIN_STR
 
 
 def decoded_set(pset: PatternSet, levels: dict) -> tuple:
-    """(coarser set, frames of ``pset.sequence`` it is made of): ``pset`` without the bits
-    ``levels`` (:func:`code_levels`) leave out (:func:`~slscan.patterns.coarsened`)."""
-    return coarsened(pset, *(levels.get(ax, {}).get("dropped_bits", 0) for ax in "xy"))
+    """(coarser set, frames of ``pset.sequence`` it is made of, or None where that is all of
+    them): ``pset`` without the bits ``levels`` (:func:`code_levels`) leave out
+    (:func:`~slscan.patterns.coarsened`)."""
+    coarse, keep = coarsened(pset, *(levels.get(ax, {}).get("dropped_bits", 0) for ax in "xy"))
+    return coarse, (None if len(keep) == len(pset.sequence) else keep)
+
+
+def decode_stacks(stacks: dict, pset: PatternSet, min_stripe_px: float = MIN_STRIPE_PX,
+                  keys=None) -> tuple:
+    """Each camera's frames of one pose decoded without the bits finer than its stripes
+    resolve, as the decode stage does (aliased stripes decode to noise).
+
+    Parameters
+    ----------
+    stacks : dict of camera -> (F, H, W) uint8 or uint16 ndarray
+        One pose's frames of ``pset.sequence`` (F of them) per camera. Emptied as it goes:
+        each camera's frames are dropped once decoded, so that one camera's frames and
+        maps are held at a time, not all of them.
+    pset : PatternSet
+    min_stripe_px : float
+        The narrowest stripe kept (:func:`code_levels`); 0 keeps every bit.
+    keys : iterable of str, optional
+        The names of decode's maps to keep (all when None).
+
+    Returns
+    -------
+    maps : dict of camera -> dict
+        :func:`slscan.decode.decode`'s maps of each camera.
+    levels : dict
+        :func:`code_levels` of the pose.
+    coarse : PatternSet
+        The set decoded (``pset`` less the bits left out).
+    """
+    from .decode import decode        # decode's own module needs nothing of this one
+    levels = pattern_set_levels(pset, [st.__getitem__ for st in stacks.values()], min_stripe_px)
+    coarse, keep = decoded_set(pset, levels)
+    maps = {}
+    for cam in list(stacks):
+        frames = stacks.pop(cam)
+        d = decode(frames if keep is None else frames[keep], coarse)
+        del frames
+        maps[cam] = d if keys is None else {k: d[k] for k in keys}
+    return maps, levels, coarse

@@ -21,14 +21,13 @@ import numpy as np
 
 from ..calibfile import read_calibration_file, recorded_image_size, write_calibration_file
 from ..calibrate import camera_size
-from ..decode import decode
 from ..epipolar import CHECKED_MAPS, epipolar_check
 from ..errors import SlscanError
 from ..images import read_gray
 from ..patterns import opencv_pattern_set
 from ..rectify import rectification, rectify_maps, remap_decoded
 from ..rig import dump_rig, make_rig
-from ..stripe_width import decoded_set, pattern_set_levels
+from ..stripe_width import decode_stacks
 
 log = logging.getLogger("slscan")
 
@@ -100,15 +99,7 @@ def choose_pairing(lists: dict, pset, calib: dict, calib_swapped: dict | None = 
     # without the bits finer than the cameras resolve, as the decode stage does: aliased
     # stripes would judge the pairings by noise
     stacks = {cam: np.stack([read_gray(f) for f in files]) for cam, files in lists.items()}
-    levels = pattern_set_levels(pset, [st.__getitem__ for st in stacks.values()])
-    coarse, keep = decoded_set(pset, levels)
-    decoded = {}
-    whole = len(keep) == len(pset.sequence)
-    for cam in list(stacks):
-        st = stacks.pop(cam)            # one camera's frames at a time, no copy of them all
-        d = decode(st if whole else st[keep], coarse)
-        del st
-        decoded[cam] = {k: d[k] for k in CHECKED_MAPS}
+    decoded = decode_stacks(stacks, pset, keys=CHECKED_MAPS)[0]
     sizes = {cam: decoded[cam]["reason"].shape[::-1] for cam in decoded}
     by_pairing = {("cam1", "cam2"): calib, ("cam2", "cam1"): calib_swapped or calib}
     fits = [(left, right) for (left, right), c in by_pairing.items()

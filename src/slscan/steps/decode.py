@@ -276,7 +276,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                              [it for it in items if it[0] == i], what="pose cameras")
         levels, done = first_levels(decode_pose, len(poses), coded_bits(full), min_px)
         pset, keep = decoded_set(full, levels)
-        if len(keep) == len(full.sequence):
+        if keep is None:
             done += map_tasks(partial(task, pset=full, keep=None), items[len(done):],
                               what="pose cameras")
         else:

@@ -72,21 +72,29 @@ def single_pose(points: np.ndarray, voxel_mm) -> dict:
             "voxel_mm": float(levels[0]), "spacing_mm": float(spacing)}
 
 
-def uneven_steps(turntable, pose_ids) -> list:
+def uneven_steps(turntable, pose_ids, positions=None, registered=None) -> list:
     """One line per neighbour pair of poses (``pose_ids``, the usable ones in order) that the
-    turntable did not turn by one step (its ``steps_spanned``): the same view twice, or
-    steps skipped."""
+    turntable did not turn by the steps their places in the archive (``positions``, their
+    indices among its poses; ``range`` when None) are apart (its ``steps_spanned``): the
+    same view twice, or steps skipped. A pair across a pose that failed is two steps apart,
+    and said only where it is not. A pair with a pose that did not register in the end
+    (``registered``, per usable pose; all when None) is not said: that pose's reason is."""
     spans = (turntable or {}).get("steps_spanned") or []
     step = abs(float((turntable or {}).get("step_deg") or 0.0))
+    positions = range(len(pose_ids)) if positions is None else positions
     out = []
     for k, m in enumerate(spans):
-        if m == 1:
+        apart = positions[k + 1] - positions[k]
+        if m == apart or (registered is not None and not (registered[k] and registered[k + 1])):
             continue
         pair = f"poses {pose_ids[k]} and {pose_ids[k + 1]}"
+        between = "" if apart == 1 else f", where their places in the archive are {apart} apart"
         out.append(f"{pair} show the same view: the turntable did not turn between them "
-                   "(registered as one place)" if m == 0 else
-                   f"{pair} are {m} turntable steps of {step:.1f} deg apart, not one "
-                   "(steps skipped, or poses missing)")
+                   f"(registered as one place{between})" if m == 0 else
+                   f"{pair} are {m} turntable steps of {step:.1f} deg apart, not "
+                   + ("one (steps skipped, or poses missing)" if apart == 1 else
+                      f"the {apart} their places in the archive give (the turntable skipped or "
+                      "missed a step)"))
     return out
 
 
@@ -117,9 +125,11 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         reg = single_pose(clouds[usable[0]], params.get("voxel_mm"))
     else:
         # motion: "turntable" (one axis, an angle per pose) or "free" (a part moved by hand)
+        # a pose that failed leaves its place on the table empty: its neighbours are two
+        # steps apart
         reg = register_poses([clouds[i] for i in usable], [normals[i] for i in usable],
-                             voxel_mm=params.get("voxel_mm"), hint=hint,
-                             motion=params.get("motion", "turntable"))
+                             voxel_mm=params.get("voxel_mm"), hint=hint, positions=usable,
+                             places=len(poses), motion=params.get("motion", "turntable"))
     if not any(reg["registered"]):
         # the first usable pose is the model's frame by definition, whatever its neighbours do
         reg["transforms"][0] = np.eye(4)
@@ -153,7 +163,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     if turntable is not None:  # angles keyed by pose id (register_poses counts usable poses)
         turntable = {**turntable, "angles_deg": {
             poses[usable[k]]: a for k, a in (turntable.get("angles_deg") or {}).items()}}
-    step_notes = uneven_steps(turntable, [poses[k] for k in usable])
+    step_notes = uneven_steps(turntable, [poses[k] for k in usable], usable, registered[usable])
     for note in step_notes:
         log.warning("archive %s: %s", ing.attrs["archive"], note)
     hint_check = hint_disagreement(turntable, hint) if len(idx) > 1 else None
