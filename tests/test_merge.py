@@ -354,10 +354,38 @@ def test_poses_that_failed_leave_their_places_on_the_table_empty(vessel):
     ids = [f"pose{k:02d}" for k in kept]
     assert uneven_steps(res["turntable"], ids, kept) == []      # the failed poses are said apart
     assert uneven_steps({"steps_spanned": [1, 2, 1], "step_deg": 60.0}, ids, kept) == [
-        "poses pose00 and pose02 are 1 turntable steps of 60.0 deg apart, not the 2 their places "
+        "poses pose00 and pose02 are 1 turntable step of 60.0 deg apart, not the 2 their places "
         "in the archive give (the turntable skipped or missed a step)"]
     with pytest.raises(ValueError, match="increasing"):
         register_poses([clouds[k] for k in kept], positions=[0, 2, 2, 5])
+
+
+@pytest.fixture(scope="module")
+def vessel12(tmp_path_factory):
+    return truth_clouds(render_truth(tmp_path_factory.mktemp("merge"), "vessel", 12))
+
+
+def test_a_turntable_that_skipped_a_step_or_every_other_pose_failed(vessel12):
+    """Poses 0, 1, 2, 4, 5 of 30 deg steps (the turntable skipped one, nothing says so): the
+    global search found the pair across the skip flipped about the view (the vessel fits
+    so too); counted one step, poses 4 and 5 were placed 28 deg off and said registered.
+    ICP from one step's turn goes on to two: the pair is recounted. Every other pose failed:
+    even counts alone cannot tell 30 from -150 deg a step; the smaller, and a full turn."""
+    clouds, part_to_left, _ = vessel12
+    kept = [0, 1, 2, 4, 5]
+    res = register_poses([clouds[k] for k in kept])
+    assert res["registered"].all(), res["reasons"]
+    assert res["turntable"]["steps_spanned"] == [1, 1, 2, 1], res["turntable"]
+    err = pose_errors(res["transforms"], part_to_left[kept], [clouds[k] for k in kept])
+    assert err[:, 0].max() < 0.1 and err[:, 1].max() < 0.2, err
+    kept = list(range(0, 12, 2))
+    res = register_poses([clouds[k] for k in kept], positions=kept, places=12)
+    assert res["registered"].all(), res["reasons"]
+    tt = res["turntable"]
+    assert abs(abs(tt["step_deg"]) - 30.0) < 0.1 and tt["steps_spanned"] == [2] * 5, tt
+    assert tt["loop_closure_deg"] is not None and tt["loop_closure_deg"] < 0.5, tt
+    err = pose_errors(res["transforms"], part_to_left[kept], [clouds[k] for k in kept])
+    assert err[:, 0].max() < 0.1 and err[:, 1].max() < 0.2, err
 
 
 def _true_turntable(part_to_left):

@@ -723,22 +723,24 @@ def _neighbour_search(data, pairs, hint, centre, steps):
     aligns one pair is a good start for the others: the best few distinct coarse results
     of every pair are tried on every other pair. A pair whose own features failed (a flat
     or symmetric view) is then found from its neighbours' motion. ``steps`` {pair: the
-    turntable steps it spans, nominally}: a pair across a pose that failed earlier spans
-    two, and is tried with a single step's motions applied twice. Returns
-    {pair: (transform, fitness, rmse)}.
+    turntable steps it spans, nominally}: a pair across poses that failed earlier spans
+    more than one, and is tried with the motions of the pairs of as many steps, and a single
+    step's applied that many times. Returns {pair: (transform, fitness, rmse)}.
     """
     tried = {}
     for i, j in pairs:
         tried[(i, j)] = sorted((data.coarse(i, j, g) for g in data.guesses(i, j, steps[(i, j)], hint)),
                                key=lambda r: -r[0])
-    # the pool holds single steps' motions (a pair of several steps gives none)
-    pool = _distinct(sorted((r for pair, res in tried.items() if steps[pair] == 1
-                             for r in res[:data.p["shared_motions"]]),
-                            key=lambda r: -r[0]), 2.0, data.levels[0], centre)
+    # a pool of motions per count of steps spanned
+    pools = {m: _distinct(sorted((r for pair, res in tried.items() if steps[pair] == m
+                                  for r in res[:data.p["shared_motions"]]), key=lambda r: -r[0]),
+                          2.0, data.levels[0], centre) for m in set(steps[pair] for pair in pairs)}
     out = {}
     for pair in pairs:
         own = tried[pair]
-        shared = [data.coarse(*pair, np.linalg.matrix_power(t, steps[pair])) for _, t in pool
+        m = steps[pair]
+        motions = pools[m] + ([(s, np.linalg.matrix_power(t, m)) for s, t in pools.get(1, [])] if m != 1 else [])
+        shared = [data.coarse(*pair, t) for _, t in motions
                   if not any(t is u for _, u in own[:data.p["shared_motions"]])]
         ranked = sorted(own + shared, key=lambda r: -r[0])
         out[pair] = data.finish(*pair, ranked)
@@ -768,8 +770,9 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
         one whose step rotation is nearest the guess's wins.
     score : callable, optional
         ``score(candidate) -> float`` of a candidate result (the dict returned): among
-        candidates of equal support (and nearness to the guess), the highest wins. Without
-        it, the one whose supporters span the fewest steps.
+        candidates of equal support (and nearness to the guess) from different motions, the
+        highest wins (within 0.01). Then the one whose supporters span the fewest steps, and
+        the smallest step.
 
     Returns
     -------
@@ -819,19 +822,24 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
     top = max(rank)
     if top[0] == 0:                          # only stalls gave candidates
         return None
-    tied = {}                # one fit per inlier set and step (about one sense of the axis)
+    tied = {}     # one fit per inlier set and step (to a degree, about one sense of the axis)
     for c, r in zip(scored, rank):
         inl = np.flatnonzero(c[0])
         if r == top:
             turn = np.degrees(c[2]) * np.sign(c[1] @ axes[inl[0]])
-            tied.setdefault((tuple(inl), round(float(turn), 2)), (inl, c))
+            tied.setdefault((tuple(inl), round(float(turn))), (inl, c))
     fits = [f for f in (_consensus_fit(relative, steps, rv, ang, axes, inl, c[1], c[2])
                         for inl, c in tied.values()) if f is not None]
     if not fits:
         return None
-    if score is None:
-        return min(fits, key=lambda f: np.abs(steps[f["inliers"]]).sum())
-    return max(fits, key=score)
+    if score is not None and len({tuple(f["inliers"]) for f in fits}) > 1:
+        # a step of each inlier set: what the pairs turned by it overlap (alike within a
+        # hundredth of a pair's overlap: the same)
+        scores = [score(f) for f in fits]
+        fits = [f for f, sc in zip(fits, scores) if sc >= max(scores) - 0.01]
+    # Even step counts alone cannot tell a step from the one 180 deg off: the smaller turn,
+    # as a turntable of over 90 deg a step leaves views that hardly overlap.
+    return min(fits, key=lambda f: (np.abs(steps[f["inliers"]]).sum(), abs(f["step_deg"])))
 
 
 def _consensus_fit(relative, steps, rv, ang, axes, inl, axis_guess, phi):
@@ -924,8 +932,8 @@ def _confirm_stalls(data, edges, counts, tt, centre, tol_mm, nominal) -> np.ndar
     its motion moves the part's ``centre`` within ``tol_mm`` (a slide is no stall) and the
     pair turned its ``nominal`` steps does not fit as well: a part nearly symmetric about
     the axis (or a fixture in view) fits a real step at no motion too, and then the regular
-    step is the likelier. Registered from one step's turn, a stall's views fit less (they
-    overlap less) or slide back to no motion."""
+    step is the likelier. Registered from its nominal steps' turn, a stall's views fit less
+    (they overlap less) or slide back to no motion."""
     p = data.p
     counts = counts.copy()
     for k in np.flatnonzero(counts == 0):
@@ -1240,8 +1248,9 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, positions=Non
         None unless the poses make a full turn), ``angles_deg`` {pose index: rotation of
         that pose into the reference frame about ``axis``, deg} after the turntable
         adjustment (None with ``motion='free'``), ``steps_spanned`` (P - 1 counts: the
-        consensus steps each neighbour pair k, k + 1 turned, :func:`step_counts`, 0 where
-        the turntable stalled, 2 across a pose not given; the last-to-first pair is not counted), or None. ``voxel_mm`` coarse voxel,
+        consensus steps each neighbour pair k, k + 1 turned, :func:`step_counts`: 0 where
+        the turntable stalled, the nominal count across poses not given; the last-to-first
+        pair is not counted), or None. ``voxel_mm`` coarse voxel,
         ``levels_mm`` the ICP voxel levels, ``spacing_mm`` point spacing,
         ``correspondence_mm`` the finest correspondence distance, ``reference`` the pose
         whose frame is used (0 unless pose 0 itself failed).
@@ -1282,20 +1291,24 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, positions=Non
     for pair, res in _neighbour_search(data, both, hint, centre, nominal).items():
         add(*pair, "neighbour", *res)
 
-    # 3. turntable consensus over the accepted single steps; re-register the others
+    # 3. turntable consensus over the accepted neighbour pairs (each its nominal steps);
+    # re-register the others
     # The last-to-first pair is one step too on a full turn (otherwise it just disagrees).
     single = [(k, edges[(k, (k + 1) % n)]["transform"]) for k in range(n if n > 2 else 1)
               if edges[(k, (k + 1) % n)]["accepted"]]
+    places_turned = sum(nominal.values()) if n > 2 else None
+
     def predicts(cand):
         """How well a candidate turntable predicts every neighbour pair: their summed coarse
-        overlap turned by it (no ICP)."""
+        overlap turned by it (no ICP); the last-to-first pair only where it makes a full turn."""
+        full = places_turned and abs(abs(cand["step_deg"]) * places_turned - 360.0) < 0.5 * abs(cand["step_deg"])
         return sum(_pair_overlap(data.pcd[i][0], data.pcd[j][0],
                                  _screw(cand["axis"], cand["point"], nominal[(i, j)] * cand["step_deg"]),
-                                 p["corr_factor"] * levels[0])[0] for i, j in both)
+                                 p["corr_factor"] * levels[0])[0] for i, j in both if full or j == i + 1)
 
     tt = turntable_consensus([t for _, t in single], [nominal[(k, (k + 1) % n)] for k, _ in single],
                              p["axis_tol_deg"], p["step_tol_deg"], score=predicts)
-    if tt is None:  # no single step registered, or none turned: nothing to chain the poses with
+    if tt is None:  # no neighbour pair registered, or none turned: nothing to chain the poses with
         res = _result(n, [None] * n, edges, data, spacing, 0, None, p)
         if single:
             turned = max(_rotation_deg(t[:3, :3]) for _, t in single)
@@ -1314,7 +1327,11 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, positions=Non
     position = np.concatenate([[0], np.cumsum(counts)])
     tt["steps_spanned"] = counts.tolist()
     closing = nominal.get((n - 1, 0), 1)
-    full_turn = n > 2 and abs(abs(tt["step_deg"]) * (position[-1] + closing) - 360.0) < 0.5 * abs(tt["step_deg"])
+
+    def turns_fully(position):
+        return n > 2 and abs(abs(tt["step_deg"]) * (position[-1] + closing) - 360.0) < 0.5 * abs(tt["step_deg"])
+
+    full_turn = turns_fully(position)
     # 3b. The axis line from every pose at once: the consensus places it by the single
     # steps' translations, and a step between two views that share a plate slides in its
     # plane (the bracket at 800 x 600: the line 11-12 mm off, so that every edge then
@@ -1325,11 +1342,26 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, positions=Non
         """Pose i -> pose j on the turntable."""
         return _screw(tt["axis"], tt["point"], np.degrees(turn[i] - turn[j]))
 
+    recounted = False
     for k in range(n if full_turn else n - 1):
         j = (k + 1) % n
         if k in inliers or not (data.usable[k] and data.usable[j]):
             continue
         add(k, j, "neighbour", *data.refine(k, j, predicted(k, j)))  # the check in 4c follows
+        # ICP may carry a pair from its predicted turn to another whole number of steps: a
+        # turntable that skipped one where the global search found a wrong motion (the
+        # vessel at 30 deg, poses 0, 1, 2, 4, 5: a flip about the view that fits as well;
+        # counted one step, poses 4 and 5 were placed 28 deg off and said registered)
+        e = edges[(k, j)]
+        if j == k + 1 and e["accepted"]:
+            m = int(step_counts([e["transform"]], tt, p["axis_tol_deg"], p["step_tol_deg"], [counts[k]])[0])
+            if 1 <= m != counts[k]:
+                counts[k], recounted = m, True
+    if recounted:   # the poses' places follow, and the axis line fitted to them
+        position = np.concatenate([[0], np.cumsum(counts)])
+        tt["steps_spanned"] = counts.tolist()
+        full_turn = turns_fully(position)
+        tt["axis"], tt["point"], turn = _coarse_turntable(data, tt, position)
     # what a full turn of neighbour pairs leaves: pose 0 chained around back onto itself
     loop_deg = None
     turn_edges = [edges[(k, (k + 1) % n)] for k in range(n)] if full_turn else []

@@ -37,6 +37,7 @@ from typing import Callable
 
 import numpy as np
 
+from .decode import decode
 from .patterns import PatternSet, coarsened
 
 #: narrowest finest stripe (camera px) kept: a quarter of its phases hold a whole pixel
@@ -322,7 +323,6 @@ def decode_stacks(stacks: dict, pset: PatternSet, min_stripe_px: float = MIN_STR
     coarse : PatternSet
         The set decoded (``pset`` less the bits left out).
     """
-    from .decode import decode        # decode's own module needs nothing of this one
     levels = pattern_set_levels(pset, [st.__getitem__ for st in stacks.values()], min_stripe_px)
     coarse, keep = decoded_set(pset, levels)
     maps = {}

@@ -91,7 +91,7 @@ def uneven_steps(turntable, pose_ids, positions=None, registered=None) -> list:
         between = "" if apart == 1 else f", where their places in the archive are {apart} apart"
         out.append(f"{pair} show the same view: the turntable did not turn between them "
                    f"(registered as one place{between})" if m == 0 else
-                   f"{pair} are {m} turntable steps of {step:.1f} deg apart, not "
+                   f"{pair} are {m} turntable step{'s' if m != 1 else ''} of {step:.1f} deg apart, not "
                    + ("one (steps skipped, or poses missing)" if apart == 1 else
                       f"the {apart} their places in the archive give (the turntable skipped or "
                       "missed a step)"))
