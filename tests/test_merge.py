@@ -378,6 +378,14 @@ def test_a_turntable_that_skipped_a_step_or_every_other_pose_failed(vessel12):
     assert res["turntable"]["steps_spanned"] == [1, 1, 2, 1], res["turntable"]
     err = pose_errors(res["transforms"], part_to_left[kept], [clouds[k] for k in kept])
     assert err[:, 0].max() < 0.1 and err[:, 1].max() < 0.2, err
+    # a full turn with a step skipped: the recount finds it full, and closes it
+    kept = [k for k in range(12) if k != 5]
+    res = register_poses([clouds[k] for k in kept])
+    assert res["registered"].all(), res["reasons"]
+    tt = res["turntable"]
+    assert tt["steps_spanned"] == [1, 1, 1, 1, 2, 1, 1, 1, 1, 1] and tt["loop_closure_deg"] is not None, tt
+    err = pose_errors(res["transforms"], part_to_left[kept], [clouds[k] for k in kept])
+    assert err[:, 0].max() < 0.1 and err[:, 1].max() < 0.2, err
     kept = list(range(0, 12, 2))
     res = register_poses([clouds[k] for k in kept], positions=kept, places=12)
     assert res["registered"].all(), res["reasons"]
@@ -386,6 +394,41 @@ def test_a_turntable_that_skipped_a_step_or_every_other_pose_failed(vessel12):
     assert tt["loop_closure_deg"] is not None and tt["loop_closure_deg"] < 0.5, tt
     err = pose_errors(res["transforms"], part_to_left[kept], [clouds[k] for k in kept])
     assert err[:, 0].max() < 0.1 and err[:, 1].max() < 0.2, err
+
+
+def test_a_pair_is_recounted_only_where_its_own_count_fits_worse():
+    """ICP from a pair's predicted turn went on to two steps: recounted where the pair turned
+    about the axis by its one step fits less, or goes on too; not where it fits as well (a
+    part symmetric about the axis), nor for a slide, nor for a pair not accepted."""
+    from slscan.merge_register import _recount, _screw
+
+    axis, point, centre = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 500.0]), np.array([0.0, 0.0, 480.0])
+    tt = {"axis": axis, "point": point, "step_deg": 30.0}
+    two = _screw(axis, point, 60.0)
+
+    class Poses:
+        p = {"step_tol_deg": 2.0, "axis_tol_deg": 2.0}
+
+        def __init__(self, result):
+            self.result = result
+
+        def refine_on_turntable(self, i, j, axis_, point_, angle_deg):
+            assert angle_deg == 30.0
+            return self.result
+
+        def edge_ok(self, fit, rmse):
+            return fit >= 0.2
+
+    edge = {"source": 2, "target": 3, "accepted": True, "transform": two, "fitness": 0.9}
+    slid = two.copy()
+    slid[:3, 3] += [15.0, 0.0, 0.0]
+    cases = [(edge, (None, 0.5, 0.1, 30.0), 2),           # one step fits less: two
+             (edge, (None, 0.88, 0.1, 59.5), 2),          # goes on to two itself
+             (edge, (None, 0.88, 0.1, 30.2), 0),          # fits as well at one: kept
+             ({**edge, "transform": slid}, None, 0),      # a slide is no turn
+             ({**edge, "accepted": False}, None, 0)]
+    for e, result, want in cases:
+        assert _recount(Poses(result), e, 1, tt, centre, 2.0) == want, (e, result)
 
 
 def _true_turntable(part_to_left):

@@ -807,10 +807,11 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
         tilt = np.degrees(np.arccos(np.clip(np.abs(axes @ axis), -1.0, 1.0)))
         return (rot <= step_tol_deg) & ((tilt <= axis_tol_deg) | (ang < np.deg2rad(20.0))) & turned
 
-    # The most support wins; among equals, the one nearest the guess, then the caller's
-    # score (how well the candidate predicts every pair: one wrong registration supports a
-    # candidate as much as one right one), else the one whose supporters span the fewest
-    # steps (a single step's views overlap the most).
+    # The most support wins; among equals, the one nearest the guess; among candidates of
+    # different supporters, the caller's score (how well the candidate predicts every pair:
+    # one wrong registration supports a candidate as much as one right one), within 0.01;
+    # then the one whose supporters span the fewest steps (a single step's views overlap
+    # the most), and the smallest step.
     guess_r = None if guess is None else cv2.Rodrigues(
         np.asarray(guess["axis"], np.float64) * np.deg2rad(guess["step_deg"]))[0]
 
@@ -834,7 +835,7 @@ def turntable_consensus(relative, steps=None, axis_tol_deg=2.0, step_tol_deg=2.0
         return None
     if score is not None and len({tuple(f["inliers"]) for f in fits}) > 1:
         # a step of each inlier set: what the pairs turned by it overlap (alike within a
-        # hundredth of a pair's overlap: the same)
+        # hundredth, for a score of the pairs' mean overlap: the same)
         scores = [score(f) for f in fits]
         fits = [f for f, sc in zip(fits, scores) if sc >= max(scores) - 0.01]
     # Even step counts alone cannot tell a step from the one 180 deg off: the smaller turn,
@@ -947,6 +948,31 @@ def _confirm_stalls(data, edges, counts, tt, centre, tol_mm, nominal) -> np.ndar
                 and fit >= STALL_FIT_SHARE * e["fitness"]:
             counts[k] = nominal[k]
     return counts
+
+
+def _recount(data, edge, count, tt, centre, tol_mm) -> int:
+    """The whole number of steps (1 or more, not ``count``) a neighbour pair registered
+    from its predicted turn of ``count`` steps went on to, or 0 where it did not: its
+    motion turns that many steps about the axis line (within the step tolerance, and the
+    part's ``centre`` within ``tol_mm``: a slide is no turn), and turned about the axis
+    from its ``count`` steps, the pair fits less than :data:`STALL_FIT_SHARE` of that (or
+    goes on to the other turn itself). A part symmetric about the axis fits both: the
+    predicted count is kept."""
+    if not edge["accepted"]:
+        return 0
+    p = data.p
+    m = int(step_counts([edge["transform"]], tt, p["axis_tol_deg"], p["step_tol_deg"], [count])[0])
+    if m < 1 or m == count:
+        return 0
+    rot, move = _discrepancy(edge["transform"], _screw(tt["axis"], tt["point"], m * tt["step_deg"]), centre)
+    if rot > p["step_tol_deg"] or move > tol_mm:
+        return 0
+    k, j = edge["source"], edge["target"]
+    _, fit, rmse, angle = data.refine_on_turntable(k, j, tt["axis"], tt["point"], count * tt["step_deg"])
+    stays = abs((angle - count * tt["step_deg"] + 180.0) % 360.0 - 180.0) <= p["step_tol_deg"]
+    if stays and data.edge_ok(fit, rmse) and fit >= STALL_FIT_SHARE * edge["fitness"]:
+        return 0
+    return m
 
 
 #: turned one step, a pair counted as a stall that keeps this share of its overlap is taken
@@ -1248,9 +1274,10 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, positions=Non
         None unless the poses make a full turn), ``angles_deg`` {pose index: rotation of
         that pose into the reference frame about ``axis``, deg} after the turntable
         adjustment (None with ``motion='free'``), ``steps_spanned`` (P - 1 counts: the
-        consensus steps each neighbour pair k, k + 1 turned, :func:`step_counts`: 0 where
-        the turntable stalled, the nominal count across poses not given; the last-to-first
-        pair is not counted), or None. ``voxel_mm`` coarse voxel,
+        consensus steps each neighbour pair k, k + 1 turned, :func:`step_counts`, or
+        recounted where ICP from its predicted turn went on to another (:func:`_recount`):
+        0 where the turntable stalled, the nominal count across poses not given, more where
+        it skipped; the last-to-first pair is not counted), or None. ``voxel_mm`` coarse voxel,
         ``levels_mm`` the ICP voxel levels, ``spacing_mm`` point spacing,
         ``correspondence_mm`` the finest correspondence distance, ``reference`` the pose
         whose frame is used (0 unless pose 0 itself failed).
@@ -1293,18 +1320,17 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, positions=Non
 
     # 3. turntable consensus over the accepted neighbour pairs (each its nominal steps);
     # re-register the others
-    # The last-to-first pair is one step too on a full turn (otherwise it just disagrees).
+    # The last-to-first pair spans its nominal steps too (``closing``) on a full turn
+    # (otherwise it just disagrees).
     single = [(k, edges[(k, (k + 1) % n)]["transform"]) for k in range(n if n > 2 else 1)
               if edges[(k, (k + 1) % n)]["accepted"]]
-    places_turned = sum(nominal.values()) if n > 2 else None
-
     def predicts(cand):
-        """How well a candidate turntable predicts every neighbour pair: their summed coarse
-        overlap turned by it (no ICP); the last-to-first pair only where it makes a full turn."""
-        full = places_turned and abs(abs(cand["step_deg"]) * places_turned - 360.0) < 0.5 * abs(cand["step_deg"])
-        return sum(_pair_overlap(data.pcd[i][0], data.pcd[j][0],
-                                 _screw(cand["axis"], cand["point"], nominal[(i, j)] * cand["step_deg"]),
-                                 p["corr_factor"] * levels[0])[0] for i, j in both if full or j == i + 1)
+        """How well a candidate turntable predicts every neighbour pair (the last-to-first
+        one too: only a full turn predicts it): their mean coarse overlap turned by it by
+        their nominal steps (no ICP)."""
+        return float(np.mean([_pair_overlap(data.pcd[i][0], data.pcd[j][0],
+                                            _screw(cand["axis"], cand["point"], nominal[(i, j)] * cand["step_deg"]),
+                                            p["corr_factor"] * levels[0])[0] for i, j in both]))
 
     tt = turntable_consensus([t for _, t in single], [nominal[(k, (k + 1) % n)] for k, _ in single],
                              p["axis_tol_deg"], p["step_tol_deg"], score=predicts)
@@ -1352,16 +1378,16 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, positions=Non
         # turntable that skipped one where the global search found a wrong motion (the
         # vessel at 30 deg, poses 0, 1, 2, 4, 5: a flip about the view that fits as well;
         # counted one step, poses 4 and 5 were placed 28 deg off and said registered)
-        e = edges[(k, j)]
-        if j == k + 1 and e["accepted"]:
-            m = int(step_counts([e["transform"]], tt, p["axis_tol_deg"], p["step_tol_deg"], [counts[k]])[0])
-            if 1 <= m != counts[k]:
-                counts[k], recounted = m, True
+        m = _recount(data, edges[(k, j)], counts[k], tt, centre, tol_mm) if j == k + 1 and counts[k] >= 1 else 0
+        if m:
+            counts[k], recounted = m, True
     if recounted:   # the poses' places follow, and the axis line fitted to them
         position = np.concatenate([[0], np.cumsum(counts)])
         tt["steps_spanned"] = counts.tolist()
-        full_turn = turns_fully(position)
+        was_full, full_turn = full_turn, turns_fully(position)
         tt["axis"], tt["point"], turn = _coarse_turntable(data, tt, position)
+        if full_turn and not was_full and n - 1 not in inliers and data.usable[n - 1] and data.usable[0]:
+            add(n - 1, 0, "neighbour", *data.refine(n - 1, 0, predicted(n - 1, 0)))
     # what a full turn of neighbour pairs leaves: pose 0 chained around back onto itself
     loop_deg = None
     turn_edges = [edges[(k, (k + 1) % n)] for k in range(n)] if full_turn else []
