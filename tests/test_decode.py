@@ -322,6 +322,31 @@ def test_the_stage_says_the_worst_locking_of_the_archive_once():
     assert "2 of 4 poses" in locking_note(summaries)
 
 
+def test_a_row_code_that_did_not_decode_is_said(paper_view, paper_decoded):
+    """The row frames all at mid-grey (not seen as the pattern list says): the column code
+    decodes as before and the row code nowhere; the archive's line names the worst pose and
+    camera. A pose that decodes as usual, and a set without a row code, say nothing."""
+    from slscan.steps.decode import ROW_CODE_LOST_SHARE, row_code_counts, row_code_note
+    frames = paper_view["frames"].copy()
+    mid = ((frames[PAPER.index("white")].astype(np.uint16) + frames[PAPER.index("black")]) // 2)
+    for i, name in enumerate(PAPER.sequence):
+        if name.startswith("y"):
+            frames[i] = mid.astype(frames.dtype)
+    spoiled = decode(frames, PAPER)
+    assert np.array_equal(spoiled["col_index"], paper_decoded["col_index"])
+    good, bad = row_code_counts(paper_decoded), row_code_counts(spoiled)
+    assert good["decoded"] == bad["decoded"] > 0.5 * frames[0].size, (good, bad)
+    assert good["without"] < 0.01 * good["decoded"] and bad["without"] == bad["decoded"], (good, bad)
+    summaries = [{"pose": "p0", "left": {"row_code": good}, "right": {"row_code": good}},
+                 {"pose": "p1", "left": {"row_code": good}, "right": {"row_code": bad}},
+                 {"pose": "p2", "left": {"failed": True}, "right": {"row_code": {"decoded": 0, "without": 0}}}]
+    assert row_code_note(summaries).startswith(
+        "the row code is missing on 100 % of the decoded pixels of pose p1 (right camera; 1 of 3 "
+        f"poses above {100 * ROW_CODE_LOST_SHARE:.0f} %)")
+    assert row_code_note(summaries[:1]) is None
+    assert row_code_note([{"pose": "p0", "left": {}, "right": {}}]) is None    # no row code
+
+
 def test_uint16_frames_match_uint8():
     view = _view(PAPER, dtype=np.uint16)
     d = decode(view["frames"], PAPER)

@@ -273,14 +273,13 @@ def test_neighbour_pairs_that_span_no_step_or_several_are_counted():
 
 def test_a_stall_is_no_motion_that_a_step_does_not_fit_as_well():
     """A pair counted 0 steps stays so only where the part does not move (a slide is no
-    stall) and, registered from one step's turn, it fits less (a stall's views overlap
-    less turned) or slides back; where the turn fits as well (a part symmetric about the
-    axis), the regular step is kept."""
-    from slscan.merge_register import _confirm_stalls, _screw
+    stall) and, registered turning about the axis from one step's turn, it fits less (a
+    stall's views overlap less turned) or turns back; where the turn fits as well (a part
+    symmetric about the axis), the regular step is kept."""
+    from slscan.merge_register import _confirm_stalls
 
     axis, point, centre = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 500.0]), np.array([0.0, 0.0, 480.0])
     tt = {"axis": axis, "point": point, "step_deg": 45.0}
-    one = _screw(axis, point, 45.0)
 
     class Poses:
         p = {"step_tol_deg": 2.0}
@@ -288,8 +287,8 @@ def test_a_stall_is_no_motion_that_a_step_does_not_fit_as_well():
         def __init__(self, result):
             self.result = result
 
-        def refine(self, i, j, init):
-            assert np.allclose(init, one)
+        def refine_on_turntable(self, i, j, axis_, point_, angle_deg):
+            assert (i, j) == (0, 1) and angle_deg == 45.0
             return self.result
 
         def edge_ok(self, fit, rmse):
@@ -297,11 +296,11 @@ def test_a_stall_is_no_motion_that_a_step_does_not_fit_as_well():
 
     slid = np.eye(4)
     slid[:3, 3] = [15.0, 0.0, 0.0]
-    still = {"transform": np.eye(4), "fitness": 0.98}
-    cases = [(still, (one, 0.6, 0.1), 0),        # turned, the views overlap less: a stall
-             (still, (np.eye(4), 0.98, 0.1), 0),  # slid back to no motion: a stall
-             (still, (one, 0.95, 0.1), 1),        # fits as well turned: symmetric, a step
-             ({"transform": slid, "fitness": 0.9}, None, 1)]   # moved, not turned: no stall
+    still = {"source": 0, "target": 1, "transform": np.eye(4), "fitness": 0.98}
+    cases = [(still, (None, 0.6, 0.1, 45.0), 0),       # turned, the views overlap less: a stall
+             (still, (None, 0.98, 0.1, 0.3), 0),       # turned back to no motion: a stall
+             (still, (None, 0.95, 0.1, 45.2), 1),      # fits as well turned: symmetric, a step
+             ({**still, "transform": slid, "fitness": 0.9}, None, 1)]   # moved, not turned: no stall
     for edge, result, want in cases:
         got = _confirm_stalls(Poses(result), {(0, 1): edge}, np.array([0]), tt, centre, 2.0, [1])
         assert got.tolist() == [want], (edge, result, got)
@@ -358,6 +357,33 @@ def test_poses_that_failed_leave_their_places_on_the_table_empty(vessel):
         "in the archive give (the turntable skipped or missed a step)"]
     with pytest.raises(ValueError, match="increasing"):
         register_poses([clouds[k] for k in kept], positions=[0, 2, 2, 5])
+
+
+def test_a_pose_left_out_names_each_pair_tried_and_the_failed_poses_between():
+    """The pose ids, not register_poses' count of the poses it was given: with pose 1 of 8
+    failed, its index 1 is the archive's pose 2. A pose that registered to no other says
+    what each pair with it gave, and which failed poses they spanned (the vessel's poses 0,
+    2, 3 and 4 of 8 at 45 deg: pose 0 is 90 deg from pose 2 and 180 deg from pose 4)."""
+    from slscan.steps.merge import pose_edges, unconnected_detail
+    poses = [f"p{k}" for k in range(8)]
+    given = [0, 2, 3, 4]
+    ids = [poses[k] for k in given]
+
+    def edge(s, t, kind, ok, why=""):
+        return dict(source=s, target=t, kind=kind, accepted=ok, reason=why)
+    edges = [edge(0, 1, "neighbour", False, "overlap 0.09 < min_fitness 0.2"),
+             edge(1, 2, "neighbour", True), edge(2, 3, "neighbour", True),
+             edge(3, 0, "neighbour", False, "overlap 0.10 < min_fitness 0.2"),
+             edge(1, 3, "loop", False, "overlap 0.12 < min_fitness 0.2")]
+    assert [(e["source"], e["target"]) for e in pose_edges(edges, ids)] == [
+        ("p0", "p2"), ("p2", "p3"), ("p3", "p4"), ("p4", "p0"), ("p2", "p4")]
+    assert unconnected_detail(0, edges, ids, given, poses) == (
+        "with pose p2 (2 places apart, across pose p1, which failed earlier): overlap 0.09 < "
+        "min_fitness 0.2; with pose p4 (4 places apart, across poses p5, p6, p7, which failed "
+        "earlier): overlap 0.10 < min_fitness 0.2")
+    # a loop pair (not round the table) spans the places between its poses; none failed
+    assert unconnected_detail(3, edges[4:], ids, given, poses) == (
+        "with pose p2 (2 places apart): overlap 0.12 < min_fitness 0.2")
 
 
 @pytest.fixture(scope="module")

@@ -218,6 +218,8 @@ def test_merge_places_the_poses_by_their_index_in_the_archive(tiny_results, tmp_
     assert per_pose["gone"]["reason"] == "too dark to decode" and not per_pose["gone"]["registered"]
     assert per_pose["pose01"]["registered"], per_pose
     assert m.attrs["turntable"]["steps_spanned"] == [2] and m.attrs["step_notes"] == [], m.attrs["turntable"]
+    # the edges name their poses by id (registration counts the poses it was given)
+    assert [(e["source"], e["target"]) for e in m.attrs["edges"]] == [("pose00", "pose01")], m.attrs["edges"]
 
 
 def test_rectify_uses_the_calibrate_stores_rectification(tiny_results):

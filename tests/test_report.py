@@ -115,3 +115,29 @@ def test_boundaries_locked_to_the_pixel_grid_are_said_in_mm_of_depth(tiny_archiv
     assert "pose pose01, right camera, row code: 0.25 px" in html and "mm</b> of depth" not in html
     plain = (tiny_results / "report" / "index.html").read_text()
     assert "lock to the pixel grid" not in plain
+
+
+def test_the_summary_says_a_row_code_that_did_not_decode(tiny_results, tiny_archive, tmp_path):
+    """The decode stage counts each camera's decoded pixels without a row stripe (a few at
+    the rims on the tiny scan: no line); where a camera's row code did not decode, the
+    report's summary says decode's line."""
+    import shutil
+
+    from slscan.report.build import build_report
+    from slscan.steps.decode import row_code_note
+
+    stage = {"ingest": "ingest", "calibrate": "calibrate", "decode": "decode", "rectify": "rectify",
+             "fine": "match_fine", "fill": "fill", "triangulate": "triangulate", "merge": "merge"}
+    stores = {k: tiny_results / "work" / f"{v}.zarr" for k, v in stage.items()}
+    dec = zarr.open_group(str(stores["decode"]), mode="r")
+    counts = [s[cam]["row_code"] for s in dec.attrs["pose_summary"] for cam in ("left", "right")]
+    assert all(0 <= c["without"] < 0.05 * c["decoded"] for c in counts), counts
+    assert dec.attrs["row_code_note"] is None
+    stores["decode"] = tmp_path / "decode.zarr"
+    shutil.copytree(tiny_results / "work" / "decode.zarr", stores["decode"])
+    dec = zarr.open_group(str(stores["decode"]), mode="r+")
+    summaries = [dict(s) for s in dec.attrs["pose_summary"]]
+    summaries[0]["left"]["row_code"] = {"decoded": 1000, "without": 900}
+    dec.attrs.update(pose_summary=summaries, row_code_note=row_code_note(summaries))
+    html = build_report(stores, tiny_archive, tmp_path / "report", tiny_results).read_text()
+    assert "The row code is missing on 90 % of the decoded pixels of pose pose00 (left camera" in html

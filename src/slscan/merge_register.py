@@ -928,24 +928,30 @@ def step_counts(relative, tt, axis_tol_deg=2.0, step_tol_deg=2.0, nominal=None) 
     return counts
 
 
+def _fits_turned(data, edge, steps, tt) -> bool:
+    """Whether the pair of ``edge``, registered turning about the axis line only from
+    ``steps`` consensus steps, stays at that turn (within the step tolerance) and fits at
+    least :data:`STALL_FIT_SHARE` of the overlap ``edge`` has: what a part symmetric about
+    the axis does at any turn, so its count cannot be told from the views."""
+    p = data.p
+    angle_deg = steps * tt["step_deg"]
+    _, fit, rmse, angle = data.refine_on_turntable(edge["source"], edge["target"], tt["axis"],
+                                                   tt["point"], angle_deg)
+    stays = abs((angle - angle_deg + 180.0) % 360.0 - 180.0) <= p["step_tol_deg"]
+    return stays and data.edge_ok(fit, rmse) and fit >= STALL_FIT_SHARE * edge["fitness"]
+
+
 def _confirm_stalls(data, edges, counts, tt, centre, tol_mm, nominal) -> np.ndarray:
     """``counts`` (:func:`step_counts`) with each pair counted 0 steps kept at 0 only where
     its motion moves the part's ``centre`` within ``tol_mm`` (a slide is no stall) and the
-    pair turned its ``nominal`` steps does not fit as well: a part nearly symmetric about
-    the axis (or a fixture in view) fits a real step at no motion too, and then the regular
-    step is the likelier. Registered from its nominal steps' turn, a stall's views fit less
-    (they overlap less) or slide back to no motion."""
-    p = data.p
+    pair turned its ``nominal`` steps does not fit as well (:func:`_fits_turned`): a part
+    nearly symmetric about the axis (or a fixture in view) fits a real step at no motion
+    too, and then the regular step is the likelier. Turned its nominal steps, a stall's
+    views fit less (they overlap less) or turn back to no motion."""
     counts = counts.copy()
     for k in np.flatnonzero(counts == 0):
         e = edges[(k, k + 1)]
-        if _discrepancy(e["transform"], np.eye(4), centre)[1] > tol_mm:
-            counts[k] = nominal[k]
-            continue
-        turned = _screw(tt["axis"], tt["point"], nominal[k] * tt["step_deg"])
-        t, fit, rmse = data.refine(k, k + 1, turned)
-        if data.edge_ok(fit, rmse) and _rotation_deg(turned[:3, :3].T @ t[:3, :3]) <= p["step_tol_deg"] \
-                and fit >= STALL_FIT_SHARE * e["fitness"]:
+        if _discrepancy(e["transform"], np.eye(4), centre)[1] > tol_mm or _fits_turned(data, e, nominal[k], tt):
             counts[k] = nominal[k]
     return counts
 
@@ -954,10 +960,9 @@ def _recount(data, edge, count, tt, centre, tol_mm) -> int:
     """The whole number of steps (1 or more, not ``count``) a neighbour pair registered
     from its predicted turn of ``count`` steps went on to, or 0 where it did not: its
     motion turns that many steps about the axis line (within the step tolerance, and the
-    part's ``centre`` within ``tol_mm``: a slide is no turn), and turned about the axis
-    from its ``count`` steps, the pair fits less than :data:`STALL_FIT_SHARE` of that (or
-    goes on to the other turn itself). A part symmetric about the axis fits both: the
-    predicted count is kept."""
+    part's ``centre`` within ``tol_mm``: a slide is no turn), and the pair turned its
+    ``count`` steps does not fit as well (:func:`_fits_turned`). A part symmetric about
+    the axis fits both: the predicted count is kept."""
     if not edge["accepted"]:
         return 0
     p = data.p
@@ -965,12 +970,7 @@ def _recount(data, edge, count, tt, centre, tol_mm) -> int:
     if m < 1 or m == count:
         return 0
     rot, move = _discrepancy(edge["transform"], _screw(tt["axis"], tt["point"], m * tt["step_deg"]), centre)
-    if rot > p["step_tol_deg"] or move > tol_mm:
-        return 0
-    k, j = edge["source"], edge["target"]
-    _, fit, rmse, angle = data.refine_on_turntable(k, j, tt["axis"], tt["point"], count * tt["step_deg"])
-    stays = abs((angle - count * tt["step_deg"] + 180.0) % 360.0 - 180.0) <= p["step_tol_deg"]
-    if stays and data.edge_ok(fit, rmse) and fit >= STALL_FIT_SHARE * edge["fitness"]:
+    if rot > p["step_tol_deg"] or move > tol_mm or _fits_turned(data, edge, count, tt):
         return 0
     return m
 
@@ -981,6 +981,8 @@ STALL_FIT_SHARE = 0.9
 #: a consensus step smaller than this (deg) is a stalled turntable's (ICP's rotations are
 #: good to a few hundredths of a degree)
 MIN_STEP_DEG = 1.0
+#: the reason of a usable pose that no pair registered (the merge stage adds each pair's)
+NO_REGISTRATION = "no accepted registration to any other pose"
 #: the most steps a neighbour pair is taken to span (a turntable that skipped steps)
 MAX_STEPS_SPANNED = 3
 
@@ -1314,7 +1316,8 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, positions=Non
     for i, j in neighbours:
         if (i, j) not in both:
             add(i, j, "neighbour", None, 0.0, np.nan, "; ".join(
-                f"pose {k}: {data.unusable[k]}" for k in (i, j) if k in data.unusable))
+                f"{'source' if k == i else 'target'}: {data.unusable[k]}" for k in (i, j)
+                if k in data.unusable))
     for pair, res in _neighbour_search(data, both, hint, centre, nominal).items():
         add(*pair, "neighbour", *res)
 
@@ -1485,7 +1488,7 @@ def _result(n, poses, edges, data, spacing, ref, tt, p, loop_deg=None):
         if not data.usable[k]:
             reasons[k] = data.unusable[k]
         elif not connected[k]:
-            reasons[k] = "no accepted registration to any other pose"
+            reasons[k] = NO_REGISTRATION
         elif not registered[k]:
             reasons[k] = "after optimisation: " + data.reject_reason(fitness[k], rmse[k])
             if fitness[k] < p["min_fitness"]:

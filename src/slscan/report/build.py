@@ -286,6 +286,9 @@ def build_report(stores: dict, archive, out_dir: Path, results_dir: Path) -> Pat
     exposure = st["decode"].attrs.get("exposure_note")
     if exposure:
         summary += f"<p class=bad>{esc(exposure[:1].upper() + exposure[1:])}.</p>"
+    rows = st["decode"].attrs.get("row_code_note")
+    if rows:
+        summary += f"<p class=bad>{esc(rows[:1].upper() + rows[1:])}.</p>"
     locking = st["decode"].attrs.get("locking_note")
     if locking:
         summary += (f"<p class=bad>{esc(locking[:1].upper() + locking[1:])}"

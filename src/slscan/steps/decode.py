@@ -11,7 +11,7 @@ from dask.system import CPU_COUNT
 
 from .. import reasons
 from ..archive import CAMERAS
-from ..decode import decode
+from ..decode import decode, decodes_row_code
 from ..parallel import map_tasks, threads_per_task
 from ..patterns import PatternSet, from_rig
 from ..errors import SlscanError
@@ -86,6 +86,8 @@ def _decode_camera(item, ingest, tmp_store, params, pset, keep, measure=False):
     located = int(np.count_nonzero(res["col_coord"] == res["col_coord"]))    # not NaN
     failed, why = pose_verdict(by_reason, res["white"], located)
     summary = {"failed": failed, "why": why, "quality": res.get("quality"), "reason_counts": by_reason}
+    if decodes_row_code(pset):
+        summary["row_code"] = row_code_counts(res)
     if measure:
         # along the image axis decode found each code to change along
         summary["widths"] = camera_widths(bit_pair_reader(stack.__getitem__, pset.sequence),
@@ -155,22 +157,66 @@ def decode_notes(summaries) -> list:
     return list(notes)
 
 
+def _worst_above(shares, limit) -> tuple | None:
+    """(share, pose, camera, poses above): the largest of ``shares`` ((share, pose, camera)
+    each) over ``limit``, and how many poses have one over it; None where none has."""
+    above = [t for t in shares if t[0] > limit]
+    if not above:
+        return None
+    return (*max(above), len({pose for _, pose, _ in above}))
+
+
 def exposure_note(summaries) -> str | None:
     """One line for the archive where clipping costs a camera more than
     :data:`OVEREXPOSED_SHARE` of its lit pixels (the worst pose and camera, and how many
     poses), else None."""
-    shares = [(camera_quality(s, cam).get("overexposed_fraction_of_lit") or 0.0, s["pose"], cam)
-              for s in summaries for cam in CAMERAS]
-    over = [t for t in shares if t[0] > OVEREXPOSED_SHARE]
-    if not over:
+    worst = _worst_above([(camera_quality(s, cam).get("overexposed_fraction_of_lit") or 0.0,
+                           s["pose"], cam) for s in summaries for cam in CAMERAS], OVEREXPOSED_SHARE)
+    if worst is None:
         return None
-    share, pose, cam = max(over)
-    n_poses = len({p for _, p, _ in over})
+    share, pose, cam, n_poses = worst
     return (f"overexposed: clipping leaves {100 * share:.1f} % of the lit pixels of pose {pose} "
             f"({cam} camera) without depth ({n_poses} of {len(summaries)} poses above "
             f"{100 * OVEREXPOSED_SHARE:.0f} %): the lit pattern clips beside the stripe boundaries, "
             "or pattern and inverse both clip; a shorter exposure or a dimmer projector would "
             "measure them")
+
+
+# The row code decodes where the column code does, but at the rims of surfaces that run
+# along the rows: 1.3 % and 0.7 % of the real statue's decoded pixels lack a row stripe, the
+# simulated vessel's none. Far more without one, the row frames were not seen as the rig's
+# pattern list says (clipped, or a projector turned): the pose is matched on the column code
+# alone, which is what matching needs, but without the rows' check against a wrong stripe
+# (or, where the matchers follow the row code, not at all).
+ROW_CODE_LOST_SHARE = 0.25
+
+
+def row_code_counts(res: dict) -> dict:
+    """``decoded``: a camera's decoded pixels (reason valid); ``without``: those of them
+    without a row stripe (row index -1). ``res``: :func:`~slscan.decode.decode`'s result."""
+    decoded = res["reason"] == reasons.VALID
+    return {"decoded": int(np.count_nonzero(decoded)),
+            "without": int(np.count_nonzero(decoded & (res["row_index"] < 0)))}
+
+
+def row_code_note(summaries) -> str | None:
+    """One line for the archive where more than :data:`ROW_CODE_LOST_SHARE` of a camera's
+    decoded pixels have no row stripe (the worst pose and camera, and how many poses), else
+    None (also where the pattern set has no row code)."""
+    worst = _worst_above([(rc["without"] / rc["decoded"], s["pose"], cam) for s in summaries
+                          for cam in CAMERAS for rc in [(s.get(cam) or {}).get("row_code")]
+                          if rc and rc["decoded"]], ROW_CODE_LOST_SHARE)
+    if worst is None:
+        return None
+    share, pose, cam, n_poses = worst
+    return (f"the row code is missing on {100 * share:.0f} % of the decoded pixels of pose {pose} "
+            f"({cam} camera; {n_poses} of {len(summaries)} poses above "
+            f"{100 * ROW_CODE_LOST_SHARE:.0f} %): those pixels are matched on the column code "
+            "alone, without the check of the rows between the cameras that rejects a pixel "
+            "matched to a wrong stripe (and where the baseline runs down the images, so that "
+            "the matchers follow the row code, they have no depth). Its frames did not decode "
+            "as the rig's pattern list says: clipped, too faint, or a projector turned against "
+            "the list")
 
 
 # Located stripe boundaries that lock to the pixel grid are said where both hold:
@@ -296,6 +342,9 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         locking = locking_note(summaries)
         if locking:
             log.warning("archive %s: %s", ing.attrs["archive"], locking)
+        rows = row_code_note(summaries)
+        if rows:
+            log.warning("archive %s: %s", ing.attrs["archive"], rows)
         failed = {}
         for s in summaries:
             for cam in CAMERAS:
@@ -303,7 +352,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
                     failed.setdefault(s["pose"], []).append(f"{cam} camera: {s[cam]['why']}")
         w.set_attrs(pose_summary=summaries, decode_notes=notes, exposure_note=exposure,
                     code_levels=levels, decoded_patterns=pset.to_rig()["patterns"],
-                    locking_note=locking,
+                    locking_note=locking, row_code_note=rows,
                     failed_poses={p: "; ".join(v) for p, v in failed.items()})
         for pose, why in failed.items():
             log.warning("archive %s, pose %s failed: %s; the other poses go on",

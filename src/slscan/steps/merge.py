@@ -10,8 +10,8 @@ import numpy as np
 import yaml
 
 from ..errors import SlscanError
-from ..merge import (hint_disagreement, merge_clouds, mesh_from_cloud, register_poses,
-                     write_cloud_ply, write_mesh_ply)
+from ..merge import (NO_REGISTRATION, hint_disagreement, merge_clouds, mesh_from_cloud,
+                     register_poses, write_cloud_ply, write_mesh_ply)
 from ..ply import read_ply
 from ..store import jsonable, open_store, output_store
 from .triangulate import clouds_hold_filled
@@ -98,6 +98,41 @@ def uneven_steps(turntable, pose_ids, positions=None, registered=None) -> list:
     return out
 
 
+def pose_edges(edges, pose_ids) -> list:
+    """register_poses' ``edges`` with their ``source`` and ``target`` as pose ids
+    (``pose_ids``: the poses it was given, in order; it counts them from 0)."""
+    return [{**e, "source": pose_ids[e["source"]], "target": pose_ids[e["target"]]} for e in edges]
+
+
+def unconnected_detail(k, edges, pose_ids, positions, poses) -> str:
+    """What each pair tried with pose ``k`` (an index into ``pose_ids``) gave, where it
+    registered to no other: "with pose B (N places apart, across pose A, which failed
+    earlier): why; ...".
+
+    ``edges``: register_poses' (indices into ``pose_ids``); ``positions``: each given
+    pose's index among the archive's ``poses``. A pair across poses that failed earlier is
+    farther apart on the turntable than a step, and overlaps less: those poses are named,
+    since rescanning them is what would tie pose ``k`` in.
+    """
+    given, n = set(positions), len(pose_ids)
+    parts = []
+    for e in edges:
+        if k not in (e["source"], e["target"]) or e["accepted"]:
+            continue
+        other = e["target"] if e["source"] == k else e["source"]
+        lo, hi = sorted((positions[k], positions[other]))
+        # the last-to-first neighbour pair goes on round the turntable
+        wraps = n > 2 and e["kind"] == "neighbour" and {e["source"], e["target"]} == {n - 1, 0}
+        between = [*range(hi + 1, len(poses)), *range(lo)] if wraps else [*range(lo + 1, hi)]
+        missing = [poses[m] for m in between if m not in given]
+        apart = len(between) + 1
+        across = (f", across pose{'s' if len(missing) > 1 else ''} {', '.join(missing)}, which "
+                  f"failed earlier" if missing else "")
+        parts.append(f"with pose {pose_ids[other]} ({apart} place{'s' if apart != 1 else ''} "
+                     f"apart{across}): {e['reason'] or 'not registered'}")
+    return "; ".join(parts)
+
+
 def _write_yaml(path: Path, data) -> None:
     tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
     tmp.write_text(yaml.safe_dump(jsonable(data), sort_keys=False))
@@ -136,6 +171,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         reg["registered"][0] = True
         reg["reasons"][0] = f"reference pose; no other pose registered ({reg['reasons'][0]})"
     n = len(poses)
+    ids = [poses[i] for i in usable]
     transforms = np.full((n, 4, 4), np.nan)
     registered = np.zeros(n, bool)
     per_pose = []
@@ -145,8 +181,11 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         if i in usable:
             transforms[i] = reg["transforms"][k]
             registered[i] = bool(reg["registered"][k])
+            why = reg["reasons"][k]
+            if not registered[i] and why == NO_REGISTRATION:
+                why += ": " + unconnected_detail(k, reg["edges"], ids, usable, poses)
             rec.update(registered=bool(registered[i]), fitness=float(reg["fitness"][k]),
-                       rmse_mm=float(reg["inlier_rmse_mm"][k]), reason=reg["reasons"][k])
+                       rmse_mm=float(reg["inlier_rmse_mm"][k]), reason=why)
             k += 1
         else:
             rec["reason"] = failed.get(pose, "no points")
@@ -163,7 +202,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
     if turntable is not None:  # angles keyed by pose id (register_poses counts usable poses)
         turntable = {**turntable, "angles_deg": {
             poses[usable[k]]: a for k, a in (turntable.get("angles_deg") or {}).items()}}
-    step_notes = uneven_steps(turntable, [poses[k] for k in usable], usable, registered[usable])
+    step_notes = uneven_steps(turntable, ids, usable, registered[usable])
     for note in step_notes:
         log.warning("archive %s: %s", ing.attrs["archive"], note)
     hint_check = hint_disagreement(turntable, hint) if len(idx) > 1 else None
@@ -171,7 +210,7 @@ def run(inputs: dict, outputs: dict, params: dict) -> None:
         log.warning("archive %s: %s", ing.attrs["archive"], hint_check)
     attrs = {"poses": poses, "per_pose": per_pose, "voxel_mm": reg["voxel_mm"], "cloud_voxel_mm": cloud_voxel,
              "turntable": turntable, "turntable_hint_check": hint_check, "step_notes": step_notes,
-             "edges": reg.get("edges", []), "frame": "left camera of the first registered pose, mm"}
+             "edges": pose_edges(reg.get("edges", []), ids), "frame": "left camera of the first registered pose, mm"}
     with output_store(outputs["store"], STAGE, params, dict(inputs), attrs) as w:
         w.write("poses", transforms, ("pose", "row", "col"), "mm",
                 description="pose -> reference pose's left camera frame (4x4; NaN: not registered)")
