@@ -10,7 +10,9 @@ from slscan.config import config_schema_path, discover_archives
 validate(config, config_schema_path())
 
 RESULTS = config.get("results", "results")
-ARCHIVES = {archive_name(p): p for p in (config["archives"] or discover_archives("data"))}
+ARCHIVES = {
+    archive_name(p): p for p in (config["archives"] or discover_archives("data"))
+}
 # the dask scheduler is how, not what: it must not change outputs, so it is a resource of
 # every rule (passed to the job, rerunning nothing), not a parameter
 DASK = {"dask_scheduler": config["dask"]["scheduler"]}

@@ -8,14 +8,14 @@ rule ingest:
         archive=archive_path,
     output:
         store=directory(work("ingest")),
-    resources:
-        **DASK,
-    conda:
-        "envs/slscan.yaml"
     log:
         log_of("ingest"),
     benchmark:
         bench_of("ingest")
+    conda:
+        "envs/slscan.yaml"
+    resources:
+        **DASK,
     script:
         "ingest.py"
 
@@ -27,16 +27,16 @@ rule calibrate:
     output:
         store=directory(work("calibrate")),
         yml=f"{RESULTS}/{{name}}/calibration.yml",
-    params:
-        cfg=section("calibrate"),
-    resources:
-        **DASK,
-    conda:
-        "envs/slscan.yaml"
     log:
         log_of("calibrate"),
     benchmark:
         bench_of("calibrate")
+    conda:
+        "envs/slscan.yaml"
+    resources:
+        **DASK,
+    params:
+        cfg=section("calibrate"),
     script:
         "calibrate.py"
 
@@ -46,16 +46,16 @@ rule decode:
         ingest=work("ingest"),
     output:
         store=directory(work("decode")),
-    params:
-        cfg=section("decode"),
-    resources:
-        **DASK,
-    conda:
-        "envs/slscan.yaml"
     log:
         log_of("decode"),
     benchmark:
         bench_of("decode")
+    conda:
+        "envs/slscan.yaml"
+    resources:
+        **DASK,
+    params:
+        cfg=section("decode"),
     script:
         "decode.py"
 
@@ -67,16 +67,16 @@ rule rectify:
         ingest=work("ingest"),
     output:
         store=directory(work("rectify")),
-    params:
-        mode=config["mode"],
-    resources:
-        **DASK,
-    conda:
-        "envs/slscan.yaml"
     log:
         log_of("rectify"),
     benchmark:
         bench_of("rectify")
+    conda:
+        "envs/slscan.yaml"
+    resources:
+        **DASK,
+    params:
+        mode=config["mode"],
     script:
         "rectify.py"
 
@@ -87,16 +87,16 @@ rule match_coarse:
         calibrate=work("calibrate"),
     output:
         store=directory(work("match_coarse")),
-    params:
-        cfg=section("match"),
-    resources:
-        **DASK,
-    conda:
-        "envs/slscan.yaml"
     log:
         log_of("match_coarse"),
     benchmark:
         bench_of("match_coarse")
+    conda:
+        "envs/slscan.yaml"
+    resources:
+        **DASK,
+    params:
+        cfg=section("match"),
     script:
         "match_coarse.py"
 
@@ -107,17 +107,17 @@ rule match_fine:
         coarse=work("match_coarse"),
     output:
         store=directory(work("match_fine")),
-    params:
-        cfg=section("match"),
-        mode=config["mode"],
-    resources:
-        **DASK,
-    conda:
-        "envs/slscan.yaml"
     log:
         log_of("match_fine"),
     benchmark:
         bench_of("match_fine")
+    conda:
+        "envs/slscan.yaml"
+    resources:
+        **DASK,
+    params:
+        cfg=section("match"),
+        mode=config["mode"],
     script:
         "match_fine.py"
 
@@ -128,16 +128,16 @@ rule fill:
         rectify=work("rectify"),
     output:
         store=directory(work("fill")),
-    params:
-        cfg=section("fill"),
-    resources:
-        **DASK,
-    conda:
-        "envs/slscan.yaml"
     log:
         log_of("fill"),
     benchmark:
         bench_of("fill")
+    conda:
+        "envs/slscan.yaml"
+    resources:
+        **DASK,
+    params:
+        cfg=section("fill"),
     script:
         "fill.py"
 
@@ -151,16 +151,16 @@ rule triangulate:
     output:
         store=directory(work("triangulate")),
         clouds=directory(f"{RESULTS}/{{name}}/clouds"),
-    params:
-        cfg=section("triangulate"),
-    resources:
-        **DASK,
-    conda:
-        "envs/slscan.yaml"
     log:
         log_of("triangulate"),
     benchmark:
         bench_of("triangulate")
+    conda:
+        "envs/slscan.yaml"
+    resources:
+        **DASK,
+    params:
+        cfg=section("triangulate"),
     script:
         "triangulate.py"
 
@@ -175,16 +175,16 @@ rule merge:
         cloud=f"{RESULTS}/{{name}}/merged.ply",
         mesh=f"{RESULTS}/{{name}}/merged_mesh.ply",
         poses=f"{RESULTS}/{{name}}/poses.yaml",
-    params:
-        cfg=section("merge"),
-    resources:
-        **DASK,
-    conda:
-        "envs/slscan.yaml"
     log:
         log_of("merge"),
     benchmark:
         bench_of("merge")
+    conda:
+        "envs/slscan.yaml"
+    resources:
+        **DASK,
+    params:
+        cfg=section("merge"),
     script:
         "merge.py"
 
@@ -201,13 +201,13 @@ rule report:
         merge=work("merge"),
     output:
         html=f"{RESULTS}/{{name}}/report/index.html",
-    params:
-        archive=archive_path,
-    resources:
-        **DASK,
-    conda:
-        "envs/slscan.yaml"
     log:
         log_of("report"),
+    conda:
+        "envs/slscan.yaml"
+    resources:
+        **DASK,
+    params:
+        archive=archive_path,
     script:
         "report.py"

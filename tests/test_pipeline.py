@@ -262,6 +262,18 @@ def test_decode_tasks_per_camera_or_per_pose_give_the_same_bytes(tiny_results, t
     assert stored[1]["pose_summary"] == stored[8]["pose_summary"]
 
 
+def test_the_workflow_lints_and_is_formatted():
+    """``snakemake --lint`` finds nothing, and the Snakefile and rule files are as snakefmt
+    writes them (the layout of snakemake-workflows: directives in its order)."""
+    r = subprocess.run([sys.executable, "-m", "snakemake", "--lint", "--snakefile", str(REPO / "Snakefile")],
+                       capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert r.returncode == 0 and "in a good condition" in r.stdout + r.stderr, r.stdout[-3000:] + r.stderr[-3000:]
+    files = [str(REPO / "Snakefile"), *map(str, sorted((REPO / "stages").glob("*.smk")))]
+    r = subprocess.run([sys.executable, "-m", "snakefmt", "--check", *files], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+
+
 def test_rerun_is_a_noop(tiny_results, tiny_archive):
     r = snakemake(tiny_results, tiny_archive, "--dry-run")
     assert "Nothing to be done" in r.stdout + r.stderr
