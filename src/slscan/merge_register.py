@@ -1299,128 +1299,204 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, positions=Non
     data = _Poses(pts, nrm, levels, p)
     if sum(data.usable) < 2:
         return _result(n, [None] * n, {}, data, spacing, 0, None, p)
-    centre = np.median([data.pcd[k][0].pts.mean(axis=0) for k in range(n) if data.usable[k]], axis=0)
-    tol_mm = p["consistency_voxels"] * levels[0]
-    edges = {}
-
-    def add(i, j, kind, t, fit, rmse, reason=""):
-        ok = t is not None and data.edge_ok(fit, rmse) and not reason
-        if t is not None and not reason and not ok:
-            reason = data.reject_reason(fit, rmse)
-        edges[(i, j)] = dict(source=i, target=j, kind=kind, accepted=ok, fitness=fit,
-                             rmse_mm=rmse, transform=t, reason=reason)
-
+    pairs = _Pairs(data)
     # 2. neighbours, global search
+    both = _register_neighbours(pairs, hint, nominal)
+    # 3. turntable consensus over the accepted neighbour pairs (each its nominal steps)
+    tt, inliers, single = _consensus(pairs, both, nominal)
+    if tt is None:  # no neighbour pair registered, or none turned: nothing to chain the poses with
+        return _no_turn(pairs, single, spacing)
+    # 3b. the poses' places on the turntable, and the others re-registered from them
+    full_turn, turn = _place_on_turntable(pairs, tt, inliers, nominal)
+    loop_deg = _loop_closure(pairs, full_turn)
+    # 4. every other pair (and the cyclic one) from the turntable's prediction; 4c. each
+    # pair checked against the turntable motion between its poses
+    _register_the_others(pairs, tt, turn)
+    _check_against_the_turntable(pairs, tt, turn)
+    accepted = [e for e in pairs.edges.values() if e["accepted"]]
+    nodes = sorted({e["source"] for e in accepted} | {e["target"] for e in accepted})
+    if not nodes:
+        return _result(n, [None] * n, pairs.edges, data, spacing, 0, tt, p, loop_deg)
+    ref = 0 if 0 in nodes else nodes[0]
+    # 5. the pose graph, and 6. all poses at once: on the turntable, or free
+    poses, tt = _solve(pairs, accepted, nodes, ref, tt, turn, full_turn)
+    poses = [poses[k] if k in nodes else None for k in range(n)]
+    return _result(n, poses, pairs.edges, data, spacing, ref, tt, p, loop_deg)
+
+
+class _Pairs:
+    """The pairs of poses registered so far (``edges``: {(i, j): edge}, i -> j) over the
+    poses' clouds (``data``), with what every step shares: the part's ``centre`` and the
+    consistency tolerance ``tol_mm``."""
+
+    def __init__(self, data):
+        self.data, self.p, self.n = data, data.p, len(data.pcd)
+        self.edges = {}
+        self.centre = np.median([data.pcd[k][0].pts.mean(axis=0) for k in range(self.n)
+                                 if data.usable[k]], axis=0)
+        self.tol_mm = self.p["consistency_voxels"] * data.levels[0]
+
+    def add(self, i, j, kind, t, fit, rmse, reason=""):
+        ok = t is not None and self.data.edge_ok(fit, rmse) and not reason
+        if t is not None and not reason and not ok:
+            reason = self.data.reject_reason(fit, rmse)
+        self.edges[(i, j)] = dict(source=i, target=j, kind=kind, accepted=ok, fitness=fit,
+                                  rmse_mm=rmse, transform=t, reason=reason)
+
+    def neighbour(self, k):
+        """The edge of neighbour pair k, k + 1 (the last-to-first one for the last k)."""
+        return self.edges[(k, (k + 1) % self.n)]
+
+    def both_usable(self, i, j):
+        return self.data.usable[i] and self.data.usable[j]
+
+
+def _predicted(tt, turn, i, j):
+    """Pose i -> pose j on the turntable ``tt`` (``turn``: each pose's angle, rad)."""
+    return _screw(tt["axis"], tt["point"], np.degrees(turn[i] - turn[j]))
+
+
+def _register_neighbours(pairs, hint, nominal) -> list:
+    """Step 2: every neighbour pair by the global search; the pairs of usable poses."""
+    data, n = pairs.data, pairs.n
     neighbours = [(k, k + 1) for k in range(n - 1)] + ([(n - 1, 0)] if n > 2 else [])
-    both = [(i, j) for i, j in neighbours if data.usable[i] and data.usable[j]]
+    both = [(i, j) for i, j in neighbours if pairs.both_usable(i, j)]
     for i, j in neighbours:
         if (i, j) not in both:
-            add(i, j, "neighbour", None, 0.0, np.nan, "; ".join(
+            pairs.add(i, j, "neighbour", None, 0.0, np.nan, "; ".join(
                 f"{'source' if k == i else 'target'}: {data.unusable[k]}" for k in (i, j)
                 if k in data.unusable))
-    for pair, res in _neighbour_search(data, both, hint, centre, nominal).items():
-        add(*pair, "neighbour", *res)
+    for pair, res in _neighbour_search(data, both, hint, pairs.centre, nominal).items():
+        pairs.add(*pair, "neighbour", *res)
+    return both
 
-    # 3. turntable consensus over the accepted neighbour pairs (each its nominal steps);
-    # re-register the others
-    # The last-to-first pair spans its nominal steps too (``closing``) on a full turn
-    # (otherwise it just disagrees).
-    single = [(k, edges[(k, (k + 1) % n)]["transform"]) for k in range(n if n > 2 else 1)
-              if edges[(k, (k + 1) % n)]["accepted"]]
+
+def _consensus(pairs, both, nominal) -> tuple:
+    """Step 3: (turntable, the neighbour pairs k that support it, the accepted single
+    pairs (k, transform)); the turntable None where none turned."""
+    data, p, n = pairs.data, pairs.p, pairs.n
+    single = [(k, pairs.neighbour(k)["transform"]) for k in range(n if n > 2 else 1)
+              if pairs.neighbour(k)["accepted"]]
+
     def predicts(cand):
         """How well a candidate turntable predicts every neighbour pair (the last-to-first
         one too: only a full turn predicts it): their mean coarse overlap turned by it by
         their nominal steps (no ICP)."""
         return float(np.mean([_pair_overlap(data.pcd[i][0], data.pcd[j][0],
                                             _screw(cand["axis"], cand["point"], nominal[(i, j)] * cand["step_deg"]),
-                                            p["corr_factor"] * levels[0])[0] for i, j in both]))
+                                            p["corr_factor"] * data.levels[0])[0] for i, j in both]))
 
     tt = turntable_consensus([t for _, t in single], [nominal[(k, (k + 1) % n)] for k, _ in single],
                              p["axis_tol_deg"], p["step_tol_deg"], score=predicts)
-    if tt is None:  # no neighbour pair registered, or none turned: nothing to chain the poses with
-        res = _result(n, [None] * n, edges, data, spacing, 0, None, p)
-        if single:
-            turned = max(_rotation_deg(t[:3, :3]) for _, t in single)
-            for k in sorted({i for i, _ in single} | {(i + 1) % n for i, _ in single}):
-                res["reasons"][k] = (f"the poses did not turn: the neighbour pairs that register turn "
-                                     f"{turned:.2f} deg at most, under the {MIN_STEP_DEG:g} deg a "
-                                     "turntable step is told by (a stalled turntable, or the same "
-                                     "view twice)")
-        return res
-    inliers = {single[m][0] for m in tt["inliers"]} if single else set()
+    inliers = {single[m][0] for m in tt["inliers"]} if tt is not None and single else set()
+    return tt, inliers, single
+
+
+def _no_turn(pairs, single, spacing) -> dict:
+    """The result where no neighbour pair turned: nothing registered, and why."""
+    n = pairs.n
+    res = _result(n, [None] * n, pairs.edges, pairs.data, spacing, 0, None, pairs.p)
+    if single:
+        turned = max(_rotation_deg(t[:3, :3]) for _, t in single)
+        for k in sorted({i for i, _ in single} | {(i + 1) % n for i, _ in single}):
+            res["reasons"][k] = (f"the poses did not turn: the neighbour pairs that register turn "
+                                 f"{turned:.2f} deg at most, under the {MIN_STEP_DEG:g} deg a "
+                                 "turntable step is told by (a stalled turntable, or the same "
+                                 "view twice)")
+    return res
+
+
+def _place_on_turntable(pairs, tt, inliers, nominal) -> tuple:
+    """Step 3b: each pose's place (``tt['steps_spanned']``), the axis line fitted to every
+    pose at once (``tt['axis']``, ``tt['point']``, updated), and the neighbour pairs that did
+    not support the consensus registered again from their predicted turn, recounted where
+    ICP carried them on to another whole number of steps. Returns (full_turn, turn: each
+    pose's angle, rad)."""
+    data, p, n = pairs.data, pairs.p, pairs.n
     # a stalled or skipping turntable: the neighbour pairs that span no step, or several
     gaps = [nominal[(k, k + 1)] for k in range(n - 1)]
-    counts = step_counts([edges[(k, k + 1)]["transform"] if edges[(k, k + 1)]["accepted"] else None
-                          for k in range(n - 1)], tt, p["axis_tol_deg"], p["step_tol_deg"], gaps)
-    counts = _confirm_stalls(data, edges, counts, tt, centre, tol_mm, gaps)
-    position = np.concatenate([[0], np.cumsum(counts)])
-    tt["steps_spanned"] = counts.tolist()
+    counts = step_counts([pairs.edges[(k, k + 1)]["transform"] if pairs.edges[(k, k + 1)]["accepted"]
+                          else None for k in range(n - 1)], tt, p["axis_tol_deg"], p["step_tol_deg"], gaps)
+    counts = _confirm_stalls(data, pairs.edges, counts, tt, pairs.centre, pairs.tol_mm, gaps)
+    # The last-to-first pair spans its nominal steps too (``closing``) on a full turn
+    # (otherwise it just disagrees).
     closing = nominal.get((n - 1, 0), 1)
 
-    def turns_fully(position):
-        return n > 2 and abs(abs(tt["step_deg"]) * (position[-1] + closing) - 360.0) < 0.5 * abs(tt["step_deg"])
+    def turns_fully(counts):
+        return n > 2 and abs(abs(tt["step_deg"]) * (counts.sum() + closing) - 360.0) < 0.5 * abs(tt["step_deg"])
 
-    full_turn = turns_fully(position)
-    # 3b. The axis line from every pose at once: the consensus places it by the single
-    # steps' translations, and a step between two views that share a plate slides in its
-    # plane (the bracket at 800 x 600: the line 11-12 mm off, so that every edge then
-    # disagreed with it); on the turntable, all the overlaps measure the line together.
-    tt["axis"], tt["point"], turn = _coarse_turntable(data, tt, position)
+    def place(counts):
+        # The axis line from every pose at once: the consensus places it by the single
+        # steps' translations, and a step between two views that share a plate slides in
+        # its plane (the bracket at 800 x 600: the line 11-12 mm off, so that every edge
+        # then disagreed with it); on the turntable, all the overlaps measure the line together.
+        tt["steps_spanned"] = counts.tolist()
+        tt["axis"], tt["point"], turn = _coarse_turntable(data, tt, np.concatenate([[0], np.cumsum(counts)]))
+        return turns_fully(counts), turn
 
-    def predicted(i, j):
-        """Pose i -> pose j on the turntable."""
-        return _screw(tt["axis"], tt["point"], np.degrees(turn[i] - turn[j]))
-
+    full_turn, turn = place(counts)
     recounted = False
     for k in range(n if full_turn else n - 1):
         j = (k + 1) % n
-        if k in inliers or not (data.usable[k] and data.usable[j]):
+        if k in inliers or not pairs.both_usable(k, j):
             continue
-        add(k, j, "neighbour", *data.refine(k, j, predicted(k, j)))  # the check in 4c follows
+        pairs.add(k, j, "neighbour", *data.refine(k, j, _predicted(tt, turn, k, j)))  # checked in 4c
         # ICP may carry a pair from its predicted turn to another whole number of steps: a
         # turntable that skipped one where the global search found a wrong motion (the
         # vessel at 30 deg, poses 0, 1, 2, 4, 5: a flip about the view that fits as well;
         # counted one step, poses 4 and 5 were placed 28 deg off and said registered)
-        m = _recount(data, edges[(k, j)], counts[k], tt, centre, tol_mm) if j == k + 1 and counts[k] >= 1 else 0
+        m = (_recount(data, pairs.edges[(k, j)], counts[k], tt, pairs.centre, pairs.tol_mm)
+             if j == k + 1 and counts[k] >= 1 else 0)
         if m:
             counts[k], recounted = m, True
     if recounted:   # the poses' places follow, and the axis line fitted to them
-        position = np.concatenate([[0], np.cumsum(counts)])
-        tt["steps_spanned"] = counts.tolist()
-        was_full, full_turn = full_turn, turns_fully(position)
-        tt["axis"], tt["point"], turn = _coarse_turntable(data, tt, position)
-        if full_turn and not was_full and n - 1 not in inliers and data.usable[n - 1] and data.usable[0]:
-            add(n - 1, 0, "neighbour", *data.refine(n - 1, 0, predicted(n - 1, 0)))
-    # what a full turn of neighbour pairs leaves: pose 0 chained around back onto itself
-    loop_deg = None
-    turn_edges = [edges[(k, (k + 1) % n)] for k in range(n)] if full_turn else []
-    if turn_edges and all(e["accepted"] for e in turn_edges):
-        loop_deg = _rotation_deg(_chained(e["transform"] for e in turn_edges)[:3, :3])
+        was_full = full_turn
+        full_turn, turn = place(counts)
+        if full_turn and not was_full and n - 1 not in inliers and pairs.both_usable(n - 1, 0):
+            pairs.add(n - 1, 0, "neighbour", *data.refine(n - 1, 0, _predicted(tt, turn, n - 1, 0)))
+    return full_turn, turn
 
-    # 4. every other pair (and the cyclic one) from the turntable's prediction
+
+def _loop_closure(pairs, full_turn):
+    """What a full turn of neighbour pairs leaves (deg): pose 0 chained around back onto
+    itself; None unless the poses make a full turn and every neighbour pair registered."""
+    turn_edges = [pairs.neighbour(k) for k in range(pairs.n)] if full_turn else []
+    if turn_edges and all(e["accepted"] for e in turn_edges):
+        return _rotation_deg(_chained(e["transform"] for e in turn_edges)[:3, :3])
+    return None
+
+
+def _register_the_others(pairs, tt, turn) -> None:
+    """Step 4: every pair not yet registered (and the cyclic one) from the turntable's
+    prediction, where that predicts an overlap."""
+    data, p, n = pairs.data, pairs.p, pairs.n
     for i in range(n):
         for j in range(i + 1, n):
-            done = any(e["accepted"] for e in (edges.get((i, j)), edges.get((j, i))) if e)
-            if done or not (data.usable[i] and data.usable[j]):
+            done = any(e["accepted"] for e in (pairs.edges.get((i, j)), pairs.edges.get((j, i))) if e)
+            if done or not pairs.both_usable(i, j):
                 continue
-            pred = predicted(i, j)
-            if _pair_overlap(data.pcd[i][0], data.pcd[j][0], pred, p["corr_factor"] * levels[0])[0] \
+            pred = _predicted(tt, turn, i, j)
+            if _pair_overlap(data.pcd[i][0], data.pcd[j][0], pred, p["corr_factor"] * data.levels[0])[0] \
                     < p["min_fitness"]:
                 continue
-            add(i, j, "neighbour" if j == i + 1 else "loop", *data.refine(i, j, pred))
-    # 4c. loop consistency: every edge must agree with the turntable motion between its
-    # poses (a prediction that, unlike a chain of pairs, does not accumulate their errors).
-    # One that does not is registered again turning about the axis only: where two views
-    # share a plate or a profile, free ICP slid along it.
-    for (i, j), e in edges.items():
+            pairs.add(i, j, "neighbour" if j == i + 1 else "loop", *data.refine(i, j, pred))
+
+
+def _check_against_the_turntable(pairs, tt, turn) -> None:
+    """Step 4c, loop consistency: every edge must agree with the turntable motion between
+    its poses (a prediction that, unlike a chain of pairs, does not accumulate their errors).
+    One that does not is registered again turning about the axis only: where two views
+    share a plate or a profile, free ICP slid along it."""
+    data, p = pairs.data, pairs.p
+    for (i, j), e in pairs.edges.items():
         pred_deg = float(np.degrees(turn[i] - turn[j]))
         pred = _screw(tt["axis"], tt["point"], pred_deg)
         if not e["accepted"]:
             continue
-        rot_deg, move_mm = _discrepancy(e["transform"], pred, centre)
-        if rot_deg > p["step_tol_deg"] or move_mm > tol_mm:
+        rot_deg, move_mm = _discrepancy(e["transform"], pred, pairs.centre)
+        if rot_deg > p["step_tol_deg"] or move_mm > pairs.tol_mm:
             why = (f"disagrees with the turntable motion by {rot_deg:.2f} deg, {move_mm:.2f} mm "
-                   f"(tolerances {p['step_tol_deg']} deg, {tol_mm:.2f} mm)")
+                   f"(tolerances {p['step_tol_deg']} deg, {pairs.tol_mm:.2f} mm)")
             # ... and taken where it fits the pair no worse than the free motion did: worse,
             # the line itself is off (views that share only a plate cannot place it)
             t, fit, rmse, angle = data.refine_on_turntable(i, j, tt["axis"], tt["point"], pred_deg)
@@ -1437,34 +1513,31 @@ def register_poses(clouds, normals=None, voxel_mm=None, hint=None, positions=Non
                 continue
             e.update(accepted=False, reason=why)
 
-    accepted = [e for e in edges.values() if e["accepted"]]
-    nodes = sorted({e["source"] for e in accepted} | {e["target"] for e in accepted})
-    if not nodes:
-        return _result(n, [None] * n, edges, data, spacing, 0, tt, p, loop_deg)
-    ref = 0 if 0 in nodes else nodes[0]
+
+def _solve(pairs, accepted, nodes, ref, tt, turn, full_turn) -> tuple:
+    """Steps 5 and 6: the pose graph over the ``accepted`` edges with weak turntable edges
+    between consecutive ``nodes``, then all poses at once on the turntable (the axis line and
+    one angle a pose) or, with ``motion='free'``, free multi-view ICP. Returns ({node: pose
+    -> ``ref`` 4 x 4}, the turntable with its final axis line and ``angles_deg``)."""
+    data, p = pairs.data, pairs.p
     for e in accepted:
         e["information"] = _p2plane_information(data.fine(e["source"]), data.fine(e["target"]),
                                                 e["transform"], data.d_fine)
-    # 5. pose graph with weak turntable edges between consecutive nodes
-    pairs = list(zip(nodes[:-1], nodes[1:])) + ([(nodes[-1], nodes[0])] if full_turn and len(nodes) > 2 else [])
-    prior = [(s, t, predicted(s, t)) for s, t in pairs]
-    init = [_screw(tt["axis"], tt["point"], np.degrees(turn[k])) for k in range(n)]
+    links = list(zip(nodes[:-1], nodes[1:])) + ([(nodes[-1], nodes[0])] if full_turn and len(nodes) > 2 else [])
+    prior = [(s, t, _predicted(tt, turn, s, t)) for s, t in links]
+    init = [_screw(tt["axis"], tt["point"], np.degrees(turn[k])) for k in range(pairs.n)]
     poses = _optimise(nodes, accepted, init, prior, p["prior_weight"], ref)
-    # 6. all poses at once: on the turntable (axis line and one angle per pose), or free
-    if p["motion"] == "turntable":
-        angles = _angles_about(tt["axis"], tt["point"], [poses[k] for k in nodes])
-        axis, point, _, moved = turntable_adjust(
-            [data.fine(k) for k in nodes], tt["axis"], tt["point"], angles, data.d_fine,
-            levels[-1], p["turntable_iterations"], np.cos(np.deg2rad(p["normal_max_deg"])),
-            p["tukey_sigmas"], fixed=nodes.index(ref))
-        for k, t in zip(nodes, moved):
-            poses[k] = _quantise(t)
-        tt = {**tt, "axis": axis, "point": point, "angles_deg": {
-            k: float(np.degrees(a)) for k, a in zip(nodes, _angles_about(axis, point, moved))}}
-    else:
-        poses = _multiview_refine(poses, nodes, ref, data, p)
-    poses = [poses[k] if k in nodes else None for k in range(n)]
-    return _result(n, poses, edges, data, spacing, ref, tt, p, loop_deg)
+    if p["motion"] != "turntable":
+        return _multiview_refine(poses, nodes, ref, data, p), tt
+    angles = _angles_about(tt["axis"], tt["point"], [poses[k] for k in nodes])
+    axis, point, _, moved = turntable_adjust(
+        [data.fine(k) for k in nodes], tt["axis"], tt["point"], angles, data.d_fine,
+        data.levels[-1], p["turntable_iterations"], np.cos(np.deg2rad(p["normal_max_deg"])),
+        p["tukey_sigmas"], fixed=nodes.index(ref))
+    for k, t in zip(nodes, moved):
+        poses[k] = _quantise(t)
+    return poses, {**tt, "axis": axis, "point": point, "angles_deg": {
+        k: float(np.degrees(a)) for k, a in zip(nodes, _angles_about(axis, point, moved))}}
 
 
 def _result(n, poses, edges, data, spacing, ref, tt, p, loop_deg=None):
