@@ -727,23 +727,25 @@ def _neighbour_search(data, pairs, hint, centre, steps):
     more than one, and is tried with the motions of the pairs of as many steps, and a single
     step's applied that many times. Returns {pair: (transform, fitness, rmse)}.
     """
-    tried = {}
-    for i, j in pairs:
-        tried[(i, j)] = sorted((data.coarse(i, j, g) for g in data.guesses(i, j, steps[(i, j)], hint)),
-                               key=lambda r: -r[0])
-    # a pool of motions per count of steps spanned
-    pools = {m: _distinct(sorted((r for pair, res in tried.items() if steps[pair] == m
-                                  for r in res[:data.p["shared_motions"]]), key=lambda r: -r[0]),
-                          2.0, data.levels[0], centre) for m in set(steps[pair] for pair in pairs)}
+    def best_first(results):
+        return sorted(results, key=lambda r: -r[0])
+
+    best = data.p["shared_motions"]
+    tried = {(i, j): best_first(data.coarse(i, j, g) for g in data.guesses(i, j, steps[(i, j)], hint))
+             for i, j in pairs}
+    # a pool of distinct motions per count of steps spanned: the best few of each such pair
+    pools = {}
+    for m in set(steps[pair] for pair in pairs):
+        found = [r for pair, res in tried.items() if steps[pair] == m for r in res[:best]]
+        pools[m] = _distinct(best_first(found), 2.0, data.levels[0], centre)
     out = {}
     for pair in pairs:
-        own = tried[pair]
-        m = steps[pair]
-        motions = pools[m] + ([(s, np.linalg.matrix_power(t, m)) for s, t in pools.get(1, [])] if m != 1 else [])
-        shared = [data.coarse(*pair, t) for _, t in motions
-                  if not any(t is u for _, u in own[:data.p["shared_motions"]])]
-        ranked = sorted(own + shared, key=lambda r: -r[0])
-        out[pair] = data.finish(*pair, ranked)
+        own, m = tried[pair], steps[pair]
+        motions = list(pools[m])
+        if m != 1:   # and a single step's motions, made m steps
+            motions += [(s, np.linalg.matrix_power(t, m)) for s, t in pools.get(1, [])]
+        shared = [data.coarse(*pair, t) for _, t in motions if not any(t is u for _, u in own[:best])]
+        out[pair] = data.finish(*pair, best_first(own + shared))
     return out
 
 

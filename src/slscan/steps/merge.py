@@ -85,17 +85,23 @@ def uneven_steps(turntable, pose_ids, positions=None, registered=None) -> list:
     out = []
     for k, m in enumerate(spans):
         apart = positions[k + 1] - positions[k]
-        if m == apart or (registered is not None and not (registered[k] and registered[k + 1])):
-            continue
-        pair = f"poses {pose_ids[k]} and {pose_ids[k + 1]}"
-        between = "" if apart == 1 else f", where their places in the archive are {apart} apart"
-        out.append(f"{pair} show the same view: the turntable did not turn between them "
-                   f"(registered as one place{between})" if m == 0 else
-                   f"{pair} are {m} turntable step{'s' if m != 1 else ''} of {step:.1f} deg apart, not "
-                   + ("one (steps skipped, or poses missing)" if apart == 1 else
-                      f"the {apart} their places in the archive give (the turntable skipped or "
-                      "missed a step)"))
+        said_by_its_pose = registered is not None and not (registered[k] and registered[k + 1])
+        if m != apart and not said_by_its_pose:
+            out.append(_uneven_line(f"poses {pose_ids[k]} and {pose_ids[k + 1]}", m, apart, step))
     return out
+
+
+def _uneven_line(pair: str, m: int, apart: int, step: float) -> str:
+    """The line for a pair that turned ``m`` steps of ``step`` deg, ``apart`` places apart."""
+    if m == 0:
+        between = "" if apart == 1 else f", where their places in the archive are {apart} apart"
+        return (f"{pair} show the same view: the turntable did not turn between them "
+                f"(registered as one place{between})")
+    turned = f"{pair} are {m} turntable step{'s' if m != 1 else ''} of {step:.1f} deg apart, not"
+    if apart == 1:
+        return f"{turned} one (steps skipped, or poses missing)"
+    return (f"{turned} the {apart} their places in the archive give (the turntable skipped or "
+            "missed a step)")
 
 
 def pose_edges(edges, pose_ids) -> list:
